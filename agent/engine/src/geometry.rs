@@ -1,0 +1,77 @@
+//! SE(2) helpers over `nalgebra::Isometry2<f64>`.
+//!
+//! A transform named `a_from_b` takes points in frame b into frame a. Written as
+//! `{x, y, theta}` it means `p_a = R(theta) · p_b + (x, y)`.
+
+use nalgebra::{Isometry2, Point2, Vector2};
+
+/// A rigid 2D transform (rotation and translation, metres and radians).
+pub type Se2 = Isometry2<f64>;
+
+/// Builds `a_from_b` from its `{x, y, theta}` form.
+pub fn se2(x: f64, y: f64, theta: f64) -> Se2 {
+    Isometry2::new(Vector2::new(x, y), theta)
+}
+
+/// The `{x, y, theta}` form of a transform, theta in (-pi, pi].
+pub fn xytheta(t: &Se2) -> (f64, f64, f64) {
+    (t.translation.x, t.translation.y, t.rotation.angle())
+}
+
+/// Wraps an angle into (-pi, pi].
+pub fn wrap_angle(a: f64) -> f64 {
+    let two_pi = std::f64::consts::TAU;
+    let mut w = a.rem_euclid(two_pi);
+    if w > std::f64::consts::PI {
+        w -= two_pi;
+    }
+    w
+}
+
+/// Applies `a_from_b` to a point given in frame b.
+pub fn apply(a_from_b: &Se2, p_b: Point2<f64>) -> Point2<f64> {
+    a_from_b * p_b
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+    use std::f64::consts::PI;
+
+    #[test]
+    fn convention_matches_design() {
+        // p_a = R(theta) p_b + t: a quarter turn then a shift.
+        let a_from_b = se2(1.0, 2.0, PI / 2.0);
+        let p = apply(&a_from_b, Point2::new(1.0, 0.0));
+        assert!(
+            (p.x - 1.0).abs() < 1e-12 && (p.y - 3.0).abs() < 1e-12,
+            "{p}"
+        );
+    }
+
+    #[test]
+    fn wrap_angle_range() {
+        assert!((wrap_angle(3.0 * PI) - PI).abs() < 1e-12);
+        assert!((wrap_angle(-PI) - PI).abs() < 1e-12);
+        assert!((wrap_angle(-0.5) + 0.5).abs() < 1e-12);
+    }
+
+    proptest! {
+        #[test]
+        fn xytheta_round_trips(x in -1e3..1e3f64, y in -1e3..1e3f64, th in -3.1..3.1f64) {
+            let (x2, y2, th2) = xytheta(&se2(x, y, th));
+            prop_assert!((x - x2).abs() < 1e-9 && (y - y2).abs() < 1e-9);
+            prop_assert!(wrap_angle(th - th2).abs() < 1e-9);
+        }
+
+        #[test]
+        fn inverse_composes_to_identity(x in -1e3..1e3f64, y in -1e3..1e3f64, th in -3.1..3.1f64,
+                                        px in -50.0..50.0f64, py in -50.0..50.0f64) {
+            let t = se2(x, y, th);
+            let p = Point2::new(px, py);
+            let back = t.inverse() * (t * p);
+            prop_assert!((back - p).norm() < 1e-9);
+        }
+    }
+}

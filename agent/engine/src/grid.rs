@@ -1,0 +1,610 @@
+//! The occupancy grid: cells, their placement in the map frame, views, resampling, rendering.
+//!
+//! Values follow ROS `nav_msgs/OccupancyGrid`: `-1` unknown, `0..=100` occupancy percent.
+//! Data is row-major with row 0 at the lowest y. Cell `(c, r)` has its centre at
+//! `map_from_grid ⊕ ((c + 0.5)·res, (r + 0.5)·res)`, where `map_from_grid` is the map_server
+//! origin (the pose of the grid's lower-left corner, yaw included).
+
+use crate::geometry::Se2;
+use nalgebra::{Point2, Vector2};
+
+/// Value of a cell nobody has observed.
+pub const UNKNOWN: i8 = -1;
+/// Value of a cell known to be free.
+pub const FREE: i8 = 0;
+/// Value of a cell known to be occupied.
+pub const OCCUPIED: i8 = 100;
+
+/// Why a grid could not be built.
+#[derive(Debug, thiserror::Error, PartialEq)]
+#[non_exhaustive]
+pub enum GridError {
+    /// Resolution must be a finite, positive number of metres per cell.
+    #[error("resolution {0} m/cell is not a finite positive number")]
+    BadResolution(f64),
+    /// The origin must be finite.
+    #[error("origin is not finite")]
+    BadOrigin,
+    /// Width times height does not fit in memory addressing.
+    #[error("{width}x{height} cells is too large")]
+    TooLarge {
+        /// Columns asked for.
+        width: u32,
+        /// Rows asked for.
+        height: u32,
+    },
+    /// The cell buffer does not have width times height entries.
+    #[error("expected {expected} cells, got {actual}")]
+    SizeMismatch {
+        /// width * height
+        expected: usize,
+        /// length of the buffer given
+        actual: usize,
+    },
+    /// A cell value outside -1..=100.
+    #[error("cell {index} has value {value}, outside -1..=100")]
+    BadCell {
+        /// Row-major index of the cell.
+        index: usize,
+        /// The offending value.
+        value: i8,
+    },
+    /// A sub-grid rectangle that does not lie inside the grid.
+    #[error("rectangle {0:?} is not inside the grid")]
+    BadRect(CellRect),
+}
+
+/// Size, resolution and placement of a grid, without its cells.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GridGeometry {
+    width: u32,
+    height: u32,
+    res_m_per_cell: f64,
+    map_from_grid: Se2,
+}
+
+impl GridGeometry {
+    /// Validates and builds a geometry. `map_from_grid` is the map_server origin.
+    pub fn new(
+        width: u32,
+        height: u32,
+        res_m_per_cell: f64,
+        map_from_grid: Se2,
+    ) -> Result<Self, GridError> {
+        if !(res_m_per_cell.is_finite() && res_m_per_cell > 0.0) {
+            return Err(GridError::BadResolution(res_m_per_cell));
+        }
+        let t = map_from_grid.translation.vector;
+        if !(t.x.is_finite() && t.y.is_finite() && map_from_grid.rotation.angle().is_finite()) {
+            return Err(GridError::BadOrigin);
+        }
+        usize::try_from(u64::from(width) * u64::from(height))
+            .map_err(|_| GridError::TooLarge { width, height })?;
+        Ok(Self {
+            width,
+            height,
+            res_m_per_cell,
+            map_from_grid,
+        })
+    }
+
+    /// Number of columns.
+    pub fn width(&self) -> u32 {
+        self.width
+    }
+
+    /// Number of rows.
+    pub fn height(&self) -> u32 {
+        self.height
+    }
+
+    /// Number of cells.
+    pub fn len(&self) -> usize {
+        // Checked in `new` to fit.
+        self.width as usize * self.height as usize
+    }
+
+    /// True when the grid has no cells.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Metres per cell.
+    pub fn res_m_per_cell(&self) -> f64 {
+        self.res_m_per_cell
+    }
+
+    /// Pose of the grid's lower-left corner in the map frame (the map_server origin).
+    pub fn map_from_grid(&self) -> Se2 {
+        self.map_from_grid
+    }
+
+    /// Same cells and resolution, placed elsewhere.
+    pub fn with_origin(self, map_from_grid: Se2) -> Self {
+        Self {
+            map_from_grid,
+            ..self
+        }
+    }
+
+    /// Row-major index of a cell, if it is inside.
+    pub fn index(&self, col: u32, row: u32) -> Option<usize> {
+        (col < self.width && row < self.height)
+            .then(|| row as usize * self.width as usize + col as usize)
+    }
+
+    /// Centre of cell `(col, row)` in the map frame (for any integer cell, inside or not).
+    pub fn cell_centre_m(&self, col: i64, row: i64) -> Point2<f64> {
+        let res = self.res_m_per_cell;
+        self.map_from_grid * Point2::new((col as f64 + 0.5) * res, (row as f64 + 0.5) * res)
+    }
+
+    /// Fractional cell coordinates of a map-frame point: cell `(c, r)` spans `[c, c+1)`.
+    pub fn cell_coords(&self, p_map: Point2<f64>) -> Point2<f64> {
+        let g = self.map_from_grid.inverse_transform_point(&p_map);
+        Point2::new(g.x / self.res_m_per_cell, g.y / self.res_m_per_cell)
+    }
+
+    /// The cell holding a map-frame point, if it is inside the grid.
+    pub fn cell_of(&self, p_map: Point2<f64>) -> Option<(u32, u32)> {
+        let g = self.cell_coords(p_map);
+        let (c, r) = (g.x.floor(), g.y.floor());
+        (c >= 0.0 && r >= 0.0 && c < f64::from(self.width) && r < f64::from(self.height))
+            .then_some((c as u32, r as u32))
+    }
+
+    /// Geometry of a sub-rectangle: same frame, origin moved to the rectangle's corner.
+    pub fn sub(&self, rect: CellRect) -> Result<Self, GridError> {
+        if !rect.fits_in(self.width, self.height) {
+            return Err(GridError::BadRect(rect));
+        }
+        let res = self.res_m_per_cell;
+        let shift = Se2::translation(f64::from(rect.col) * res, f64::from(rect.row) * res);
+        Self::new(rect.width, rect.height, res, self.map_from_grid * shift)
+    }
+}
+
+/// A rectangle of cells: columns `col..col+width`, rows `row..row+height`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct CellRect {
+    /// First column.
+    pub col: u32,
+    /// First row.
+    pub row: u32,
+    /// Number of columns.
+    pub width: u32,
+    /// Number of rows.
+    pub height: u32,
+}
+
+impl CellRect {
+    fn fits_in(&self, width: u32, height: u32) -> bool {
+        u64::from(self.col) + u64::from(self.width) <= u64::from(width)
+            && u64::from(self.row) + u64::from(self.height) <= u64::from(height)
+    }
+}
+
+/// An occupancy grid: geometry plus one `i8` per cell, every value in `-1..=100`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct OccupancyGrid {
+    geometry: GridGeometry,
+    cells: Vec<i8>,
+}
+
+impl OccupancyGrid {
+    /// A grid with every cell set to `value` (clamped into the valid range).
+    pub fn filled(geometry: GridGeometry, value: i8) -> Self {
+        let value = value.clamp(UNKNOWN, OCCUPIED);
+        Self {
+            geometry,
+            cells: vec![value; geometry.len()],
+        }
+    }
+
+    /// Builds a grid from row-major cells (row 0 at the lowest y), checking every value.
+    pub fn new(geometry: GridGeometry, cells: Vec<i8>) -> Result<Self, GridError> {
+        if cells.len() != geometry.len() {
+            return Err(GridError::SizeMismatch {
+                expected: geometry.len(),
+                actual: cells.len(),
+            });
+        }
+        if let Some((index, &value)) = cells
+            .iter()
+            .enumerate()
+            .find(|(_, v)| !(UNKNOWN..=OCCUPIED).contains(*v))
+        {
+            return Err(GridError::BadCell { index, value });
+        }
+        Ok(Self { geometry, cells })
+    }
+
+    /// Size, resolution and placement.
+    pub fn geometry(&self) -> &GridGeometry {
+        &self.geometry
+    }
+
+    /// Number of columns.
+    pub fn width(&self) -> u32 {
+        self.geometry.width
+    }
+
+    /// Number of rows.
+    pub fn height(&self) -> u32 {
+        self.geometry.height
+    }
+
+    /// Row-major cells, row 0 at the lowest y.
+    pub fn cells(&self) -> &[i8] {
+        &self.cells
+    }
+
+    /// Gives the cells back.
+    pub fn into_cells(self) -> Vec<i8> {
+        self.cells
+    }
+
+    /// The same cells placed elsewhere in the map frame.
+    pub fn with_origin(self, map_from_grid: Se2) -> Self {
+        Self {
+            geometry: self.geometry.with_origin(map_from_grid),
+            ..self
+        }
+    }
+
+    /// Value of a cell, `None` outside the grid.
+    pub fn get(&self, col: u32, row: u32) -> Option<i8> {
+        self.geometry.index(col, row).map(|i| self.cells[i])
+    }
+
+    /// Sets a cell (clamped into `-1..=100`); returns false outside the grid.
+    pub fn set(&mut self, col: u32, row: u32, value: i8) -> bool {
+        match self.geometry.index(col, row) {
+            Some(i) => {
+                self.cells[i] = value.clamp(UNKNOWN, OCCUPIED);
+                true
+            }
+            None => false,
+        }
+    }
+
+    /// Value at a map-frame point, `None` outside the grid.
+    pub fn value_at(&self, p_map: Point2<f64>) -> Option<i8> {
+        let (c, r) = self.geometry.cell_of(p_map)?;
+        self.get(c, r)
+    }
+
+    /// Counts of (unknown, free, occupied) cells; values 1..=99 count as occupied at >= 50.
+    pub fn census(&self) -> Census {
+        let mut census = Census::default();
+        for &v in &self.cells {
+            match v {
+                UNKNOWN => census.unknown += 1,
+                v if v >= 50 => census.occupied += 1,
+                _ => census.free += 1,
+            }
+        }
+        census
+    }
+
+    /// Smallest rectangle holding every known cell, `None` if all are unknown.
+    pub fn known_bounds(&self) -> Option<CellRect> {
+        let w = self.width() as usize;
+        let (mut c0, mut r0, mut c1, mut r1) = (usize::MAX, usize::MAX, 0, 0);
+        for (i, _) in self
+            .cells
+            .iter()
+            .enumerate()
+            .filter(|(_, v)| **v != UNKNOWN)
+        {
+            let (c, r) = (i % w, i / w);
+            c0 = c0.min(c);
+            c1 = c1.max(c);
+            r0 = r0.min(r);
+            r1 = r1.max(r);
+        }
+        (c0 != usize::MAX).then(|| CellRect {
+            col: c0 as u32,
+            row: r0 as u32,
+            width: (c1 - c0 + 1) as u32,
+            height: (r1 - r0 + 1) as u32,
+        })
+    }
+
+    /// A borrowed view of a rectangle of cells.
+    pub fn view(&self, rect: CellRect) -> Result<GridView<'_>, GridError> {
+        let geometry = self.geometry.sub(rect)?;
+        Ok(GridView {
+            grid: self,
+            rect,
+            geometry,
+        })
+    }
+
+    /// An owned copy of a rectangle of cells, placed where it was.
+    pub fn crop(&self, rect: CellRect) -> Result<Self, GridError> {
+        self.view(rect).map(|v| v.to_grid())
+    }
+
+    /// Resamples this grid (nearest cell) onto `target`, whose map frame is `target_from_self`
+    /// away from this grid's map frame. Target cells that fall outside this grid are unknown.
+    pub fn resample_nearest(&self, target: GridGeometry, target_from_self: &Se2) -> Self {
+        let mut cells = vec![UNKNOWN; target.len()];
+        // Cell coordinates in this grid are affine in the target's (col, row): step along.
+        let self_grid_from_target_grid = self.geometry.map_from_grid.inverse()
+            * target_from_self.inverse()
+            * target.map_from_grid;
+        let scale = target.res_m_per_cell / self.geometry.res_m_per_cell;
+        let rot = self_grid_from_target_grid.rotation;
+        let d_col = rot * Vector2::new(scale, 0.0);
+        let d_row = rot * Vector2::new(0.0, scale);
+        let half = Point2::new(0.5 * target.res_m_per_cell, 0.5 * target.res_m_per_cell);
+        let start = (self_grid_from_target_grid * half) / self.geometry.res_m_per_cell;
+        let (w, h) = (
+            f64::from(self.geometry.width),
+            f64::from(self.geometry.height),
+        );
+        let sw = self.geometry.width as usize;
+        for (r, row) in cells
+            .chunks_exact_mut(target.width.max(1) as usize)
+            .enumerate()
+        {
+            let mut p = start + d_row * r as f64;
+            for cell in row.iter_mut() {
+                let (c, rr) = (p.x.floor(), p.y.floor());
+                if c >= 0.0 && rr >= 0.0 && c < w && rr < h {
+                    *cell = self.cells[rr as usize * sw + c as usize];
+                }
+                p += d_col;
+            }
+        }
+        Self {
+            geometry: target,
+            cells,
+        }
+    }
+
+    /// Renders to 8-bit grey, one byte per cell in grid order (row 0 at the lowest y).
+    pub fn render(&self, palette: Palette) -> Vec<u8> {
+        self.cells.iter().map(|&v| palette.shade(v)).collect()
+    }
+}
+
+/// How grid values become grey levels.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Palette {
+    /// map_saver's trinary output: free (<= 25) 254, occupied (>= 65) 0, anything else 205.
+    MapSaverTrinary,
+    /// Linear in occupancy: 0 → 255, 100 → 0; unknown 205 (nav2 map_saver's scale mode).
+    Scale,
+}
+
+impl Palette {
+    /// The grey level of one cell value.
+    pub fn shade(self, v: i8) -> u8 {
+        match self {
+            Palette::MapSaverTrinary => match v {
+                0..=25 => 254,
+                65..=100 => 0,
+                _ => 205,
+            },
+            Palette::Scale => match v {
+                0..=100 => (255.0 * (100.0 - f64::from(v)) / 100.0).round() as u8,
+                _ => 205,
+            },
+        }
+    }
+}
+
+/// Counts of cells by state.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Census {
+    /// Cells at -1.
+    pub unknown: usize,
+    /// Cells below 50.
+    pub free: usize,
+    /// Cells at 50 or above.
+    pub occupied: usize,
+}
+
+/// A borrowed rectangle of a grid, with its own geometry (same frame, shifted origin).
+#[derive(Clone, Copy, Debug)]
+pub struct GridView<'a> {
+    grid: &'a OccupancyGrid,
+    rect: CellRect,
+    geometry: GridGeometry,
+}
+
+impl GridView<'_> {
+    /// Geometry of the view, origin at the view's corner.
+    pub fn geometry(&self) -> &GridGeometry {
+        &self.geometry
+    }
+
+    /// Value of a cell in view coordinates.
+    pub fn get(&self, col: u32, row: u32) -> Option<i8> {
+        if col >= self.rect.width || row >= self.rect.height {
+            return None;
+        }
+        self.grid.get(self.rect.col + col, self.rect.row + row)
+    }
+
+    /// One row of the view, as a slice of the underlying grid.
+    pub fn row(&self, row: u32) -> Option<&[i8]> {
+        if row >= self.rect.height {
+            return None;
+        }
+        let w = self.grid.width() as usize;
+        let start = (self.rect.row + row) as usize * w + self.rect.col as usize;
+        self.grid.cells.get(start..start + self.rect.width as usize)
+    }
+
+    /// Copies the view into an owned grid.
+    pub fn to_grid(&self) -> OccupancyGrid {
+        let mut cells = Vec::with_capacity(self.geometry.len());
+        for r in 0..self.rect.height {
+            if let Some(row) = self.row(r) {
+                cells.extend_from_slice(row);
+            }
+        }
+        OccupancyGrid {
+            geometry: self.geometry,
+            cells,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::se2;
+    use proptest::prelude::*;
+    use std::f64::consts::FRAC_PI_2;
+
+    fn close(a: Point2<f64>, x: f64, y: f64) -> bool {
+        (a.x - x).abs() < 1e-9 && (a.y - y).abs() < 1e-9
+    }
+
+    #[test]
+    fn cell_centre_with_origin_and_yaw() {
+        // Hand computed: origin (2, 1) turned 90 degrees, 0.5 m cells. Cell (1, 0) has its centre
+        // at (0.75, 0.25) in the grid frame; R(90°)·(0.75, 0.25) = (-0.25, 0.75); plus (2, 1).
+        let g = GridGeometry::new(4, 3, 0.5, se2(2.0, 1.0, FRAC_PI_2)).unwrap();
+        assert!(close(g.cell_centre_m(1, 0), 1.75, 1.75));
+        // And back: that point lies in cell (1, 0); a point just outside the corner does not.
+        assert_eq!(g.cell_of(Point2::new(1.75, 1.75)), Some((1, 0)));
+        assert_eq!(g.cell_of(Point2::new(2.1, 0.9)), None);
+        // Cell (3, 2), the far corner: grid (1.75, 1.25) → (-1.25, 1.75) + (2, 1).
+        assert!(close(g.cell_centre_m(3, 2), 0.75, 2.75));
+    }
+
+    #[test]
+    fn cell_centre_without_yaw() {
+        // Like the Freiburg map's origin: (-26.392004, -10.123681), 0.05 m.
+        let g = GridGeometry::new(875, 402, 0.05, se2(-26.392004, -10.123681, 0.0)).unwrap();
+        assert!(close(g.cell_centre_m(0, 0), -26.367004, -10.098681));
+        assert!(close(g.cell_centre_m(10, 20), -25.867004, -9.098681));
+        assert_eq!(
+            g.cell_of(Point2::new(-25.867004, -9.098681)),
+            Some((10, 20))
+        );
+    }
+
+    #[test]
+    fn rejects_bad_geometry_and_cells() {
+        let id = se2(0.0, 0.0, 0.0);
+        assert_eq!(
+            GridGeometry::new(2, 2, 0.0, id),
+            Err(GridError::BadResolution(0.0))
+        );
+        assert!(GridGeometry::new(2, 2, f64::NAN, id).is_err());
+        assert_eq!(
+            GridGeometry::new(2, 2, 0.1, se2(f64::INFINITY, 0.0, 0.0)),
+            Err(GridError::BadOrigin)
+        );
+        let g = GridGeometry::new(2, 2, 0.1, id).unwrap();
+        assert_eq!(
+            OccupancyGrid::new(g, vec![0; 3]),
+            Err(GridError::SizeMismatch {
+                expected: 4,
+                actual: 3
+            })
+        );
+        assert_eq!(
+            OccupancyGrid::new(g, vec![0, 0, 101, 0]),
+            Err(GridError::BadCell {
+                index: 2,
+                value: 101
+            })
+        );
+    }
+
+    #[test]
+    fn view_and_crop_keep_cells_in_place() {
+        let g = GridGeometry::new(4, 3, 0.5, se2(2.0, 1.0, FRAC_PI_2)).unwrap();
+        let grid = OccupancyGrid::new(g, (0..12).map(|v| v as i8).collect()).unwrap();
+        let rect = CellRect {
+            col: 1,
+            row: 1,
+            width: 2,
+            height: 2,
+        };
+        let crop = grid.crop(rect).unwrap();
+        assert_eq!(crop.cells(), &[5, 6, 9, 10]);
+        // The crop's cell (0, 0) is the grid's (1, 1), in the same place.
+        let a = crop.geometry().cell_centre_m(0, 0);
+        let b = grid.geometry().cell_centre_m(1, 1);
+        assert!((a - b).norm() < 1e-9);
+        assert_eq!(grid.view(rect).unwrap().get(1, 1), Some(10));
+        assert!(
+            grid.view(CellRect {
+                col: 3,
+                row: 0,
+                width: 2,
+                height: 1
+            })
+            .is_err()
+        );
+    }
+
+    #[test]
+    fn known_bounds_and_census() {
+        let g = GridGeometry::new(5, 4, 0.1, se2(0.0, 0.0, 0.0)).unwrap();
+        let mut grid = OccupancyGrid::filled(g, UNKNOWN);
+        assert_eq!(grid.known_bounds(), None);
+        grid.set(1, 2, FREE);
+        grid.set(3, 1, OCCUPIED);
+        assert_eq!(
+            grid.known_bounds(),
+            Some(CellRect {
+                col: 1,
+                row: 1,
+                width: 3,
+                height: 2
+            })
+        );
+        let c = grid.census();
+        assert_eq!((c.unknown, c.free, c.occupied), (18, 1, 1));
+    }
+
+    #[test]
+    fn resample_by_quarter_turn_moves_cells() {
+        // A 3x2 grid at the origin; the target map frame is this one turned by +90 degrees.
+        let g = GridGeometry::new(3, 2, 1.0, se2(0.0, 0.0, 0.0)).unwrap();
+        let grid = OccupancyGrid::new(g, vec![0, 10, 20, 30, 40, 50]).unwrap();
+        let target_from_self = se2(0.0, 0.0, FRAC_PI_2);
+        // Source x in [0,3), y in [0,2) lands at x in (-2,0], y in [0,3).
+        let target = GridGeometry::new(2, 3, 1.0, se2(-2.0, 0.0, 0.0)).unwrap();
+        let out = grid.resample_nearest(target, &target_from_self);
+        // Target cell (c, r) centre (-2 + c + 0.5, r + 0.5) came from source (y, -x) = (r + .5, 1.5 - c).
+        assert_eq!(out.cells(), &[30, 0, 40, 10, 50, 20]);
+    }
+
+    proptest! {
+        #[test]
+        fn resample_identity_is_exact(w in 1u32..20, h in 1u32..20, seed in any::<u64>(),
+                                      x in -10.0..10.0f64, y in -10.0..10.0f64, th in -3.0..3.0f64) {
+            let g = GridGeometry::new(w, h, 0.05, se2(x, y, th)).unwrap();
+            let cells: Vec<i8> = (0..w * h)
+                .map(|i| ((u64::from(i).wrapping_mul(seed | 1) >> 7) % 102) as i8 - 1)
+                .collect();
+            let grid = OccupancyGrid::new(g, cells).unwrap();
+            let out = grid.resample_nearest(g, &se2(0.0, 0.0, 0.0));
+            prop_assert_eq!(out.cells(), grid.cells());
+        }
+
+        #[test]
+        fn resample_moves_values_with_the_transform(x in -3.0..3.0f64, y in -3.0..3.0f64,
+                                                    th in -3.1..3.1f64, c in 0u32..10, r in 0u32..10) {
+            // One occupied cell; after moving the map by `t`, it must be found at t·centre.
+            let g = GridGeometry::new(10, 10, 0.1, se2(0.3, -0.2, 0.4)).unwrap();
+            let mut grid = OccupancyGrid::filled(g, FREE);
+            grid.set(c, r, OCCUPIED);
+            let t = se2(x, y, th);
+            let target = GridGeometry::new(280, 280, 0.05, se2(-7.0, -7.0, 0.0)).unwrap();
+            let out = grid.resample_nearest(target, &t);
+            let moved = t * g.cell_centre_m(i64::from(c), i64::from(r));
+            prop_assert_eq!(out.value_at(moved), Some(OCCUPIED));
+        }
+    }
+}

@@ -1,0 +1,30 @@
+//! The merge engine and the types it works on: occupancy grids, SE(2) geometry and (as it lands)
+//! feature extraction, pairwise alignment, verification, global correction and composition.
+//!
+//! Layout:
+//! - [`geometry`]: SE(2) transforms named `a_from_b`, and angle helpers.
+//! - [`grid`]: [`OccupancyGrid`] (ROS values, row 0 at the lowest y), its [`GridGeometry`],
+//!   views, nearest resampling into another frame and rendering to 8-bit grey.
+//!
+//! This crate is pure and synchronous: no tokio, no zenoh, no file or network I/O, and time is
+//! an argument. The test command checks that `cargo tree -p engine -e normal` lists neither tokio
+//! nor zenoh. Its types carry no serde derives; the wire and file formats convert at the edge.
+//!
+//! ```
+//! use engine::geometry::se2;
+//! use engine::grid::{GridGeometry, OccupancyGrid, FREE, OCCUPIED};
+//!
+//! let geometry = GridGeometry::new(100, 80, 0.05, se2(-2.0, -1.0, 0.0))?;
+//! let mut grid = OccupancyGrid::filled(geometry, FREE);
+//! grid.set(10, 20, OCCUPIED);
+//! let centre = grid.geometry().cell_centre_m(10, 20);
+//! assert!((centre.x + 1.475).abs() < 1e-9 && (centre.y - 0.025).abs() < 1e-9);
+//! assert_eq!(grid.value_at(centre), Some(OCCUPIED));
+//! # Ok::<(), engine::grid::GridError>(())
+//! ```
+
+pub mod geometry;
+pub mod grid;
+
+pub use geometry::Se2;
+pub use grid::{GridGeometry, OccupancyGrid};

@@ -1,0 +1,11 @@
+//! The swarm agent: everything a robot runs besides the pure merge engine.
+//!
+//! Layout:
+//! - [`mapfile`]: ROS map_server map files (YAML + PGM/PNG), read and written exactly.
+//! - [`fsutil`]: durable, atomic file writes.
+//!
+//! The merge engine itself lives in the `engine` crate, which knows nothing of files, tasks or
+//! the network; this crate is the edge where bytes on disk become grids and back.
+
+pub mod fsutil;
+pub mod mapfile;

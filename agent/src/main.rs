@@ -1,0 +1,209 @@
+//! `swarm-agent`: the program every robot of the swarm runs.
+
+use agent::mapfile::{self, BarePlacement, LoadOptions, MapMode, SaveOptions};
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+#[derive(Parser)]
+#[command(
+    name = "swarm-agent",
+    version,
+    about = "Swarm map stitching agent: one per robot, no master."
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Inspect and convert map_server map files.
+    #[command(subcommand)]
+    Map(MapCommand),
+}
+
+#[derive(Subcommand)]
+enum MapCommand {
+    /// Print what a map holds: size, resolution, origin, known area.
+    Info {
+        /// A map_server YAML, or a bare .pgm/.png with --resolution.
+        map: PathBuf,
+        #[command(flatten)]
+        placement: PlacementArgs,
+    },
+    /// Read a map and write it again as map_saver would.
+    Convert {
+        /// The map to read (YAML, or bare image with --resolution).
+        input: PathBuf,
+        /// Where to write: `NAME.yaml` (image NAME.pgm beside it), `NAME.pgm` or `NAME.png`.
+        #[arg(long, visible_alias = "out")]
+        output: PathBuf,
+        /// How to write cell values.
+        #[arg(long, value_enum, default_value_t = ModeArg::Trinary)]
+        mode: ModeArg,
+        #[command(flatten)]
+        placement: PlacementArgs,
+    },
+}
+
+/// Placement of a bare image (no YAML).
+#[derive(Args, Clone)]
+struct PlacementArgs {
+    /// Metres per cell, for a bare .pgm/.png.
+    #[arg(long)]
+    resolution: Option<f64>,
+    /// Origin `x,y,yaw` (metres, radians) for a bare .pgm/.png.
+    #[arg(long, value_parser = parse_origin, allow_hyphen_values = true, default_value = "0,0,0")]
+    origin: [f64; 3],
+    /// Refuse images wider or taller than this many cells.
+    #[arg(long, default_value_t = mapfile::DEFAULT_MAX_SIDE_CELLS)]
+    max_side_cells: u32,
+}
+
+impl PlacementArgs {
+    fn load_options(&self) -> LoadOptions {
+        LoadOptions {
+            max_side_cells: self.max_side_cells,
+            bare: self.resolution.map(|resolution| BarePlacement {
+                resolution,
+                origin: self.origin,
+            }),
+        }
+    }
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum ModeArg {
+    Trinary,
+    Scale,
+    Raw,
+}
+
+impl From<ModeArg> for MapMode {
+    fn from(m: ModeArg) -> Self {
+        match m {
+            ModeArg::Trinary => MapMode::Trinary,
+            ModeArg::Scale => MapMode::Scale,
+            ModeArg::Raw => MapMode::Raw,
+        }
+    }
+}
+
+fn parse_origin(s: &str) -> Result<[f64; 3], String> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    let nums: Result<Vec<f64>, _> = parts.iter().map(|p| p.parse::<f64>()).collect();
+    match nums.as_deref() {
+        Ok([x, y, yaw]) if [x, y, yaw].iter().all(|v| v.is_finite()) => Ok([*x, *y, *yaw]),
+        _ => Err(format!("`{s}` is not x,y,yaw (three finite numbers)")),
+    }
+}
+
+fn main() -> ExitCode {
+    init_logging();
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(code) => code,
+        Err(e) => {
+            // The one place errors are reported: the whole chain, then a non-zero exit.
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn init_logging() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
+}
+
+fn run(cli: Cli) -> Result<ExitCode> {
+    match cli.command {
+        Command::Map(MapCommand::Info { map, placement }) => {
+            map_info(&map, &placement.load_options())?;
+        }
+        Command::Map(MapCommand::Convert {
+            input,
+            output,
+            mode,
+            placement,
+        }) => {
+            let loaded = mapfile::load_map(&input, &placement.load_options())?;
+            let saved =
+                mapfile::save_map(&loaded.grid, &output, &SaveOptions { mode: mode.into() })?;
+            tracing::info!(yaml = %saved.yaml.display(), image = %saved.image.display(), "map written");
+            map_info(&saved.yaml, &LoadOptions::default())
+                .with_context(|| format!("re-reading {}", saved.yaml.display()))?;
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn map_info(path: &Path, options: &LoadOptions) -> Result<()> {
+    let m = mapfile::load_map(path, options)?;
+    let g = m.grid.geometry();
+    let (x, y, yaw) = engine::geometry::xytheta(&g.map_from_grid());
+    let c = m.grid.census();
+    let total = g.len().max(1) as f64;
+    let res = g.res_m_per_cell();
+    let mut out = std::io::stdout().lock();
+    writeln!(out, "map:        {}", path.display())?;
+    writeln!(out, "image:      {}", m.image_path.display())?;
+    writeln!(
+        out,
+        "size:       {} x {} cells ({:.2} m x {:.2} m)",
+        g.width(),
+        g.height(),
+        f64::from(g.width()) * res,
+        f64::from(g.height()) * res
+    )?;
+    writeln!(out, "resolution: {res} m/cell")?;
+    writeln!(out, "origin:     x {x} m, y {y} m, yaw {yaw} rad")?;
+    writeln!(
+        out,
+        "mode:       {}{}",
+        m.interpretation.mode.as_str(),
+        if m.interpretation.negate {
+            " (negated)"
+        } else {
+            ""
+        }
+    )?;
+    writeln!(
+        out,
+        "occupied:   {} cells ({:.1}%)",
+        c.occupied,
+        100.0 * c.occupied as f64 / total
+    )?;
+    writeln!(
+        out,
+        "free:       {} cells ({:.1}%), {:.1} m²",
+        c.free,
+        100.0 * c.free as f64 / total,
+        c.free as f64 * res * res
+    )?;
+    writeln!(
+        out,
+        "unknown:    {} cells ({:.1}%)",
+        c.unknown,
+        100.0 * c.unknown as f64 / total
+    )?;
+    match m.grid.known_bounds() {
+        Some(b) => writeln!(
+            out,
+            "known area: columns {}..{}, rows {}..{}",
+            b.col,
+            b.col + b.width,
+            b.row,
+            b.row + b.height
+        )?,
+        None => bail!("{}: every cell is unknown", path.display()),
+    }
+    Ok(())
+}

@@ -1,0 +1,1 @@
+//! Wire protocol of the swarm mesh (being built, see issue 4).

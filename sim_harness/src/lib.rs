@@ -1,0 +1,10 @@
+//! The simulation harness: a whole swarm in one process, measured against ground truth.
+//!
+//! Layout (growing with the simulator issue):
+//! - [`carmen`]: real laser logs (CARMEN `FLASER` lines), the real-data mode: one corrected
+//!   trajectory split into pieces gives robots whose relative transforms are exactly known.
+//!
+//! This crate drives the same agent code a robot runs; it may depend on `agent`, `engine` and
+//! `protocol`, and nothing depends on it but the integration tests.
+
+pub mod carmen;
