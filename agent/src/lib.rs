@@ -3,9 +3,11 @@
 //! Layout:
 //! - [`mapfile`]: ROS map_server map files (YAML + PGM/PNG), read and written exactly.
 //! - [`fsutil`]: durable, atomic file writes.
+//! - [`merge_files`]: `swarm-agent merge`, map files in, merged map and report out.
 //!
 //! The merge engine itself lives in the `engine` crate, which knows nothing of files, tasks or
 //! the network; this crate is the edge where bytes on disk become grids and back.
 
 pub mod fsutil;
 pub mod mapfile;
+pub mod merge_files;

@@ -20,9 +20,31 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Merge maps in unknown relative poses into one, in map 0's frame.
+    Merge(MergeArgs),
     /// Inspect and convert map_server map files.
     #[command(subcommand)]
     Map(MapCommand),
+}
+
+#[derive(Args)]
+struct MergeArgs {
+    /// Map files (map_server YAML, or bare .pgm/.png with --resolution); the first is the
+    /// reference frame.
+    #[arg(required = true)]
+    maps: Vec<PathBuf>,
+    /// Write the merged map here (`NAME.pgm`, `NAME.png` or `NAME.yaml`), with its YAML.
+    #[arg(long, visible_alias = "out")]
+    output: Option<PathBuf>,
+    /// Write the JSON report here.
+    #[arg(long)]
+    report: Option<PathBuf>,
+    /// A known pose `i=x,y,theta` of map i in map 0's frame (map0_from_mapi): a prior, checked
+    /// like any other guess. Repeatable.
+    #[arg(long = "known-pose", value_parser = parse_known_pose, allow_hyphen_values = true)]
+    known_pose: Vec<(usize, [f64; 3])>,
+    #[command(flatten)]
+    placement: PlacementArgs,
 }
 
 #[derive(Subcommand)]
@@ -123,8 +145,40 @@ fn init_logging() {
         .init();
 }
 
+fn parse_known_pose(s: &str) -> Result<(usize, [f64; 3]), String> {
+    let (i, pose) = s
+        .split_once('=')
+        .ok_or_else(|| format!("`{s}` is not i=x,y,theta"))?;
+    let i = i
+        .trim()
+        .parse::<usize>()
+        .map_err(|_| format!("`{i}` is not a map index"))?;
+    Ok((i, parse_origin(pose)?))
+}
+
 fn run(cli: Cli) -> Result<ExitCode> {
     match cli.command {
+        Command::Merge(args) => {
+            let request = agent::merge_files::MergeRequest {
+                inputs: args.maps,
+                load: args.placement.load_options(),
+                known: args
+                    .known_pose
+                    .iter()
+                    .map(|(i, [x, y, th])| (*i, engine::geometry::se2(*x, *y, *th)))
+                    .collect(),
+                output: args.output,
+                report: args.report,
+                options: engine::merge::MergeOptions::default(),
+            };
+            let report = agent::merge_files::merge_files(&request)?;
+            let placed = report.maps.iter().filter(|m| m.merged).count();
+            println!(
+                "merged {placed} of {} maps in {:.0} ms",
+                report.maps.len(),
+                report.elapsed_ms
+            );
+        }
         Command::Map(MapCommand::Info { map, placement }) => {
             map_info(&map, &placement.load_options())?;
         }

@@ -23,8 +23,19 @@
 //! # Ok::<(), engine::grid::GridError>(())
 //! ```
 
+pub mod align;
+pub mod compose;
+pub mod correlative;
+pub mod features;
+pub mod fields;
 pub mod geometry;
 pub mod grid;
+pub mod matching;
+pub mod merge;
+pub mod orientation;
+pub mod posegraph;
+pub mod ransac;
+pub mod verify;
 
 pub use geometry::Se2;
 pub use grid::{GridGeometry, OccupancyGrid};

@@ -1,0 +1,472 @@
+//! Pairwise alignment: stages 3 to 6 for one pair of prepared maps.
+//!
+//! Candidates come from three places: an exhaustive coarse correlative search (which cannot miss
+//! a good overlap), ORB matches under rigid RANSAC, and a prior (the previous round's estimate or
+//! a peer's link). Each candidate is refined at full resolution (a local exhaustive search, then
+//! sub-cell hill climbing on the interpolated score field), verified on walls in both directions,
+//! and ranked. The winner is accepted only if it agrees well, covers enough wall, and clearly
+//! beats the best hypothesis that is not a small perturbation of it: in buildings whose corridors
+//! look alike, rejecting is right and guessing is wrong.
+
+use crate::correlative::{self, Hit, Layer, ScoreField, SearchOptions};
+use crate::features::{self, FeatureError, FeatureOptions, FeatureSet};
+use crate::fields::{FieldOptions, Fields};
+use crate::geometry::{Se2, wrap_angle};
+use crate::grid::OccupancyGrid;
+use crate::matching::{self, MatchOptions};
+use crate::orientation::{self, OrientationHistogram, OrientationOptions};
+use crate::ransac::{self, RansacOptions};
+use crate::verify::{self, Agreement, VerifyOptions};
+use nalgebra::{Isometry2, Point2, Vector2};
+
+/// Every alignment parameter, with defaults that hold for every building.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct AlignOptions {
+    /// ORB extraction.
+    pub features: FeatureOptions,
+    /// Descriptor matching.
+    pub matching: MatchOptions,
+    /// Rigid RANSAC (tolerance in cells).
+    pub ransac: RansacOptions,
+    /// Score field shape.
+    pub field: FieldOptions,
+    /// Coarse branch-and-bound search (in coarse cells).
+    pub search: SearchOptions,
+    /// Wall verification.
+    pub verify: VerifyOptions,
+    /// Rotations proposed from wall directions.
+    pub orientation: OrientationOptions,
+    /// Cell size of the coarse search, metres.
+    pub coarse_cell_m: f64,
+    /// Source walls used by the coarse search at most.
+    pub coarse_max_points: usize,
+    /// Source walls used by refinement at most.
+    pub fine_max_points: usize,
+    /// Least acceptance index (wall agreement) for a merge.
+    pub min_acceptance: f64,
+    /// Least length of agreeing wall for a merge (metres, both directions summed).
+    pub min_agree_m: f64,
+    /// Least overlap of known cells, as a share of the smaller map, for a merge. Correct
+    /// placements of maps that must merge overlap by 0.15 or more; wrong placements that happen
+    /// to line up a few walls overlap by almost nothing.
+    pub min_overlap_share: f64,
+    /// The best distinct runner-up may reach at most this share of the winner's rank.
+    pub max_runner_up_ratio: f64,
+    /// Hypotheses closer than this to the winner are perturbations of it, not rivals (metres).
+    pub perturbation_m: f64,
+    /// Angular perturbation radius, radians.
+    pub perturbation_rad: f64,
+}
+
+impl Default for AlignOptions {
+    fn default() -> Self {
+        Self {
+            features: FeatureOptions::default(),
+            matching: MatchOptions::default(),
+            ransac: RansacOptions::default(),
+            field: FieldOptions::default(),
+            search: SearchOptions::default(),
+            verify: VerifyOptions::default(),
+            orientation: OrientationOptions::default(),
+            coarse_cell_m: 0.2,
+            coarse_max_points: 700,
+            fine_max_points: 1500,
+            min_acceptance: 0.7,
+            min_agree_m: 6.0,
+            min_overlap_share: 0.08,
+            max_runner_up_ratio: 0.6,
+            perturbation_m: 1.0,
+            perturbation_rad: 0.12,
+        }
+    }
+}
+
+/// Alignment failed for a reason other than the maps not matching.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum AlignError {
+    /// OpenCV failed.
+    #[error(transparent)]
+    Features(#[from] FeatureError),
+    /// The two maps are not at one resolution (resample first).
+    #[error("maps at {0} and {1} m/cell: resample to one resolution first")]
+    ResolutionMismatch(f64, f64),
+}
+
+/// One grid made ready for alignment; compute once per grid revision and reuse.
+#[derive(Clone, Debug)]
+pub struct PreparedMap {
+    grid: OccupancyGrid,
+    fine: Fields,
+    coarse: Fields,
+    coarse_factor: u32,
+    features: FeatureSet,
+    directions: OrientationHistogram,
+}
+
+impl PreparedMap {
+    /// Builds fields and features for a grid.
+    pub fn new(grid: OccupancyGrid, options: &AlignOptions) -> Result<Self, AlignError> {
+        let res = grid.geometry().res_m_per_cell();
+        let coarse_factor = (options.coarse_cell_m / res).round().clamp(1.0, 64.0) as u32;
+        let fine = Fields::new(&grid, &options.field)?;
+        let coarse = Fields::coarsen(&grid, coarse_factor, &options.field)?;
+        let features = features::extract(&grid, &options.features)?;
+        let directions = OrientationHistogram::new(&grid)?;
+        Ok(Self {
+            grid,
+            fine,
+            coarse,
+            coarse_factor,
+            features,
+            directions,
+        })
+    }
+
+    /// The grid it was made from.
+    pub fn grid(&self) -> &OccupancyGrid {
+        &self.grid
+    }
+
+    /// Its ORB features.
+    pub fn features(&self) -> &FeatureSet {
+        &self.features
+    }
+
+    /// Number of wall cells.
+    pub fn wall_cells(&self) -> usize {
+        self.fine.walls.len()
+    }
+}
+
+/// Why a pair was not merged.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Rejection {
+    /// No hypothesis at all (a map without walls, say).
+    NoCandidate,
+    /// The best hypothesis disagrees with too many walls.
+    LowAcceptance,
+    /// The best hypothesis explains too little wall to be sure.
+    SmallOverlap,
+    /// Another, different hypothesis is nearly as good: ambiguous.
+    Ambiguous,
+}
+
+/// The result of aligning map B to map A.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PairAlignment {
+    /// `Ok(())` when accepted.
+    pub verdict: Result<(), Rejection>,
+    /// Best hypothesis, taking B's map-frame points into A's map frame.
+    pub a_map_from_b_map: Option<Se2>,
+    /// Its wall agreement.
+    pub agreement: Agreement,
+    /// Best distinct runner-up's rank over the winner's (0 when none).
+    pub runner_up_ratio: f64,
+    /// In [0, 1]: acceptance times the margin over the runner-up.
+    pub confidence: f64,
+    /// Keypoints of A and B.
+    pub keypoints: (usize, usize),
+    /// One-to-one ratio-tested matches.
+    pub matches: usize,
+    /// Inliers of the best RANSAC fit.
+    pub orb_inliers: usize,
+    /// Candidates refined and verified.
+    pub candidates: usize,
+}
+
+impl PairAlignment {
+    /// True when the pair should be merged.
+    pub fn accepted(&self) -> bool {
+        self.verdict.is_ok()
+    }
+}
+
+/// Cells of B into cells of A, from the metric `a_map_from_b_map`.
+fn cells_from_map(a: &OccupancyGrid, b: &OccupancyGrid, a_map_from_b_map: &Se2, res: f64) -> Se2 {
+    let m =
+        a.geometry().map_from_grid().inverse() * a_map_from_b_map * b.geometry().map_from_grid();
+    Isometry2::new(m.translation.vector / res, m.rotation.angle())
+}
+
+fn map_from_cells(a: &OccupancyGrid, b: &OccupancyGrid, a_from_b_cells: &Se2, res: f64) -> Se2 {
+    let m = Isometry2::new(
+        a_from_b_cells.translation.vector * res,
+        a_from_b_cells.rotation.angle(),
+    );
+    a.geometry().map_from_grid() * m * b.geometry().map_from_grid().inverse()
+}
+
+fn subsample(points: &[Point2<f64>], max: usize) -> Vec<Point2<f64>> {
+    let stride = points.len().div_ceil(max.max(1)).max(1);
+    points.iter().step_by(stride).copied().collect()
+}
+
+fn hit_to_se2(h: &Hit, scale: f64) -> Se2 {
+    Isometry2::new(Vector2::new(h.x * scale, h.y * scale), h.theta)
+}
+
+fn score_at(field: &ScoreField, points: &[Point2<f64>], t: &Se2) -> i64 {
+    points
+        .iter()
+        .map(|p| {
+            let q = t * p;
+            i64::from(field.get(q.x.floor() as i32, q.y.floor() as i32))
+        })
+        .sum()
+}
+
+fn smooth_score(field: &ScoreField, points: &[Point2<f64>], t: &Se2) -> f64 {
+    points.iter().map(|p| field.interpolate(t * p)).sum()
+}
+
+/// Local refinement: exhaustive over a small window, then sub-cell hill climbing.
+fn refine(
+    field: &ScoreField,
+    points: &[Point2<f64>],
+    start: &Se2,
+    window_cells: i32,
+    angle_steps: i32,
+    angle_step: f64,
+) -> Se2 {
+    let pivot = Point2::from(
+        points.iter().map(|p| p.coords).sum::<Vector2<f64>>() / points.len().max(1) as f64,
+    );
+    // Perturb about where the pivot lands, so rotation and translation steps are independent.
+    let around = |t: &Se2, dth: f64, dx: f64, dy: f64| -> Se2 {
+        let landed = t * pivot;
+        let rot = Isometry2::rotation(dth);
+        Isometry2::translation(landed.x + dx, landed.y + dy)
+            * rot
+            * Isometry2::translation(-landed.x, -landed.y)
+            * t
+    };
+    let mut best = *start;
+    let mut best_score = i64::MIN;
+    for a in -angle_steps..=angle_steps {
+        for dy in -window_cells..=window_cells {
+            for dx in -window_cells..=window_cells {
+                let t = around(
+                    start,
+                    f64::from(a) * angle_step,
+                    f64::from(dx),
+                    f64::from(dy),
+                );
+                let s = score_at(field, points, &t);
+                if s > best_score {
+                    best_score = s;
+                    best = t;
+                }
+            }
+        }
+    }
+    let mut current = smooth_score(field, points, &best);
+    let (mut step, mut astep) = (0.5, angle_step * 0.5);
+    for _ in 0..4 {
+        loop {
+            let mut improved = false;
+            for (dth, dx, dy) in [
+                (astep, 0.0, 0.0),
+                (-astep, 0.0, 0.0),
+                (0.0, step, 0.0),
+                (0.0, -step, 0.0),
+                (0.0, 0.0, step),
+                (0.0, 0.0, -step),
+            ] {
+                let t = around(&best, dth, dx, dy);
+                let s = smooth_score(field, points, &t);
+                if s > current + 1e-9 {
+                    current = s;
+                    best = t;
+                    improved = true;
+                }
+            }
+            if !improved {
+                break;
+            }
+        }
+        step *= 0.5;
+        astep *= 0.5;
+    }
+    best
+}
+
+fn is_perturbation(x: &Se2, y: &Se2, pivot: Point2<f64>, cells: f64, rad: f64) -> bool {
+    let dth = wrap_angle(x.rotation.angle() - y.rotation.angle()).abs();
+    let d = (x * pivot - y * pivot).norm();
+    dth <= rad && d <= cells
+}
+
+/// Aligns B to A. `prior` is a guess of `a_map_from_b_map` (previous round, a peer's link, a
+/// known pose): it is verified like any other candidate, never trusted.
+pub fn align_pair(
+    a: &PreparedMap,
+    b: &PreparedMap,
+    prior: Option<&Se2>,
+    options: &AlignOptions,
+) -> Result<PairAlignment, AlignError> {
+    let res = a.grid.geometry().res_m_per_cell();
+    let res_b = b.grid.geometry().res_m_per_cell();
+    if (res - res_b).abs() > 1e-9 * res {
+        return Err(AlignError::ResolutionMismatch(res, res_b));
+    }
+    let mut candidates: Vec<Se2> = Vec::new();
+
+    // ORB matches under rigid RANSAC, in fine cells.
+    let matches = matching::match_features(&a.features, &b.features, &options.matching);
+    let src: Vec<Point2<f64>> = matches
+        .iter()
+        .map(|m| {
+            let k = b.features.keypoints[m.b];
+            Point2::new(f64::from(k.x_cells), f64::from(k.y_cells))
+        })
+        .collect();
+    let dst: Vec<Point2<f64>> = matches
+        .iter()
+        .map(|m| {
+            let k = a.features.keypoints[m.a];
+            Point2::new(f64::from(k.x_cells), f64::from(k.y_cells))
+        })
+        .collect();
+    let clock = std::time::Instant::now();
+    let fits = ransac::ransac_rigid(&src, &dst, &options.ransac);
+    let orb_inliers = fits.first().map_or(0, |f| f.inliers.len());
+    candidates.extend(fits.iter().map(|f| f.target_from_source));
+
+    // The exhaustive coarse search, in coarse cells, scaled to fine cells.
+    let coarse_points = subsample(&b.coarse.walls, options.coarse_max_points);
+    let t_orb = clock.elapsed();
+    let windows = orientation::rotation_windows(&a.directions, &b.directions, &options.orientation);
+    tracing::debug!(?windows, "rotation windows");
+    let coarse_free = subsample(&b.coarse.free_interior, options.coarse_max_points / 2);
+    let layers = [
+        Layer {
+            field: &a.coarse.score,
+            points: &coarse_points,
+        },
+        Layer {
+            field: &a.coarse.wall_penalty,
+            points: &coarse_free,
+        },
+    ];
+    let hits = correlative::search(&layers, windows.as_deref(), &options.search);
+    let t_search = clock.elapsed();
+    let factor = f64::from(a.coarse_factor);
+    candidates.extend(hits.iter().map(|h| hit_to_se2(h, factor)));
+
+    if let Some(p) = prior {
+        candidates.push(cells_from_map(&a.grid, &b.grid, p, res));
+    }
+
+    let keypoints = (a.features.len(), b.features.len());
+    if candidates.is_empty() || b.fine.walls.is_empty() || a.fine.walls.is_empty() {
+        return Ok(PairAlignment {
+            verdict: Err(Rejection::NoCandidate),
+            a_map_from_b_map: None,
+            agreement: Agreement::default(),
+            runner_up_ratio: 0.0,
+            confidence: 0.0,
+            keypoints,
+            matches: matches.len(),
+            orb_inliers,
+            candidates: 0,
+        });
+    }
+
+    // Refine every candidate at full resolution and verify it.
+    let fine_points = subsample(&b.fine.walls, options.fine_max_points);
+    let radius = {
+        let n = fine_points.len().max(1) as f64;
+        let c = fine_points.iter().map(|p| p.coords).sum::<Vector2<f64>>() / n;
+        fine_points
+            .iter()
+            .map(|p| (p.coords - c).norm())
+            .fold(1.0f64, f64::max)
+    };
+    let fine_step = (1.0 / radius).clamp(1e-4, 0.05);
+    let coarse_step = (1.0 / (radius / factor)).clamp(1e-3, 0.2);
+    let angle_steps = ((coarse_step / fine_step).ceil() as i32).clamp(1, 12);
+    let window = a.coarse_factor as i32 + 1;
+    let refine_points = subsample(&fine_points, 600);
+    let mut verified: Vec<(Se2, Agreement, f64)> = Vec::new();
+    for c in &candidates {
+        let coarse_refined = refine(
+            &a.fine.score,
+            &refine_points,
+            c,
+            window,
+            angle_steps,
+            fine_step,
+        );
+        let t = refine(
+            &a.fine.score,
+            &fine_points,
+            &coarse_refined,
+            1,
+            1,
+            fine_step * 0.5,
+        );
+        let agr = verify::agreement(&a.fine, &b.fine, &t, &options.verify);
+        let rank = agr.rank(&options.verify);
+        verified.push((t, agr, rank));
+    }
+    tracing::debug!(
+        orb_ms = t_orb.as_secs_f64() * 1e3,
+        search_ms = (t_search - t_orb).as_secs_f64() * 1e3,
+        refine_ms = (clock.elapsed() - t_search).as_secs_f64() * 1e3,
+        "pair timing"
+    );
+    // Best rank first; ties keep candidate order (deterministic).
+    verified.sort_by(|x, y| y.2.total_cmp(&x.2));
+    let (best, agr, best_rank) = verified[0];
+    let pivot = Point2::from(
+        b.fine.walls.iter().map(|p| p.coords).sum::<Vector2<f64>>() / b.fine.walls.len() as f64,
+    );
+    let runner_up = verified
+        .iter()
+        .skip(1)
+        .filter(|(t, _, _)| {
+            !is_perturbation(
+                t,
+                &best,
+                pivot,
+                options.perturbation_m / res,
+                options.perturbation_rad,
+            )
+        })
+        .map(|(_, _, r)| *r)
+        .next()
+        .unwrap_or(0.0);
+    let runner_up_ratio = if best_rank > 0.0 {
+        (runner_up.max(0.0) / best_rank).min(1.0)
+    } else {
+        1.0
+    };
+    let acceptance = agr.acceptance();
+    let verdict = if acceptance < options.min_acceptance {
+        Err(Rejection::LowAcceptance)
+    } else if (agr.agree as f64) * res < options.min_agree_m
+        || agr.overlap_share() < options.min_overlap_share
+    {
+        Err(Rejection::SmallOverlap)
+    } else if runner_up_ratio > options.max_runner_up_ratio {
+        Err(Rejection::Ambiguous)
+    } else {
+        Ok(())
+    };
+    let confidence = (acceptance * (1.0 - runner_up_ratio)).clamp(0.0, 1.0);
+    Ok(PairAlignment {
+        verdict,
+        a_map_from_b_map: Some(map_from_cells(&a.grid, &b.grid, &best, res)),
+        agreement: agr,
+        runner_up_ratio,
+        confidence,
+        keypoints,
+        matches: matches.len(),
+        orb_inliers,
+        candidates: verified.len(),
+    })
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,184 @@
+use super::*;
+use crate::geometry::{se2, xytheta};
+use crate::grid::{CellRect, FREE, GridGeometry, OCCUPIED, UNKNOWN};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// A floor of irregular rooms: free inside, one-cell walls with door gaps, some clutter.
+pub(crate) fn floor(w: u32, h: u32, seed: u64) -> OccupancyGrid {
+    let g = GridGeometry::new(w, h, 0.05, se2(0.0, 0.0, 0.0)).unwrap();
+    let mut grid = OccupancyGrid::filled(g, FREE);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let wall = |grid: &mut OccupancyGrid, c: u32, r: u32| {
+        grid.set(c, r, OCCUPIED);
+    };
+    for c in 0..w {
+        wall(&mut grid, c, 0);
+        wall(&mut grid, c, h - 1);
+    }
+    for r in 0..h {
+        wall(&mut grid, 0, r);
+        wall(&mut grid, w - 1, r);
+    }
+    // Vertical walls at irregular spacing, each with a door; horizontal ones likewise.
+    let mut c = rng.random_range(40..90);
+    while c < w - 30 {
+        let door = rng.random_range(10..h - 30);
+        for r in 0..h {
+            if !(door..door + 18).contains(&r) {
+                wall(&mut grid, c, r);
+            }
+        }
+        c += rng.random_range(45..110);
+    }
+    let mut r = rng.random_range(40..90);
+    while r < h - 30 {
+        let start = rng.random_range(0..w / 2);
+        let len = rng.random_range(w / 4..w / 2 + 20);
+        let door = rng.random_range(start..start + len / 2);
+        for c in start..(start + len).min(w) {
+            if !(door..door + 18).contains(&c) {
+                wall(&mut grid, c, r);
+            }
+        }
+        r += rng.random_range(45..100);
+    }
+    for _ in 0..60 {
+        let (c, r) = (rng.random_range(5..w - 10), rng.random_range(5..h - 10));
+        let (dw, dh) = (rng.random_range(2..7), rng.random_range(2..7));
+        for cc in c..c + dw {
+            for rr in r..r + dh {
+                wall(&mut grid, cc, rr);
+            }
+        }
+    }
+    grid
+}
+
+/// A piece of the floor seen from a frame `world_from_piece`, unknown outside `rect`.
+fn piece(
+    world: &OccupancyGrid,
+    rect: CellRect,
+    world_from_piece: &Se2,
+    seed: u64,
+) -> OccupancyGrid {
+    let crop = world.crop(rect).unwrap();
+    // The piece's map frame is turned and shifted; its grid covers the crop generously.
+    let diag = f64::from(rect.width.max(rect.height)) * 1.5;
+    let side = diag.ceil() as u32;
+    let res = world.geometry().res_m_per_cell();
+    let centre_world = crop
+        .geometry()
+        .cell_centre_m(i64::from(rect.width / 2), i64::from(rect.height / 2));
+    let centre_piece = world_from_piece.inverse() * centre_world;
+    let half = f64::from(side) * res / 2.0;
+    let target = GridGeometry::new(
+        side,
+        side,
+        res,
+        se2(centre_piece.x - half, centre_piece.y - half, 0.0),
+    )
+    .unwrap();
+    let mut out = crop.resample_nearest(target, &world_from_piece.inverse());
+    // Noise like the eval cases: lose a few wall cells.
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let cells: Vec<i8> = out
+        .cells()
+        .iter()
+        .map(|&v| {
+            if v == OCCUPIED && rng.random_bool(0.03) {
+                UNKNOWN
+            } else {
+                v
+            }
+        })
+        .collect();
+    out = OccupancyGrid::new(*out.geometry(), cells).unwrap();
+    out
+}
+
+fn rect(col: u32, row: u32, width: u32, height: u32) -> CellRect {
+    CellRect {
+        col,
+        row,
+        width,
+        height,
+    }
+}
+
+fn check_placed(a_from_b: &Se2, truth: &Se2, grid_b: &OccupancyGrid) {
+    // Error measured where B's walls are, in cells, as the scorer does.
+    let g = grid_b.geometry();
+    let mut worst: f64 = 0.0;
+    for (i, v) in grid_b.cells().iter().enumerate().step_by(7) {
+        if *v == OCCUPIED {
+            let w = g.width() as usize;
+            let p = g.cell_centre_m((i % w) as i64, (i / w) as i64);
+            worst = worst.max((a_from_b * p - truth * p).norm() / g.res_m_per_cell());
+        }
+    }
+    assert!(
+        worst < 2.0,
+        "worst wall error {worst:.2} cells: got {:?}, want {:?}",
+        xytheta(a_from_b),
+        xytheta(truth)
+    );
+}
+
+#[test]
+fn aligns_overlapping_pieces_of_a_floor() {
+    let world = floor(600, 420, 3);
+    let opts = AlignOptions::default();
+    let wa = se2(0.4, -0.3, 0.0);
+    let wb = se2(3.0, 1.0, 2.2);
+    let a = piece(&world, rect(0, 0, 380, 300), &wa, 1);
+    let b = piece(&world, rect(180, 100, 400, 300), &wb, 2);
+    let pa = PreparedMap::new(a, &opts).unwrap();
+    let pb = PreparedMap::new(b.clone(), &opts).unwrap();
+    let r = align_pair(&pa, &pb, None, &opts).unwrap();
+    assert!(r.accepted(), "{r:?}");
+    let truth = wa.inverse() * wb;
+    check_placed(&r.a_map_from_b_map.unwrap(), &truth, &b);
+    assert!(r.agreement.acceptance() > 0.85, "{r:?}");
+}
+
+#[test]
+fn rejects_pieces_that_do_not_overlap() {
+    let world = floor(900, 420, 5);
+    let opts = AlignOptions::default();
+    let a = piece(&world, rect(0, 0, 330, 420), &se2(0.0, 0.0, 0.0), 1);
+    let b = piece(&world, rect(560, 0, 340, 420), &se2(1.0, 2.0, -1.0), 2);
+    let pa = PreparedMap::new(a, &opts).unwrap();
+    let pb = PreparedMap::new(b, &opts).unwrap();
+    let r = align_pair(&pa, &pb, None, &opts).unwrap();
+    assert!(!r.accepted(), "{r:?}");
+}
+
+#[test]
+fn a_good_prior_is_kept_and_a_wrong_one_is_not_trusted() {
+    let world = floor(600, 420, 8);
+    let opts = AlignOptions::default();
+    let wb = se2(-2.0, 4.0, 0.9);
+    let a = piece(&world, rect(0, 0, 400, 320), &se2(0.0, 0.0, 0.0), 1);
+    let b = piece(&world, rect(150, 80, 420, 320), &wb, 2);
+    let pa = PreparedMap::new(a, &opts).unwrap();
+    let pb = PreparedMap::new(b.clone(), &opts).unwrap();
+    let wrong = se2(5.0, -3.0, 0.2);
+    let r = align_pair(&pa, &pb, Some(&wrong), &opts).unwrap();
+    assert!(r.accepted(), "{r:?}");
+    check_placed(&r.a_map_from_b_map.unwrap(), &wb, &b);
+}
+
+#[test]
+fn same_input_same_answer() {
+    let world = floor(500, 400, 13);
+    let opts = AlignOptions::default();
+    let a = piece(&world, rect(0, 0, 320, 300), &se2(0.0, 0.0, 0.0), 1);
+    let b = piece(&world, rect(120, 60, 320, 300), &se2(1.0, 1.0, 1.0), 2);
+    let pa = PreparedMap::new(a, &opts).unwrap();
+    let pb = PreparedMap::new(b, &opts).unwrap();
+    assert_eq!(
+        align_pair(&pa, &pb, None, &opts).unwrap(),
+        align_pair(&pa, &pb, None, &opts).unwrap()
+    );
+}

@@ -1,0 +1,535 @@
+//! Stage 4b: exhaustive correlative matching with branch and bound.
+//!
+//! One map's wall points are scored against the other map's score field (high on and near
+//! walls, negative on free space far from walls, zero where unknown) over every rotation and
+//! every translation that leaves the maps overlapping. Branch and bound over translations, as in
+//! Cartographer's fast correlative scan matcher: for a block of `2^k × 2^k` translations, the sum
+//! over points of the field's maximum over that block bounds every translation in it, and those
+//! maxima are precomputed once per depth. Best-first order makes the search exact: hits come out
+//! in descending score, so the best hypothesis and its runners-up are found with certainty,
+//! without a chance to miss a good overlap as feature matching can.
+//!
+//! Everything here works in cells of one resolution; callers convert to metres.
+
+use nalgebra::Point2;
+use std::cmp::Ordering;
+use std::collections::BinaryHeap;
+
+/// A score per cell, stored with padding so that windows hanging off the low edges are valid.
+#[derive(Clone, Debug)]
+pub struct ScoreField {
+    width: i32,
+    height: i32,
+    scores: Vec<i16>,
+}
+
+impl ScoreField {
+    /// A field from row-major scores (row 0 at the lowest y).
+    pub fn new(width: u32, height: u32, scores: Vec<i16>) -> Option<Self> {
+        (scores.len() == width as usize * height as usize).then_some(Self {
+            width: i32::try_from(width).ok()?,
+            height: i32::try_from(height).ok()?,
+            scores,
+        })
+    }
+
+    /// Columns.
+    pub fn width(&self) -> i32 {
+        self.width
+    }
+
+    /// Rows.
+    pub fn height(&self) -> i32 {
+        self.height
+    }
+
+    /// Score of a cell; zero (nothing known) outside.
+    #[inline]
+    pub fn get(&self, c: i32, r: i32) -> i16 {
+        if c < 0 || r < 0 || c >= self.width || r >= self.height {
+            0
+        } else {
+            self.scores[(r * self.width + c) as usize]
+        }
+    }
+
+    /// Score at a fractional cell position, interpolated bilinearly between cell centres.
+    pub fn interpolate(&self, p: Point2<f64>) -> f64 {
+        let (x, y) = (p.x - 0.5, p.y - 0.5);
+        let (x0, y0) = (x.floor(), y.floor());
+        let (fx, fy) = (x - x0, y - y0);
+        let (c, r) = (x0 as i32, y0 as i32);
+        let v = |dc, dr| f64::from(self.get(c + dc, r + dr));
+        (1.0 - fy) * ((1.0 - fx) * v(0, 0) + fx * v(1, 0))
+            + fy * ((1.0 - fx) * v(0, 1) + fx * v(1, 1))
+    }
+}
+
+/// Maxima of a field over `2^k` windows: `level(k)[c] = max field[c .. c + 2^k]` in x and y.
+struct Pyramid {
+    levels: Vec<PaddedGrid>,
+}
+
+/// A grid covering cells `-pad .. width` in x and `-pad .. height` in y.
+struct PaddedGrid {
+    pad: i32,
+    stride: i32,
+    rows: i32,
+    values: Vec<i16>,
+}
+
+impl PaddedGrid {
+    #[inline]
+    fn get(&self, c: i32, r: i32) -> i16 {
+        let (x, y) = (c + self.pad, r + self.pad);
+        if x < 0 || y < 0 || x >= self.stride || y >= self.rows {
+            0
+        } else {
+            self.values[(y * self.stride + x) as usize]
+        }
+    }
+}
+
+impl Pyramid {
+    fn new(field: &ScoreField, depth: u32) -> Self {
+        let base = PaddedGrid {
+            pad: 0,
+            stride: field.width,
+            rows: field.height,
+            values: field.scores.clone(),
+        };
+        let mut levels = vec![base];
+        for k in 1..=depth {
+            let prev = &levels[levels.len() - 1];
+            let half = 1i32 << (k - 1);
+            let pad = (1i32 << k) - 1;
+            let stride = field.width + pad;
+            let rows = field.height + pad;
+            let mut values = vec![0i16; (stride * rows) as usize];
+            for y in 0..rows {
+                let r = y - pad;
+                for x in 0..stride {
+                    let c = x - pad;
+                    let m = prev
+                        .get(c, r)
+                        .max(prev.get(c + half, r))
+                        .max(prev.get(c, r + half))
+                        .max(prev.get(c + half, r + half));
+                    values[(y * stride + x) as usize] = m;
+                }
+            }
+            levels.push(PaddedGrid {
+                pad,
+                stride,
+                rows,
+                values,
+            });
+        }
+        Self { levels }
+    }
+}
+
+/// Search settings.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SearchOptions {
+    /// Depth of the coarsest translation block (`2^depth` cells on a side).
+    pub depth: u32,
+    /// Angular step in radians; `None` picks one so the farthest point moves about a cell.
+    pub angle_step_rad: Option<f64>,
+    /// Hits wanted (distinct ones, see the suppression radii).
+    pub max_hits: usize,
+    /// A later hit within this many cells and `suppress_rad` of an earlier one is skipped.
+    pub suppress_cells: f64,
+    /// Angular suppression radius.
+    pub suppress_rad: f64,
+    /// Hits scoring below this share of the best possible (every point on a wall) are not kept.
+    pub min_score_share: f64,
+    /// Limit on nodes expanded, so a pathological input cannot run away.
+    pub max_expansions: usize,
+}
+
+impl Default for SearchOptions {
+    fn default() -> Self {
+        Self {
+            depth: 4,
+            angle_step_rad: None,
+            max_hits: 8,
+            suppress_cells: 4.0,
+            suppress_rad: 0.09,
+            min_score_share: 0.05,
+            max_expansions: 400_000,
+        }
+    }
+}
+
+/// A pose found by the search: rotate the source points by `theta` about the origin of the
+/// source's cell frame, then shift by `(x, y)` cells.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Hit {
+    /// Rotation, radians.
+    pub theta: f64,
+    /// Translation, cells.
+    pub x: f64,
+    /// Translation, cells.
+    pub y: f64,
+    /// Sum of field scores over the points.
+    pub score: i64,
+}
+
+#[derive(PartialEq, Eq)]
+struct Node {
+    bound: i64,
+    depth: u32,
+    angle: usize,
+    x: i32,
+    y: i32,
+}
+
+impl Ord for Node {
+    fn cmp(&self, other: &Self) -> Ordering {
+        // Highest bound first; at equal bounds, leaves first, then a fixed order for determinism.
+        self.bound
+            .cmp(&other.bound)
+            .then(other.depth.cmp(&self.depth))
+            .then(other.angle.cmp(&self.angle))
+            .then(other.x.cmp(&self.x))
+            .then(other.y.cmp(&self.y))
+    }
+}
+
+impl PartialOrd for Node {
+    fn partial_cmp(&self, other: &Self) -> Option<Ordering> {
+        Some(self.cmp(other))
+    }
+}
+
+/// One set of source points and the target field they are scored against.
+#[derive(Clone, Copy, Debug)]
+pub struct Layer<'a> {
+    /// Target field (all layers' fields cover the same target cells).
+    pub field: &'a ScoreField,
+    /// Source points, in source cells.
+    pub points: &'a [Point2<f64>],
+}
+
+/// Best distinct poses of the source (its layers of points) against the target, over every
+/// rotation, or only those within `windows` (`(centre, half_width)` radians) when given.
+/// The score of a pose is the sum over layers of the field scores at the moved points; the
+/// first layer is the primary one (walls), which sets the translation range and `min_score`.
+/// Hits are in the `theta, x, y` form that applies to the raw points.
+pub fn search(
+    layers: &[Layer<'_>],
+    windows: Option<&[(f64, f64)]>,
+    options: &SearchOptions,
+) -> Vec<Hit> {
+    let Some(primary) = layers.first() else {
+        return Vec::new();
+    };
+    let (field, points) = (primary.field, primary.points);
+    if points.is_empty() || field.width == 0 || field.height == 0 {
+        return Vec::new();
+    }
+    let n = points.len() as f64;
+    let pivot = Point2::from(
+        points
+            .iter()
+            .map(|p| p.coords)
+            .sum::<nalgebra::Vector2<f64>>()
+            / n,
+    );
+    let radius = layers
+        .iter()
+        .flat_map(|l| l.points.iter())
+        .map(|p| (p - pivot).norm())
+        .fold(1.0f64, f64::max);
+    let step = options
+        .angle_step_rad
+        .unwrap_or_else(|| (1.0 / radius).clamp(1e-3, 0.2));
+    let n_angles = (std::f64::consts::TAU / step).ceil() as usize;
+    let step = std::f64::consts::TAU / n_angles as f64;
+    let angles: Vec<f64> = (0..n_angles)
+        .map(|a| a as f64 * step)
+        .filter(|th| {
+            windows.is_none_or(|ws| {
+                ws.iter()
+                    .any(|(c, half)| crate::geometry::wrap_angle(th - c).abs() <= half + 0.5 * step)
+            })
+        })
+        .collect();
+    let pyramids: Vec<Pyramid> = layers
+        .iter()
+        .map(|l| Pyramid::new(l.field, options.depth))
+        .collect();
+    let top = options.depth;
+    let block = 1i32 << top;
+
+    // Rotated offsets of every point about the pivot, rounded to cells, per angle and layer.
+    let offsets: Vec<Vec<Vec<(i32, i32)>>> = angles
+        .iter()
+        .map(|th| {
+            let (s, c) = th.sin_cos();
+            layers
+                .iter()
+                .map(|l| {
+                    l.points
+                        .iter()
+                        .map(|p| {
+                            let d = p - pivot;
+                            let q = (c * d.x - s * d.y, s * d.x + c * d.y);
+                            (q.0.floor() as i32, q.1.floor() as i32)
+                        })
+                        .collect()
+                })
+                .collect()
+        })
+        .collect();
+
+    let score = |depth: u32, angle: usize, x: i32, y: i32| -> i64 {
+        pyramids
+            .iter()
+            .zip(&offsets[angle])
+            .map(|(pyr, offs)| {
+                let level = &pyr.levels[depth as usize];
+                offs.iter()
+                    .map(|&(ox, oy)| i64::from(level.get(ox + x, oy + y)))
+                    .sum::<i64>()
+            })
+            .sum()
+    };
+
+    // Translations that put the rotated pivot anywhere from which some point can land inside.
+    let reach = radius.ceil() as i32 + 1;
+    let (x_lo, x_hi) = (-reach, field.width + reach);
+    let (y_lo, y_hi) = (-reach, field.height + reach);
+    let max_cell = i64::from(field.scores.iter().copied().max().unwrap_or(0).max(1));
+    let min_score = (options.min_score_share * n * max_cell as f64) as i64;
+
+    let mut heap = BinaryHeap::new();
+    for a in 0..angles.len() {
+        let mut y = y_lo;
+        while y < y_hi {
+            let mut x = x_lo;
+            while x < x_hi {
+                let bound = score(top, a, x, y);
+                if bound >= min_score {
+                    heap.push(Node {
+                        bound,
+                        depth: top,
+                        angle: a,
+                        x,
+                        y,
+                    });
+                }
+                x += block;
+            }
+            y += block;
+        }
+    }
+
+    let top_nodes = heap.len();
+    let top_bound = heap.peek().map_or(0, |n| n.bound);
+    let mut hits: Vec<Hit> = Vec::new();
+    let mut expansions = 0usize;
+    while let Some(node) = heap.pop() {
+        if hits.len() >= options.max_hits || expansions >= options.max_expansions {
+            break;
+        }
+        if node.depth == 0 {
+            let theta = angles[node.angle];
+            // Raw points: q = R·(p - pivot) + t  =  R·p + (t - R·pivot).
+            let (s, c) = theta.sin_cos();
+            let rp = (c * pivot.x - s * pivot.y, s * pivot.x + c * pivot.y);
+            let hit = Hit {
+                theta,
+                x: f64::from(node.x) - rp.0,
+                y: f64::from(node.y) - rp.1,
+                score: node.bound,
+            };
+            let near = hits.iter().any(|h| {
+                let dth = crate::geometry::wrap_angle(h.theta - hit.theta).abs();
+                // Compare where the pivot lands, which is what a perturbation moves little.
+                let (hs, hc) = h.theta.sin_cos();
+                let hp = (
+                    hc * pivot.x - hs * pivot.y + h.x,
+                    hs * pivot.x + hc * pivot.y + h.y,
+                );
+                let d = ((hp.0 - f64::from(node.x)).powi(2) + (hp.1 - f64::from(node.y)).powi(2))
+                    .sqrt();
+                dth <= options.suppress_rad && d <= options.suppress_cells
+            });
+            if !near {
+                hits.push(hit);
+            }
+            continue;
+        }
+        expansions += 1;
+        let d = node.depth - 1;
+        let half = 1i32 << d;
+        for (dx, dy) in [(0, 0), (half, 0), (0, half), (half, half)] {
+            let (x, y) = (node.x + dx, node.y + dy);
+            let bound = score(d, node.angle, x, y);
+            if bound >= min_score {
+                heap.push(Node {
+                    bound,
+                    depth: d,
+                    angle: node.angle,
+                    x,
+                    y,
+                });
+            }
+        }
+    }
+    tracing::debug!(
+        angles = angles.len(),
+        points = points.len(),
+        expansions,
+        top_nodes,
+        top_bound,
+        best = hits.first().map_or(0, |h| h.score),
+        last_bound = heap.peek().map_or(0, |n| n.bound),
+        left = heap.len(),
+        hits = hits.len(),
+        "correlative search"
+    );
+    hits
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A field with an L-shaped wall and a few posts; 100 on walls, 50 next to them.
+    fn field() -> (ScoreField, Vec<Point2<f64>>) {
+        let (w, h) = (120u32, 90u32);
+        let mut walls = vec![false; (w * h) as usize];
+        let mut pts = Vec::new();
+        let mut wall = |c: u32, r: u32| {
+            walls[(r * w + c) as usize] = true;
+            pts.push(Point2::new(f64::from(c) + 0.5, f64::from(r) + 0.5));
+        };
+        for c in 10..100 {
+            wall(c, 15);
+        }
+        for r in 15..80 {
+            wall(10, r);
+        }
+        for (c, r) in [
+            (40, 50),
+            (41, 50),
+            (70, 30),
+            (70, 31),
+            (90, 70),
+            (55, 60),
+            (56, 61),
+        ] {
+            wall(c, r);
+        }
+        let mut scores = vec![0i16; (w * h) as usize];
+        for r in 0..h as i32 {
+            for c in 0..w as i32 {
+                let mut s = 0;
+                for dr in -1..=1 {
+                    for dc in -1..=1 {
+                        let (cc, rr) = (c + dc, r + dr);
+                        if cc >= 0
+                            && rr >= 0
+                            && cc < w as i32
+                            && rr < h as i32
+                            && walls[(rr * w as i32 + cc) as usize]
+                        {
+                            s = s.max(if dc == 0 && dr == 0 { 100 } else { 50 });
+                        }
+                    }
+                }
+                scores[(r * w as i32 + c) as usize] = s;
+            }
+        }
+        (ScoreField::new(w, h, scores).unwrap(), pts)
+    }
+
+    #[test]
+    fn finds_the_true_pose_first() {
+        let (f, pts) = field();
+        // Move the wall points by a known pose; the search must undo it.
+        let (theta, tx, ty) = (0.7f64, 12.0, -8.0);
+        let (s, c) = theta.sin_cos();
+        let moved: Vec<Point2<f64>> = pts
+            .iter()
+            .map(|p| Point2::new(c * p.x - s * p.y + tx, s * p.x + c * p.y + ty))
+            .collect();
+        let hits = search(
+            &[Layer {
+                field: &f,
+                points: &moved,
+            }],
+            None,
+            &SearchOptions::default(),
+        );
+        let best = hits[0];
+        // Applying the hit to the moved points must bring them back onto the walls.
+        let (hs, hc) = best.theta.sin_cos();
+        let err: f64 = moved
+            .iter()
+            .zip(&pts)
+            .map(|(m, p)| {
+                ((hc * m.x - hs * m.y + best.x - p.x).powi(2)
+                    + (hs * m.x + hc * m.y + best.y - p.y).powi(2))
+                .sqrt()
+            })
+            .fold(0.0, f64::max);
+        assert!(err < 2.5, "max error {err} cells, hit {best:?}");
+        // Hits come out best first.
+        assert!(hits.windows(2).all(|w| w[0].score >= w[1].score));
+    }
+
+    #[test]
+    fn exact_against_brute_force() {
+        // Branch and bound must return the same best score as trying every pose.
+        let (f, pts) = field();
+        let sub: Vec<Point2<f64>> = pts
+            .iter()
+            .step_by(3)
+            .map(|p| Point2::new(p.x - 20.0, p.y + 7.0))
+            .collect();
+        let opts = SearchOptions {
+            angle_step_rad: Some(std::f64::consts::TAU / 24.0),
+            max_hits: 1,
+            ..SearchOptions::default()
+        };
+        let best = search(
+            &[Layer {
+                field: &f,
+                points: &sub,
+            }],
+            None,
+            &opts,
+        )[0];
+        let n = sub.len() as f64;
+        let pivot = Point2::from(sub.iter().map(|p| p.coords).sum::<nalgebra::Vector2<f64>>() / n);
+        let mut brute = i64::MIN;
+        for a in 0..24 {
+            let th = a as f64 * std::f64::consts::TAU / 24.0;
+            let (s, c) = th.sin_cos();
+            let offs: Vec<(i32, i32)> = sub
+                .iter()
+                .map(|p| {
+                    let d = p - pivot;
+                    (
+                        (c * d.x - s * d.y).floor() as i32,
+                        (s * d.x + c * d.y).floor() as i32,
+                    )
+                })
+                .collect();
+            for y in -200..300 {
+                for x in -200..300 {
+                    let sc: i64 = offs
+                        .iter()
+                        .map(|&(ox, oy)| i64::from(f.get(ox + x, oy + y)))
+                        .sum();
+                    brute = brute.max(sc);
+                }
+            }
+        }
+        assert_eq!(best.score, brute);
+    }
+}

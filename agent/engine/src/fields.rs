@@ -1,0 +1,334 @@
+//! What alignment needs from one grid, computed once per grid revision: wall distances, the
+//! score field the correlative search climbs, wall points, and a coarse copy of all of it.
+
+use crate::correlative::ScoreField;
+use crate::features::{FeatureError, WALL_THRESHOLD};
+use crate::grid::{OccupancyGrid, UNKNOWN};
+use nalgebra::Point2;
+use opencv::core::Mat;
+use opencv::imgproc;
+use opencv::prelude::*;
+
+/// Score of a cell on a wall; the field falls off from there.
+pub const WALL_SCORE: i16 = 100;
+
+/// How the score field is shaped.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FieldOptions {
+    /// Fall-off of the score with distance from a wall (Gaussian sigma, cells).
+    pub sigma_cells: f64,
+    /// Beyond this distance from any wall the field says "not a wall" (cells).
+    pub reach_cells: f64,
+    /// Score of free space beyond `reach_cells`: a wall landing there is a conflict.
+    pub free_penalty: i16,
+    /// Free cells at least this far from their own map's walls are interior free space (cells).
+    pub interior_cells: f32,
+    /// Score of the other map's interior free space landing on a wall: the reverse conflict.
+    pub wall_penalty: i16,
+}
+
+impl Default for FieldOptions {
+    fn default() -> Self {
+        Self {
+            sigma_cells: 1.0,
+            reach_cells: 2.5,
+            free_penalty: -60,
+            interior_cells: 2.0,
+            wall_penalty: -60,
+        }
+    }
+}
+
+/// Wall state of one cell of a grid, for verification.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CellKind {
+    /// Nobody has observed it.
+    Unknown,
+    /// Observed free.
+    Free,
+    /// Observed occupied.
+    Wall,
+}
+
+/// One grid made ready for alignment at one resolution.
+#[derive(Clone, Debug)]
+pub struct Fields {
+    /// Columns.
+    pub width: u32,
+    /// Rows.
+    pub height: u32,
+    /// Distance from each cell centre to the nearest wall cell centre (cells).
+    pub wall_distance: Vec<f32>,
+    /// State of each cell.
+    pub kinds: Vec<CellKind>,
+    /// The score field over the grid.
+    pub score: ScoreField,
+    /// Centres of every wall cell, in cells.
+    pub walls: Vec<Point2<f64>>,
+    /// Centres of interior free cells (farther than `interior_cells` from walls), in cells.
+    pub free_interior: Vec<Point2<f64>>,
+    /// `wall_penalty` on wall cells, zero elsewhere: what the other map's free space scores.
+    pub wall_penalty: ScoreField,
+    /// Direction of each wall cell's normal, radians mod pi (same order as `walls`).
+    pub wall_normals: Vec<f32>,
+    /// Centres of known cells, evenly subsampled to at most `MAX_KNOWN_SAMPLES`.
+    pub known_samples: Vec<Point2<f64>>,
+}
+
+/// Known cells kept for measuring overlap.
+pub const MAX_KNOWN_SAMPLES: usize = 20_000;
+
+impl Fields {
+    /// Builds the fields of a grid.
+    pub fn new(grid: &OccupancyGrid, options: &FieldOptions) -> Result<Self, FeatureError> {
+        let kinds: Vec<CellKind> = grid
+            .cells()
+            .iter()
+            .map(|&v| match v {
+                UNKNOWN => CellKind::Unknown,
+                v if v >= WALL_THRESHOLD => CellKind::Wall,
+                _ => CellKind::Free,
+            })
+            .collect();
+        Self::from_kinds(grid.width(), grid.height(), kinds, options)
+    }
+
+    fn from_kinds(
+        width: u32,
+        height: u32,
+        kinds: Vec<CellKind>,
+        options: &FieldOptions,
+    ) -> Result<Self, FeatureError> {
+        let wall_distance = distance_to_walls(width, height, &kinds)?;
+        let two_s2 = 2.0 * options.sigma_cells * options.sigma_cells;
+        let scores: Vec<i16> = wall_distance
+            .iter()
+            .zip(&kinds)
+            .map(|(&d, &k)| {
+                let d = f64::from(d);
+                if d <= options.reach_cells {
+                    (f64::from(WALL_SCORE) * (-d * d / two_s2).exp()).round() as i16
+                } else if k == CellKind::Free {
+                    options.free_penalty
+                } else {
+                    0
+                }
+            })
+            .collect();
+        let w = width as usize;
+        let centre = |i: usize| Point2::new((i % w) as f64 + 0.5, (i / w) as f64 + 0.5);
+        let wall_idx: Vec<usize> = kinds
+            .iter()
+            .enumerate()
+            .filter(|(_, k)| **k == CellKind::Wall)
+            .map(|(i, _)| i)
+            .collect();
+        let walls = wall_idx.iter().map(|&i| centre(i)).collect();
+        let wall_normals = wall_normal_angles(width, height, &kinds, &wall_idx)?;
+        let free_interior = kinds
+            .iter()
+            .zip(&wall_distance)
+            .enumerate()
+            .filter(|(_, (k, d))| **k == CellKind::Free && **d >= options.interior_cells)
+            .map(|(i, _)| centre(i))
+            .collect();
+        let penalties = kinds
+            .iter()
+            .map(|k| {
+                if *k == CellKind::Wall {
+                    options.wall_penalty
+                } else {
+                    0
+                }
+            })
+            .collect();
+        let known = kinds.iter().filter(|k| **k != CellKind::Unknown).count();
+        let stride = known.div_ceil(MAX_KNOWN_SAMPLES).max(1);
+        let known_samples = kinds
+            .iter()
+            .enumerate()
+            .filter(|(_, k)| **k != CellKind::Unknown)
+            .step_by(stride)
+            .map(|(i, _)| centre(i))
+            .collect();
+        let field = |v| {
+            ScoreField::new(width, height, v).ok_or_else(|| {
+                FeatureError(opencv::Error::new(
+                    opencv::core::StsBadSize,
+                    "score field size".to_string(),
+                ))
+            })
+        };
+        let score = field(scores)?;
+        let wall_penalty = field(penalties)?;
+        Ok(Self {
+            width,
+            height,
+            wall_distance,
+            kinds,
+            score,
+            walls,
+            wall_normals,
+            known_samples,
+            free_interior,
+            wall_penalty,
+        })
+    }
+
+    /// A copy `factor` times coarser: a block is a wall if any of its cells is, else free if
+    /// any is free, else unknown.
+    pub fn coarsen(
+        grid: &OccupancyGrid,
+        factor: u32,
+        options: &FieldOptions,
+    ) -> Result<Self, FeatureError> {
+        let factor = factor.max(1);
+        let (w, h) = (grid.width(), grid.height());
+        let (cw, ch) = (w.div_ceil(factor), h.div_ceil(factor));
+        let mut kinds = vec![CellKind::Unknown; cw as usize * ch as usize];
+        for (i, &v) in grid.cells().iter().enumerate() {
+            let (c, r) = (
+                (i % w as usize) as u32 / factor,
+                (i / w as usize) as u32 / factor,
+            );
+            let slot = &mut kinds[(r * cw + c) as usize];
+            let k = match v {
+                UNKNOWN => CellKind::Unknown,
+                v if v >= WALL_THRESHOLD => CellKind::Wall,
+                _ => CellKind::Free,
+            };
+            *slot = match (*slot, k) {
+                (CellKind::Wall, _) | (_, CellKind::Wall) => CellKind::Wall,
+                (CellKind::Free, _) | (_, CellKind::Free) => CellKind::Free,
+                _ => CellKind::Unknown,
+            };
+        }
+        Self::from_kinds(cw, ch, kinds, options)
+    }
+
+    /// Kind of a cell; unknown outside.
+    #[inline]
+    pub fn kind(&self, c: i64, r: i64) -> CellKind {
+        if c < 0 || r < 0 || c >= i64::from(self.width) || r >= i64::from(self.height) {
+            CellKind::Unknown
+        } else {
+            self.kinds[(r * i64::from(self.width) + c) as usize]
+        }
+    }
+
+    /// Distance to the nearest wall; infinite outside.
+    #[inline]
+    pub fn distance(&self, c: i64, r: i64) -> f32 {
+        if c < 0 || r < 0 || c >= i64::from(self.width) || r >= i64::from(self.height) {
+            f32::INFINITY
+        } else {
+            self.wall_distance[(r * i64::from(self.width) + c) as usize]
+        }
+    }
+}
+
+/// Normal direction (mod pi) at each wall cell, from the gradient of the blurred wall image.
+fn wall_normal_angles(
+    width: u32,
+    height: u32,
+    kinds: &[CellKind],
+    wall_idx: &[usize],
+) -> Result<Vec<f32>, FeatureError> {
+    if wall_idx.is_empty() {
+        return Ok(Vec::new());
+    }
+    let img: Vec<u8> = kinds
+        .iter()
+        .map(|k| if *k == CellKind::Wall { 255 } else { 0 })
+        .collect();
+    let img = Mat::new_rows_cols_with_data(height as i32, width as i32, &img)?;
+    let mut blurred = Mat::default();
+    imgproc::gaussian_blur(
+        &img,
+        &mut blurred,
+        opencv::core::Size::new(0, 0),
+        2.0,
+        2.0,
+        opencv::core::BORDER_REPLICATE,
+    )?;
+    let (mut gx, mut gy) = (Mat::default(), Mat::default());
+    let depth = opencv::core::CV_32F;
+    let border = opencv::core::BORDER_REPLICATE;
+    imgproc::scharr(&blurred, &mut gx, depth, 1, 0, 1.0, 0.0, border)?;
+    imgproc::scharr(&blurred, &mut gy, depth, 0, 1, 1.0, 0.0, border)?;
+    let (gx, gy) = (gx.data_typed::<f32>()?, gy.data_typed::<f32>()?);
+    Ok(wall_idx
+        .iter()
+        .map(|&i| {
+            let (x, y) = (
+                gx.get(i).copied().unwrap_or(0.0),
+                gy.get(i).copied().unwrap_or(0.0),
+            );
+            y.atan2(x).rem_euclid(std::f32::consts::PI)
+        })
+        .collect())
+}
+
+/// Euclidean distance transform (OpenCV) from every cell to the nearest wall.
+fn distance_to_walls(
+    width: u32,
+    height: u32,
+    kinds: &[CellKind],
+) -> Result<Vec<f32>, FeatureError> {
+    let n = kinds.len();
+    if n == 0 {
+        return Ok(Vec::new());
+    }
+    if !kinds.contains(&CellKind::Wall) {
+        return Ok(vec![f32::INFINITY; n]);
+    }
+    let src: Vec<u8> = kinds
+        .iter()
+        .map(|k| if *k == CellKind::Wall { 0 } else { 255 })
+        .collect();
+    let src = Mat::new_rows_cols_with_data(height as i32, width as i32, &src)?;
+    let mut dst = Mat::default();
+    imgproc::distance_transform(
+        &src,
+        &mut dst,
+        imgproc::DIST_L2,
+        imgproc::DIST_MASK_PRECISE,
+        opencv::core::CV_32F,
+    )?;
+    Ok(dst.data_typed::<f32>()?.to_vec())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::se2;
+    use crate::grid::{FREE, GridGeometry, OCCUPIED};
+
+    #[test]
+    fn field_is_high_on_walls_negative_on_far_free_zero_unknown() {
+        let g = GridGeometry::new(20, 10, 0.05, se2(0.0, 0.0, 0.0)).unwrap();
+        let mut grid = OccupancyGrid::filled(g, UNKNOWN);
+        for c in 0..15 {
+            for r in 0..10 {
+                grid.set(c, r, FREE);
+            }
+        }
+        for r in 0..10 {
+            grid.set(2, r, OCCUPIED);
+        }
+        let f = Fields::new(&grid, &FieldOptions::default()).unwrap();
+        assert_eq!(f.score.get(2, 5), WALL_SCORE);
+        assert_eq!(f.distance(4, 5), 2.0);
+        assert!(f.score.get(3, 5) > 50 && f.score.get(3, 5) < 100);
+        assert_eq!(f.score.get(10, 5), -60);
+        assert_eq!(f.score.get(18, 5), 0);
+        assert_eq!(f.walls.len(), 10);
+        assert_eq!(f.kind(18, 5), CellKind::Unknown);
+
+        let coarse = Fields::coarsen(&grid, 4, &FieldOptions::default()).unwrap();
+        assert_eq!((coarse.width, coarse.height), (5, 3));
+        assert_eq!(coarse.kind(0, 1), CellKind::Wall);
+        assert_eq!(coarse.kind(2, 1), CellKind::Free);
+        assert_eq!(coarse.kind(4, 1), CellKind::Unknown);
+    }
+}

@@ -1,0 +1,281 @@
+//! The whole merge: align every pair, correct all poses together, compose (stages 3 to 9).
+//!
+//! Inputs are prepared maps (features and fields cached per grid revision) at one resolution,
+//! the finest of the inputs. Map 0 is the reference: every placement is `map0_from_mapi`.
+//! Known poses and the previous round's estimate are priors: they seed and check, never decide.
+
+use crate::align::{self, AlignError, AlignOptions, PairAlignment, PreparedMap};
+use crate::compose::{self, ComposeError, ComposeInput, ComposeOptions};
+use crate::geometry::Se2;
+use crate::grid::{GridGeometry, OccupancyGrid};
+use crate::posegraph::{self, Link, PoseGraphError, PoseGraphOptions, Prior, Solution};
+use nalgebra::Vector3;
+
+/// Every merge parameter.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MergeOptions {
+    /// Pairwise alignment.
+    pub align: AlignOptions,
+    /// Global error correction.
+    pub posegraph: PoseGraphOptions,
+    /// Composition of the merged grid.
+    pub compose: ComposeOptions,
+    /// Uncertainty of a known pose given by the user (metres).
+    pub prior_sigma_xy_m: f64,
+    /// Uncertainty of a known pose's heading (radians).
+    pub prior_sigma_theta_rad: f64,
+    /// Link uncertainty per cell of resolution (a link is good to about a cell).
+    pub link_sigma_cells: f64,
+    /// Link heading uncertainty (radians).
+    pub link_sigma_theta_rad: f64,
+}
+
+impl Default for MergeOptions {
+    fn default() -> Self {
+        Self {
+            align: AlignOptions::default(),
+            posegraph: PoseGraphOptions::default(),
+            compose: ComposeOptions::default(),
+            prior_sigma_xy_m: 2.0,
+            prior_sigma_theta_rad: 0.2,
+            link_sigma_cells: 1.0,
+            link_sigma_theta_rad: 0.01,
+        }
+    }
+}
+
+/// The merge could not run at all (as opposed to maps that did not merge).
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum MergeError {
+    /// Alignment failed.
+    #[error(transparent)]
+    Align(#[from] AlignError),
+    /// Pose graph failed.
+    #[error(transparent)]
+    PoseGraph(#[from] PoseGraphError),
+    /// Composition failed.
+    #[error(transparent)]
+    Compose(#[from] ComposeError),
+    /// Nothing to merge.
+    #[error("no maps given")]
+    Empty,
+}
+
+/// The pairwise result for maps `i` and `j` (`i < j`): `i_map_from_j_map`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PairReport {
+    /// First map.
+    pub i: usize,
+    /// Second map.
+    pub j: usize,
+    /// What alignment found.
+    pub alignment: PairAlignment,
+}
+
+/// Where one map ended up.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Placement {
+    /// Map i's frame in map 0's, `None` when not connected to map 0.
+    pub map0_from_map: Option<Se2>,
+    /// In [0, 1]; 1 for map 0.
+    pub confidence: f64,
+    /// Standard deviations of x, y (metres) and theta (radians) from the pose graph.
+    pub sigma: Option<Vector3<f64>>,
+}
+
+/// The estimate of every map's pose.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Estimate {
+    /// One per input map.
+    pub placements: Vec<Placement>,
+    /// One per pair tried.
+    pub pairs: Vec<PairReport>,
+    /// The pose graph's answer, with rejected links.
+    pub solution: Solution,
+}
+
+/// The finest resolution among the grids.
+pub fn finest_resolution(grids: &[&OccupancyGrid]) -> Option<f64> {
+    grids
+        .iter()
+        .map(|g| g.geometry().res_m_per_cell())
+        .min_by(f64::total_cmp)
+}
+
+/// The same map at another resolution, in its own frame (nearest resampling).
+pub fn at_resolution(grid: &OccupancyGrid, res_m_per_cell: f64) -> OccupancyGrid {
+    let g = grid.geometry();
+    if (g.res_m_per_cell() - res_m_per_cell).abs() <= 1e-12 * res_m_per_cell {
+        return grid.clone();
+    }
+    let scale = g.res_m_per_cell() / res_m_per_cell;
+    let w = (f64::from(g.width()) * scale).ceil() as u32;
+    let h = (f64::from(g.height()) * scale).ceil() as u32;
+    match GridGeometry::new(w, h, res_m_per_cell, g.map_from_grid()) {
+        Ok(target) => grid.resample_nearest(target, &Se2::identity()),
+        // Only an absurd size fails here, and the finer copy is then no use; keep the original.
+        Err(_) => grid.clone(),
+    }
+}
+
+/// Aligns every pair and solves for every map's pose in map 0's frame.
+/// `known[i]` is a user-given `map0_from_mapi`; `previous[i]` the last round's estimate.
+pub fn estimate(
+    maps: &[&PreparedMap],
+    known: &[Option<Se2>],
+    previous: &[Option<Se2>],
+    options: &MergeOptions,
+) -> Result<Estimate, MergeError> {
+    let n = maps.len();
+    if n == 0 {
+        return Err(MergeError::Empty);
+    }
+    let guess = |i: usize| -> Option<Se2> {
+        if i == 0 {
+            return Some(Se2::identity());
+        }
+        previous
+            .get(i)
+            .copied()
+            .flatten()
+            .or(known.get(i).copied().flatten())
+    };
+    let mut pairs = Vec::new();
+    for i in 0..n {
+        for j in i + 1..n {
+            let prior = guess(i).zip(guess(j)).map(|(gi, gj)| gi.inverse() * gj);
+            let alignment = align::align_pair(maps[i], maps[j], prior.as_ref(), &options.align)?;
+            tracing::info!(
+                i,
+                j,
+                keypoints = ?alignment.keypoints,
+                matches = alignment.matches,
+                orb_inliers = alignment.orb_inliers,
+                candidates = alignment.candidates,
+                acceptance = format_args!("{:.3}", alignment.agreement.acceptance()),
+                agree = alignment.agreement.agree,
+                conflict = alignment.agreement.conflict,
+                runner_up = format_args!("{:.3}", alignment.runner_up_ratio),
+                constraint = format_args!("{:.3}", alignment.agreement.constraint()),
+                overlap = format_args!("{:.3}", alignment.agreement.overlap_share()),
+                transform = ?alignment.a_map_from_b_map.map(|t| crate::geometry::xytheta(&t)),
+                verdict = ?alignment.verdict,
+                "pair aligned"
+            );
+            pairs.push(PairReport { i, j, alignment });
+        }
+    }
+    let res = maps[0].grid().geometry().res_m_per_cell();
+    let accepted: Vec<&PairReport> = pairs.iter().filter(|p| p.alignment.accepted()).collect();
+    let links: Vec<Link> = accepted
+        .iter()
+        .filter_map(|p| {
+            let t = p.alignment.a_map_from_b_map?;
+            Some(Link {
+                i: p.i,
+                j: p.j,
+                i_from_j: t,
+                weight: p.alignment.confidence.max(1e-3),
+                sigma_xy_m: options.link_sigma_cells * res,
+                sigma_theta_rad: options.link_sigma_theta_rad,
+            })
+        })
+        .collect();
+    let priors: Vec<Prior> = known
+        .iter()
+        .enumerate()
+        .skip(1)
+        .filter_map(|(i, k)| {
+            k.map(|t| Prior {
+                i,
+                anchor_from_i: t,
+                sigma_xy_m: options.prior_sigma_xy_m,
+                sigma_theta_rad: options.prior_sigma_theta_rad,
+            })
+        })
+        .collect();
+    let solution = posegraph::solve(n, 0, &links, &priors, &options.posegraph)?;
+    for (k, reason) in &solution.rejected {
+        if let Some(l) = links.get(*k) {
+            tracing::warn!(
+                i = l.i,
+                j = l.j,
+                ?reason,
+                "link rejected by global correction"
+            );
+        }
+    }
+    let placements = (0..n)
+        .map(|i| {
+            let map0_from_map = solution.anchor_from.get(i).copied().flatten();
+            let confidence = if i == 0 {
+                1.0
+            } else if map0_from_map.is_none() {
+                0.0
+            } else {
+                links
+                    .iter()
+                    .zip(&solution.accepted)
+                    .filter(|(l, ok)| **ok && (l.i == i || l.j == i))
+                    .map(|(l, _)| l.weight)
+                    .fold(0.0, f64::max)
+            };
+            Placement {
+                map0_from_map,
+                confidence,
+                sigma: solution.sigmas(i),
+            }
+        })
+        .collect();
+    Ok(Estimate {
+        placements,
+        pairs,
+        solution,
+    })
+}
+
+/// Composes the placed maps into one grid in map 0's frame.
+pub fn compose_placed(
+    grids: &[&OccupancyGrid],
+    placements: &[Placement],
+    options: &MergeOptions,
+) -> Result<OccupancyGrid, MergeError> {
+    let inputs: Vec<ComposeInput<'_>> = grids
+        .iter()
+        .zip(placements)
+        .filter_map(|(g, p)| {
+            p.map0_from_map.map(|t| ComposeInput {
+                grid: g,
+                merged_from_map: t,
+            })
+        })
+        .collect();
+    Ok(compose::compose(&inputs, &options.compose)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::se2;
+
+    #[test]
+    fn resolution_change_keeps_the_frame() {
+        let g = GridGeometry::new(10, 10, 0.1, se2(1.0, 2.0, 0.5)).unwrap();
+        let mut grid = OccupancyGrid::filled(g, 0);
+        grid.set(3, 4, 100);
+        let fine = at_resolution(&grid, 0.05);
+        assert_eq!((fine.width(), fine.height()), (20, 20));
+        let p = g.cell_centre_m(3, 4);
+        assert_eq!(fine.value_at(p), Some(100));
+        assert_eq!(finest_resolution(&[&grid, &fine]), Some(0.05));
+    }
+
+    #[test]
+    fn empty_input_is_an_error() {
+        assert!(matches!(
+            estimate(&[], &[], &[], &MergeOptions::default()),
+            Err(MergeError::Empty)
+        ));
+    }
+}

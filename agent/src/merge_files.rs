@@ -1,0 +1,225 @@
+//! `swarm-agent merge`: merge map files into one, with a report of where each map went.
+//!
+//! The report is the evaluation format (`../shared/eval/README.md`): per input `merged`,
+//! `confidence` and `transform` `{x, y, theta}` taking that map's metric frame into the merged
+//! frame (map 0's), or `null`; and `elapsed_ms` for the merge itself, from grids in memory to
+//! transforms and merged grid, file reading and writing excluded.
+
+use crate::fsutil::atomic_write;
+use crate::mapfile::{self, LoadOptions, MapFileError, SaveOptions};
+use engine::Se2;
+use engine::align::PreparedMap;
+use engine::geometry::xytheta;
+use engine::merge::{self, MergeError, MergeOptions, Placement};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// What to merge and where to put it.
+#[derive(Clone, Debug)]
+pub struct MergeRequest {
+    /// Map files; the first is the reference.
+    pub inputs: Vec<PathBuf>,
+    /// How to read them.
+    pub load: LoadOptions,
+    /// Known poses `map0_from_mapi`, as priors.
+    pub known: Vec<(usize, Se2)>,
+    /// Where to write the merged map (YAML or image path), if anywhere.
+    pub output: Option<PathBuf>,
+    /// Where to write the JSON report, if anywhere.
+    pub report: Option<PathBuf>,
+    /// Engine parameters.
+    pub options: MergeOptions,
+}
+
+/// A merge of files failed.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum MergeFilesError {
+    /// A map could not be read or written.
+    #[error(transparent)]
+    Map(#[from] MapFileError),
+    /// The engine failed.
+    #[error("merge failed: {0}")]
+    Merge(#[from] MergeError),
+    /// A known pose names a map that was not given.
+    #[error("--known-pose {index}: there are only {count} maps (indices 0..{count})")]
+    KnownPoseIndex {
+        /// The index given.
+        index: usize,
+        /// Maps given.
+        count: usize,
+    },
+    /// At least one map is needed.
+    #[error("no maps given")]
+    NoMaps,
+    /// The report could not be written.
+    #[error("{}: {source}", path.display())]
+    Report {
+        /// The report path.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+}
+
+/// A transform in the report, `p_merged = R(theta) p_map + (x, y)`.
+#[derive(Clone, Copy, Debug, Serialize, PartialEq)]
+pub struct TransformJson {
+    /// Metres.
+    pub x: f64,
+    /// Metres.
+    pub y: f64,
+    /// Radians.
+    pub theta: f64,
+}
+
+impl From<&Se2> for TransformJson {
+    fn from(t: &Se2) -> Self {
+        let (x, y, theta) = xytheta(t);
+        Self { x, y, theta }
+    }
+}
+
+/// One map's line in the report.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct MapJson {
+    /// The input path as given.
+    pub input: String,
+    /// Whether it was placed in the merged map.
+    pub merged: bool,
+    /// Confidence of the placement, 0..1.
+    pub confidence: f64,
+    /// `merged_from_map`, or null.
+    pub transform: Option<TransformJson>,
+}
+
+/// The report.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct ReportJson {
+    /// Index of the reference map (always 0).
+    pub reference: usize,
+    /// Milliseconds of merging, file I/O excluded.
+    pub elapsed_ms: f64,
+    /// One per input.
+    pub maps: Vec<MapJson>,
+}
+
+fn report_of(inputs: &[PathBuf], placements: &[Placement], elapsed_ms: f64) -> ReportJson {
+    ReportJson {
+        reference: 0,
+        elapsed_ms,
+        maps: inputs
+            .iter()
+            .zip(placements)
+            .map(|(path, p)| MapJson {
+                input: path.display().to_string(),
+                merged: p.map0_from_map.is_some(),
+                confidence: p.confidence,
+                transform: p.map0_from_map.as_ref().map(TransformJson::from),
+            })
+            .collect(),
+    }
+}
+
+/// Reads, merges and writes; returns the report (also written if asked).
+pub fn merge_files(request: &MergeRequest) -> Result<ReportJson, MergeFilesError> {
+    if request.inputs.is_empty() {
+        return Err(MergeFilesError::NoMaps);
+    }
+    let n = request.inputs.len();
+    let mut known = vec![None; n];
+    for (index, t) in &request.known {
+        let slot = known
+            .get_mut(*index)
+            .ok_or(MergeFilesError::KnownPoseIndex {
+                index: *index,
+                count: n,
+            })?;
+        *slot = Some(*t);
+    }
+    let grids = request
+        .inputs
+        .iter()
+        .map(|p| mapfile::load_map(p, &request.load).map(|m| m.grid))
+        .collect::<Result<Vec<_>, _>>()?;
+
+    let started = Instant::now();
+    let refs: Vec<&engine::OccupancyGrid> = grids.iter().collect();
+    let res = merge::finest_resolution(&refs).ok_or(MergeFilesError::NoMaps)?;
+    let prepared = prepare_all(&grids, res, &request.options)?;
+    let prepared_refs: Vec<&PreparedMap> = prepared.iter().collect();
+    let estimate = merge::estimate(&prepared_refs, &known, &[], &request.options)?;
+    let merged = merge::compose_placed(&refs, &estimate.placements, &request.options)?;
+    let elapsed_ms = started.elapsed().as_secs_f64() * 1e3;
+
+    for (i, p) in estimate.placements.iter().enumerate() {
+        match p.map0_from_map {
+            Some(t) => {
+                let (x, y, th) = xytheta(&t);
+                tracing::info!(
+                    map = i,
+                    x,
+                    y,
+                    theta = th,
+                    confidence = p.confidence,
+                    "placed"
+                );
+            }
+            None => tracing::info!(map = i, "not merged: no verified link to map 0"),
+        }
+    }
+    let report = report_of(&request.inputs, &estimate.placements, elapsed_ms);
+    if let Some(out) = &request.output {
+        let saved = mapfile::save_map(&merged, out, &SaveOptions::default())?;
+        tracing::info!(yaml = %saved.yaml.display(), "merged map written");
+    }
+    if let Some(path) = &request.report {
+        write_report(path, &report)?;
+    }
+    Ok(report)
+}
+
+/// Prepares every map (features and fields) at resolution `res`, one thread per map.
+fn prepare_all(
+    grids: &[engine::OccupancyGrid],
+    res: f64,
+    options: &MergeOptions,
+) -> Result<Vec<PreparedMap>, MergeError> {
+    let prepare = |g: &engine::OccupancyGrid| {
+        PreparedMap::new(merge::at_resolution(g, res), &options.align).map_err(MergeError::from)
+    };
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = grids
+            .iter()
+            .enumerate()
+            .map(|(i, g)| {
+                std::thread::Builder::new()
+                    .name(format!("prepare-{i}"))
+                    .spawn_scoped(scope, move || prepare(g))
+            })
+            .collect();
+        handles
+            .into_iter()
+            .zip(grids)
+            .map(|(h, g)| match h {
+                Ok(h) => h.join().unwrap_or_else(|p| std::panic::resume_unwind(p)),
+                // No thread to be had: do it here.
+                Err(_) => prepare(g),
+            })
+            .collect()
+    })
+}
+
+fn write_report(path: &Path, report: &ReportJson) -> Result<(), MergeFilesError> {
+    let err = |source| MergeFilesError::Report {
+        path: path.to_owned(),
+        source,
+    };
+    let mut text = serde_json::to_string_pretty(report).map_err(|e| err(e.into()))?;
+    text.push('\n');
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(err)?;
+    }
+    atomic_write(path, text.as_bytes()).map_err(err)
+}

@@ -1,0 +1,239 @@
+//! `swarm-agent merge` on cases cut from real maps (fixtures/cases, see its README): placements
+//! within tolerance, rejection of maps that do not overlap, and clear errors on bad input.
+
+// Test helpers outside #[test] functions unwrap too: a broken fixture should fail loudly.
+#![allow(clippy::unwrap_used)]
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn case_dir(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../fixtures/cases")
+        .join(name)
+}
+
+struct Truth {
+    expect: Vec<String>,
+    /// map0_from_mapi as (x, y, theta).
+    map0_from: Vec<(f64, f64, f64)>,
+}
+
+fn truth(dir: &Path) -> Truth {
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("truth.json")).unwrap()).unwrap();
+    let tw: Vec<(f64, f64, f64)> = v["T_world"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| {
+            (
+                t[0].as_f64().unwrap(),
+                t[1].as_f64().unwrap(),
+                t[2].as_f64().unwrap(),
+            )
+        })
+        .collect();
+    let (x0, y0, a0) = tw[0];
+    let map0_from = tw
+        .iter()
+        .map(|&(x, y, a)| {
+            let (dx, dy) = (x - x0, y - y0);
+            let th = (a - a0 + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
+                - std::f64::consts::PI;
+            (
+                a0.cos() * dx + a0.sin() * dy,
+                -a0.sin() * dx + a0.cos() * dy,
+                th,
+            )
+        })
+        .collect();
+    let expect = v["expect"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e.as_str().unwrap().to_owned())
+        .collect();
+    Truth { expect, map0_from }
+}
+
+fn run_merge(dir: &Path, out: &Path) -> serde_json::Value {
+    let n = std::fs::read_dir(dir)
+        .unwrap()
+        .filter(|e| {
+            e.as_ref()
+                .unwrap()
+                .path()
+                .extension()
+                .is_some_and(|x| x == "yaml")
+        })
+        .count();
+    let maps: Vec<PathBuf> = (0..n).map(|i| dir.join(format!("map_{i}.yaml"))).collect();
+    let report = out.join("report.json");
+    let status = Command::new(env!("CARGO_BIN_EXE_swarm-agent"))
+        .arg("merge")
+        .arg("--report")
+        .arg(&report)
+        .arg("--output")
+        .arg(out.join("merged.pgm"))
+        .args(&maps)
+        .status()
+        .unwrap();
+    assert!(status.success(), "merge failed on {}", dir.display());
+    serde_json::from_str(&std::fs::read_to_string(report).unwrap()).unwrap()
+}
+
+/// Checks every map of a case: `must` placed within a cell and half a degree, `must_not` not.
+fn check_case(name: &str) {
+    let dir = case_dir(name);
+    let tmp = tempfile::tempdir().unwrap();
+    let report = run_merge(&dir, tmp.path());
+    let truth = truth(&dir);
+    let maps = report["maps"].as_array().unwrap();
+    assert_eq!(maps.len(), truth.expect.len());
+    assert!(report["elapsed_ms"].as_f64().unwrap() > 0.0);
+    for (i, m) in maps.iter().enumerate().skip(1) {
+        let merged = m["merged"].as_bool().unwrap();
+        match truth.expect[i].as_str() {
+            "must" => {
+                assert!(merged, "{name}: map {i} not merged: {m}");
+                let t = &m["transform"];
+                let (x, y, th) = (
+                    t["x"].as_f64().unwrap(),
+                    t["y"].as_f64().unwrap(),
+                    t["theta"].as_f64().unwrap(),
+                );
+                let (tx, ty, tth) = truth.map0_from[i];
+                let dth = (th - tth + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
+                    - std::f64::consts::PI;
+                assert!(
+                    dth.abs() < 0.5f64.to_radians(),
+                    "{name}: map {i} rotation off by {dth} rad"
+                );
+                // Translations compared at map i's origin; the rotation check bounds the rest.
+                let err_m = ((x - tx).powi(2) + (y - ty).powi(2)).sqrt();
+                assert!(err_m < 0.05, "{name}: map {i} off by {err_m} m");
+                let c = m["confidence"].as_f64().unwrap();
+                assert!(c > 0.0 && c <= 1.0, "{name}: confidence {c}");
+            }
+            "must_not" => {
+                assert!(!merged, "{name}: map {i} is a false merge: {m}");
+                assert!(m["transform"].is_null());
+            }
+            _ => {}
+        }
+    }
+    // The merged map exists, is in map 0's frame and holds map 0's walls.
+    let merged = agent::mapfile::load_map(&tmp.path().join("merged.yaml"), &Default::default())
+        .unwrap()
+        .grid;
+    let map0 = agent::mapfile::load_map(&dir.join("map_0.yaml"), &Default::default())
+        .unwrap()
+        .grid;
+    let g = map0.geometry();
+    let w = g.width() as usize;
+    let walls: Vec<_> = map0
+        .cells()
+        .iter()
+        .enumerate()
+        .filter(|(_, v)| **v == 100)
+        .map(|(i, _)| g.cell_centre_m((i % w) as i64, (i / w) as i64))
+        .collect();
+    let kept = walls
+        .iter()
+        .filter(|p| merged.value_at(**p) == Some(100))
+        .count();
+    assert!(
+        kept as f64 > 0.97 * walls.len() as f64,
+        "{name}: merged map keeps {kept} of {} walls of map 0",
+        walls.len()
+    );
+}
+
+#[test]
+fn places_a_pair_of_freiburg_submaps() {
+    check_case("pair_freiburg");
+}
+
+#[test]
+fn places_a_pair_of_fhw_submaps() {
+    check_case("pair_fhw");
+}
+
+#[test]
+fn places_a_pair_in_one_lab_room() {
+    check_case("pair_hbrs");
+}
+
+#[test]
+fn swarm_places_overlapping_and_refuses_a_stranger() {
+    check_case("swarm_freiburg");
+}
+
+#[test]
+fn refuses_to_merge_maps_that_do_not_overlap() {
+    check_case("neg_freiburg");
+}
+
+#[test]
+fn same_input_same_report() {
+    let dir = case_dir("pair_freiburg");
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let (mut ra, mut rb) = (run_merge(&dir, a.path()), run_merge(&dir, b.path()));
+    ra["elapsed_ms"] = 0.into();
+    rb["elapsed_ms"] = 0.into();
+    assert_eq!(ra, rb);
+}
+
+#[test]
+fn unreadable_input_is_a_clear_error() {
+    let tmp = tempfile::tempdir().unwrap();
+    let bad = tmp.path().join("bad.yaml");
+    std::fs::write(
+        &bad,
+        "image: missing.pgm\nresolution: 0.05\norigin: [0, 0, 0]\n",
+    )
+    .unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_swarm-agent"))
+        .arg("merge")
+        .arg(case_dir("pair_freiburg").join("map_0.yaml"))
+        .arg(&bad)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("missing.pgm") && err.contains("No such file"),
+        "{err}"
+    );
+    let out = Command::new(env!("CARGO_BIN_EXE_swarm-agent"))
+        .args(["merge", "--known-pose", "5=1,2,3"])
+        .arg(case_dir("pair_freiburg").join("map_0.yaml"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--known-pose 5"));
+}
+
+#[test]
+fn a_known_pose_is_a_prior_not_the_truth() {
+    // A wrong known pose must not drag map 1 away from where the walls say it is.
+    let dir = case_dir("pair_freiburg");
+    let tmp = tempfile::tempdir().unwrap();
+    let report = tmp.path().join("r.json");
+    let status = Command::new(env!("CARGO_BIN_EXE_swarm-agent"))
+        .args(["merge", "--known-pose", "1=3.0,-2.0,0.5", "--report"])
+        .arg(&report)
+        .arg(dir.join("map_0.yaml"))
+        .arg(dir.join("map_1.yaml"))
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(report).unwrap()).unwrap();
+    let t = &r["maps"][1]["transform"];
+    let (tx, ty, _) = truth(&dir).map0_from[1];
+    let err =
+        ((t["x"].as_f64().unwrap() - tx).powi(2) + (t["y"].as_f64().unwrap() - ty).powi(2)).sqrt();
+    assert!(err < 0.05, "placed {err} m from the truth");
+}
