@@ -148,10 +148,19 @@ pub fn merge_files(request: &MergeRequest) -> Result<ReportJson, MergeFilesError
     let refs: Vec<&engine::OccupancyGrid> = grids.iter().collect();
     let res = merge::finest_resolution(&refs).ok_or(MergeFilesError::NoMaps)?;
     let prepared = prepare_all(&grids, res, &request.options)?;
+    let prepared_at = started.elapsed();
     let prepared_refs: Vec<&PreparedMap> = prepared.iter().collect();
     let estimate = merge::estimate(&prepared_refs, &known, &[], &request.options)?;
+    let estimated_at = started.elapsed();
     let merged = merge::compose_placed(&refs, &estimate.placements, &request.options)?;
-    let elapsed_ms = started.elapsed().as_secs_f64() * 1e3;
+    let elapsed = started.elapsed();
+    let elapsed_ms = elapsed.as_secs_f64() * 1e3;
+    tracing::debug!(
+        prepare_ms = prepared_at.as_secs_f64() * 1e3,
+        estimate_ms = (estimated_at - prepared_at).as_secs_f64() * 1e3,
+        compose_ms = (elapsed - estimated_at).as_secs_f64() * 1e3,
+        "merge timing"
+    );
 
     for (i, p) in estimate.placements.iter().enumerate() {
         match p.map0_from_map {

@@ -28,8 +28,12 @@ pub struct AlignOptions {
     pub matching: MatchOptions,
     /// Rigid RANSAC (tolerance in cells).
     pub ransac: RansacOptions,
-    /// Score field shape.
+    /// Score field shape at full resolution (refinement).
     pub field: FieldOptions,
+    /// Score field shape of the coarse search: conflicts weigh more there, because the search
+    /// maximises a sum and would otherwise favour wall-dense wrong placements over small true
+    /// overlaps.
+    pub coarse_field: FieldOptions,
     /// Coarse branch-and-bound search (in coarse cells).
     pub search: SearchOptions,
     /// Wall verification.
@@ -65,16 +69,21 @@ impl Default for AlignOptions {
             matching: MatchOptions::default(),
             ransac: RansacOptions::default(),
             field: FieldOptions::default(),
+            coarse_field: FieldOptions {
+                free_penalty: -200,
+                wall_penalty: -150,
+                ..FieldOptions::default()
+            },
             search: SearchOptions::default(),
             verify: VerifyOptions::default(),
             orientation: OrientationOptions::default(),
             coarse_cell_m: 0.2,
-            coarse_max_points: 700,
-            fine_max_points: 1500,
+            coarse_max_points: 400,
+            fine_max_points: 800,
             min_acceptance: 0.7,
-            min_agree_m: 6.0,
+            min_agree_m: 5.0,
             min_overlap_share: 0.08,
-            max_runner_up_ratio: 0.6,
+            max_runner_up_ratio: 0.8,
             perturbation_m: 1.0,
             perturbation_rad: 0.12,
         }
@@ -109,10 +118,21 @@ impl PreparedMap {
     pub fn new(grid: OccupancyGrid, options: &AlignOptions) -> Result<Self, AlignError> {
         let res = grid.geometry().res_m_per_cell();
         let coarse_factor = (options.coarse_cell_m / res).round().clamp(1.0, 64.0) as u32;
+        let clock = std::time::Instant::now();
         let fine = Fields::new(&grid, &options.field)?;
-        let coarse = Fields::coarsen(&grid, coarse_factor, &options.field)?;
+        let t_fine = clock.elapsed();
+        let coarse = Fields::coarsen(&grid, coarse_factor, &options.coarse_field)?;
+        let t_coarse = clock.elapsed();
         let features = features::extract(&grid, &options.features)?;
+        let t_orb = clock.elapsed();
         let directions = OrientationHistogram::new(&grid)?;
+        tracing::debug!(
+            fields_ms = t_fine.as_secs_f64() * 1e3,
+            coarse_ms = (t_coarse - t_fine).as_secs_f64() * 1e3,
+            orb_ms = (t_orb - t_coarse).as_secs_f64() * 1e3,
+            directions_ms = (clock.elapsed() - t_orb).as_secs_f64() * 1e3,
+            "prepare timing"
+        );
         Ok(Self {
             grid,
             fine,
@@ -297,12 +317,92 @@ fn is_perturbation(x: &Se2, y: &Se2, pivot: Point2<f64>, cells: f64, rad: f64) -
     dth <= rad && d <= cells
 }
 
-/// Aligns B to A. `prior` is a guess of `a_map_from_b_map` (previous round, a peer's link, a
-/// known pose): it is verified like any other candidate, never trusted.
+/// A guess of `a_map_from_b_map` handed to [`align_pair`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum PairPrior {
+    /// An estimate this pair already passed verification with (the previous round's): it is
+    /// refined and re-verified, and the search runs only if it no longer holds.
+    Previous(Se2),
+    /// A guess of unknown quality (a user's known pose, a peer's link): one more candidate,
+    /// checked like the others, never trusted.
+    Guess(Se2),
+}
+
+/// Refinement and verification of candidates at full resolution.
+struct Refiner<'a> {
+    a: &'a PreparedMap,
+    b: &'a PreparedMap,
+    options: &'a AlignOptions,
+    fine_points: Vec<Point2<f64>>,
+    refine_points: Vec<Point2<f64>>,
+    fine_step: f64,
+    angle_steps: i32,
+    window: i32,
+}
+
+impl<'a> Refiner<'a> {
+    fn new(a: &'a PreparedMap, b: &'a PreparedMap, options: &'a AlignOptions) -> Self {
+        let fine_points = subsample(&b.fine.walls, options.fine_max_points);
+        let radius = {
+            let n = fine_points.len().max(1) as f64;
+            let c = fine_points.iter().map(|p| p.coords).sum::<Vector2<f64>>() / n;
+            fine_points
+                .iter()
+                .map(|p| (p.coords - c).norm())
+                .fold(1.0f64, f64::max)
+        };
+        let factor = f64::from(a.coarse_factor);
+        let fine_step = (1.0 / radius).clamp(1e-4, 0.05);
+        let coarse_step = (1.0 / (radius / factor)).clamp(1e-3, 0.2);
+        Self {
+            a,
+            b,
+            options,
+            refine_points: subsample(&fine_points, 300),
+            fine_points,
+            fine_step,
+            // The coarse search is good to a coarse cell and a coarse angle step.
+            angle_steps: ((coarse_step / fine_step).ceil() as i32).clamp(1, 12),
+            window: a.coarse_factor as i32 + 1,
+        }
+    }
+
+    /// Refines a candidate (cells of B into cells of A) and measures it.
+    fn refine_and_verify(&self, c: &Se2) -> (Se2, Agreement, f64) {
+        let field = &self.a.fine.score;
+        let near = refine(
+            field,
+            &self.refine_points,
+            c,
+            self.window,
+            self.angle_steps,
+            self.fine_step,
+        );
+        let t = refine(field, &self.fine_points, &near, 1, 1, self.fine_step * 0.5);
+        let agr = verify::agreement(&self.a.fine, &self.b.fine, &t, &self.options.verify);
+        let rank = agr.rank(&self.options.verify);
+        (t, agr, rank)
+    }
+}
+
+/// The checks a placement must pass on its own, whatever its rivals.
+fn absolute_verdict(agr: &Agreement, res: f64, options: &AlignOptions) -> Result<(), Rejection> {
+    if agr.acceptance() < options.min_acceptance {
+        Err(Rejection::LowAcceptance)
+    } else if (agr.agree as f64) * res < options.min_agree_m
+        || agr.overlap_share() < options.min_overlap_share
+    {
+        Err(Rejection::SmallOverlap)
+    } else {
+        Ok(())
+    }
+}
+
+/// Aligns B to A, optionally starting from a prior (see [`PairPrior`]).
 pub fn align_pair(
     a: &PreparedMap,
     b: &PreparedMap,
-    prior: Option<&Se2>,
+    prior: Option<&PairPrior>,
     options: &AlignOptions,
 ) -> Result<PairAlignment, AlignError> {
     let res = a.grid.geometry().res_m_per_cell();
@@ -310,34 +410,65 @@ pub fn align_pair(
     if (res - res_b).abs() > 1e-9 * res {
         return Err(AlignError::ResolutionMismatch(res, res_b));
     }
+    let keypoints = (a.features.len(), b.features.len());
+    let refiner = Refiner::new(a, b, options);
+    let nothing = |matches, orb_inliers| PairAlignment {
+        verdict: Err(Rejection::NoCandidate),
+        a_map_from_b_map: None,
+        agreement: Agreement::default(),
+        runner_up_ratio: 0.0,
+        confidence: 0.0,
+        keypoints,
+        matches,
+        orb_inliers,
+        candidates: 0,
+    };
+    if b.fine.walls.is_empty() || a.fine.walls.is_empty() {
+        return Ok(nothing(0, 0));
+    }
+
+    // Re-verify last round's estimate: if it still holds, there is nothing to search for.
+    if let Some(PairPrior::Previous(p)) = prior {
+        let (t, agr, _) = refiner.refine_and_verify(&cells_from_map(&a.grid, &b.grid, p, res));
+        if absolute_verdict(&agr, res, options).is_ok() {
+            return Ok(PairAlignment {
+                verdict: Ok(()),
+                a_map_from_b_map: Some(map_from_cells(&a.grid, &b.grid, &t, res)),
+                agreement: agr,
+                runner_up_ratio: 0.0,
+                confidence: agr.acceptance(),
+                keypoints,
+                matches: 0,
+                orb_inliers: 0,
+                candidates: 1,
+            });
+        }
+    }
     let mut candidates: Vec<Se2> = Vec::new();
+    if let Some(PairPrior::Previous(p) | PairPrior::Guess(p)) = prior {
+        candidates.push(cells_from_map(&a.grid, &b.grid, p, res));
+    }
 
     // ORB matches under rigid RANSAC, in fine cells.
+    let clock = std::time::Instant::now();
     let matches = matching::match_features(&a.features, &b.features, &options.matching);
+    let keypoint = |k: &features::Keypoint| Point2::new(f64::from(k.x_cells), f64::from(k.y_cells));
     let src: Vec<Point2<f64>> = matches
         .iter()
-        .map(|m| {
-            let k = b.features.keypoints[m.b];
-            Point2::new(f64::from(k.x_cells), f64::from(k.y_cells))
-        })
+        .map(|m| keypoint(&b.features.keypoints[m.b]))
         .collect();
     let dst: Vec<Point2<f64>> = matches
         .iter()
-        .map(|m| {
-            let k = a.features.keypoints[m.a];
-            Point2::new(f64::from(k.x_cells), f64::from(k.y_cells))
-        })
+        .map(|m| keypoint(&a.features.keypoints[m.a]))
         .collect();
-    let clock = std::time::Instant::now();
     let fits = ransac::ransac_rigid(&src, &dst, &options.ransac);
     let orb_inliers = fits.first().map_or(0, |f| f.inliers.len());
     candidates.extend(fits.iter().map(|f| f.target_from_source));
+    let t_orb = clock.elapsed();
 
     // The exhaustive coarse search, in coarse cells, scaled to fine cells.
-    let coarse_points = subsample(&b.coarse.walls, options.coarse_max_points);
-    let t_orb = clock.elapsed();
     let windows = orientation::rotation_windows(&a.directions, &b.directions, &options.orientation);
-    tracing::debug!(?windows, "rotation windows");
+    let coarse_points = subsample(&b.coarse.walls, options.coarse_max_points);
     let coarse_free = subsample(&b.coarse.free_interior, options.coarse_max_points / 2);
     let layers = [
         Layer {
@@ -353,70 +484,50 @@ pub fn align_pair(
     let t_search = clock.elapsed();
     let factor = f64::from(a.coarse_factor);
     candidates.extend(hits.iter().map(|h| hit_to_se2(h, factor)));
-
-    if let Some(p) = prior {
-        candidates.push(cells_from_map(&a.grid, &b.grid, p, res));
-    }
-
-    let keypoints = (a.features.len(), b.features.len());
-    if candidates.is_empty() || b.fine.walls.is_empty() || a.fine.walls.is_empty() {
-        return Ok(PairAlignment {
-            verdict: Err(Rejection::NoCandidate),
-            a_map_from_b_map: None,
-            agreement: Agreement::default(),
-            runner_up_ratio: 0.0,
-            confidence: 0.0,
-            keypoints,
-            matches: matches.len(),
-            orb_inliers,
-            candidates: 0,
-        });
+    if candidates.is_empty() {
+        return Ok(nothing(matches.len(), orb_inliers));
     }
 
     // Refine every candidate at full resolution and verify it.
-    let fine_points = subsample(&b.fine.walls, options.fine_max_points);
-    let radius = {
-        let n = fine_points.len().max(1) as f64;
-        let c = fine_points.iter().map(|p| p.coords).sum::<Vector2<f64>>() / n;
-        fine_points
+    let threads = options.search.threads.clamp(1, candidates.len());
+    let mut verified: Vec<(Se2, Agreement, f64)> = if threads > 1 {
+        let chunk = candidates.len().div_ceil(threads);
+        std::thread::scope(|scope| {
+            let handles: Vec<_> = candidates
+                .chunks(chunk)
+                .map(|part| {
+                    let refiner = &refiner;
+                    scope.spawn(move || {
+                        part.iter()
+                            .map(|c| refiner.refine_and_verify(c))
+                            .collect::<Vec<_>>()
+                    })
+                })
+                .collect();
+            handles
+                .into_iter()
+                .zip(candidates.chunks(chunk))
+                .flat_map(|(h, part)| {
+                    h.join().unwrap_or_else(|_| {
+                        part.iter().map(|c| refiner.refine_and_verify(c)).collect()
+                    })
+                })
+                .collect()
+        })
+    } else {
+        candidates
             .iter()
-            .map(|p| (p.coords - c).norm())
-            .fold(1.0f64, f64::max)
+            .map(|c| refiner.refine_and_verify(c))
+            .collect()
     };
-    let fine_step = (1.0 / radius).clamp(1e-4, 0.05);
-    let coarse_step = (1.0 / (radius / factor)).clamp(1e-3, 0.2);
-    let angle_steps = ((coarse_step / fine_step).ceil() as i32).clamp(1, 12);
-    let window = a.coarse_factor as i32 + 1;
-    let refine_points = subsample(&fine_points, 600);
-    let mut verified: Vec<(Se2, Agreement, f64)> = Vec::new();
-    for c in &candidates {
-        let coarse_refined = refine(
-            &a.fine.score,
-            &refine_points,
-            c,
-            window,
-            angle_steps,
-            fine_step,
-        );
-        let t = refine(
-            &a.fine.score,
-            &fine_points,
-            &coarse_refined,
-            1,
-            1,
-            fine_step * 0.5,
-        );
-        let agr = verify::agreement(&a.fine, &b.fine, &t, &options.verify);
-        let rank = agr.rank(&options.verify);
-        verified.push((t, agr, rank));
-    }
     tracing::debug!(
+        rotation_windows = windows.as_ref().map_or(0, Vec::len),
         orb_ms = t_orb.as_secs_f64() * 1e3,
         search_ms = (t_search - t_orb).as_secs_f64() * 1e3,
         refine_ms = (clock.elapsed() - t_search).as_secs_f64() * 1e3,
         "pair timing"
     );
-    // Best rank first; ties keep candidate order (deterministic).
+    // Best rank first; the sort is stable, so ties keep candidate order (deterministic).
     verified.sort_by(|x, y| y.2.total_cmp(&x.2));
     let (best, agr, best_rank) = verified[0];
     let pivot = Point2::from(
@@ -425,7 +536,7 @@ pub fn align_pair(
     let runner_up = verified
         .iter()
         .skip(1)
-        .filter(|(t, _, _)| {
+        .find(|(t, _, _)| {
             !is_perturbation(
                 t,
                 &best,
@@ -434,27 +545,20 @@ pub fn align_pair(
                 options.perturbation_rad,
             )
         })
-        .map(|(_, _, r)| *r)
-        .next()
-        .unwrap_or(0.0);
+        .map_or(0.0, |(_, _, r)| *r);
     let runner_up_ratio = if best_rank > 0.0 {
         (runner_up.max(0.0) / best_rank).min(1.0)
     } else {
         1.0
     };
-    let acceptance = agr.acceptance();
-    let verdict = if acceptance < options.min_acceptance {
-        Err(Rejection::LowAcceptance)
-    } else if (agr.agree as f64) * res < options.min_agree_m
-        || agr.overlap_share() < options.min_overlap_share
-    {
-        Err(Rejection::SmallOverlap)
-    } else if runner_up_ratio > options.max_runner_up_ratio {
-        Err(Rejection::Ambiguous)
-    } else {
-        Ok(())
-    };
-    let confidence = (acceptance * (1.0 - runner_up_ratio)).clamp(0.0, 1.0);
+    let verdict = absolute_verdict(&agr, res, options).and(
+        if runner_up_ratio > options.max_runner_up_ratio {
+            Err(Rejection::Ambiguous)
+        } else {
+            Ok(())
+        },
+    );
+    let confidence = (agr.acceptance() * (1.0 - runner_up_ratio)).clamp(0.0, 1.0);
     Ok(PairAlignment {
         verdict,
         a_map_from_b_map: Some(map_from_cells(&a.grid, &b.grid, &best, res)),

@@ -46,10 +46,14 @@ impl ScoreField {
     /// Score of a cell; zero (nothing known) outside.
     #[inline]
     pub fn get(&self, c: i32, r: i32) -> i16 {
-        if c < 0 || r < 0 || c >= self.width || r >= self.height {
+        // One unsigned comparison per axis also rejects negatives.
+        if c as u32 >= self.width as u32 || r as u32 >= self.height as u32 {
             0
         } else {
-            self.scores[(r * self.width + c) as usize]
+            self.scores
+                .get(r as usize * self.width as usize + c as usize)
+                .copied()
+                .unwrap_or(0)
         }
     }
 
@@ -81,11 +85,15 @@ struct PaddedGrid {
 impl PaddedGrid {
     #[inline]
     fn get(&self, c: i32, r: i32) -> i16 {
-        let (x, y) = (c + self.pad, r + self.pad);
-        if x < 0 || y < 0 || x >= self.stride || y >= self.rows {
+        // One unsigned comparison per axis also rejects negatives.
+        let (x, y) = ((c + self.pad) as u32, (r + self.pad) as u32);
+        if x >= self.stride as u32 || y >= self.rows as u32 {
             0
         } else {
-            self.values[(y * self.stride + x) as usize]
+            self.values
+                .get(y as usize * self.stride as usize + x as usize)
+                .copied()
+                .unwrap_or(0)
         }
     }
 }
@@ -144,8 +152,10 @@ pub struct SearchOptions {
     pub suppress_rad: f64,
     /// Hits scoring below this share of the best possible (every point on a wall) are not kept.
     pub min_score_share: f64,
-    /// Limit on nodes expanded, so a pathological input cannot run away.
+    /// Limit on nodes expanded per part, so a pathological input cannot run away.
     pub max_expansions: usize,
+    /// Threads to search with (the result is the same for any number).
+    pub threads: usize,
 }
 
 impl Default for SearchOptions {
@@ -158,6 +168,7 @@ impl Default for SearchOptions {
             suppress_rad: 0.09,
             min_score_share: 0.05,
             max_expansions: 400_000,
+            threads: 2,
         }
     }
 }
@@ -284,11 +295,20 @@ pub fn search(
         })
         .collect();
 
+    // A layer whose field is never positive adds at most zero to a bound; above the leaves'
+    // parent level its maxima are almost always zero, so skipping it there keeps the bound valid
+    // and saves the lookups.
+    let never_positive: Vec<bool> = layers
+        .iter()
+        .map(|l| l.field.scores.iter().all(|&v| v <= 0))
+        .collect();
     let score = |depth: u32, angle: usize, x: i32, y: i32| -> i64 {
         pyramids
             .iter()
             .zip(&offsets[angle])
-            .map(|(pyr, offs)| {
+            .zip(&never_positive)
+            .filter(|(_, skip)| depth <= 1 || !**skip)
+            .map(|((pyr, offs), _)| {
                 let level = &pyr.levels[depth as usize];
                 offs.iter()
                     .map(|&(ox, oy)| i64::from(level.get(ox + x, oy + y)))
@@ -304,95 +324,138 @@ pub fn search(
     let max_cell = i64::from(field.scores.iter().copied().max().unwrap_or(0).max(1));
     let min_score = (options.min_score_share * n * max_cell as f64) as i64;
 
-    let mut heap = BinaryHeap::new();
-    for a in 0..angles.len() {
-        let mut y = y_lo;
-        while y < y_hi {
-            let mut x = x_lo;
-            while x < x_hi {
-                let bound = score(top, a, x, y);
+    let to_hit = |node: &Node| -> Hit {
+        let theta = angles[node.angle];
+        // Raw points: q = R·(p - pivot) + t  =  R·p + (t - R·pivot).
+        let (s, c) = theta.sin_cos();
+        let rp = (c * pivot.x - s * pivot.y, s * pivot.x + c * pivot.y);
+        Hit {
+            theta,
+            x: f64::from(node.x) - rp.0,
+            y: f64::from(node.y) - rp.1,
+            score: node.bound,
+        }
+    };
+    let near = |h: &Hit, other: &Hit| -> bool {
+        let dth = crate::geometry::wrap_angle(h.theta - other.theta).abs();
+        // Compare where the pivot lands, which is what a perturbation moves little.
+        let land = |t: &Hit| {
+            let (s, c) = t.theta.sin_cos();
+            (
+                c * pivot.x - s * pivot.y + t.x,
+                s * pivot.x + c * pivot.y + t.y,
+            )
+        };
+        let (p, q) = (land(h), land(other));
+        let d = ((p.0 - q.0).powi(2) + (p.1 - q.1).powi(2)).sqrt();
+        dth <= options.suppress_rad && d <= options.suppress_cells
+    };
+
+    // Best-first branch and bound over the given angles; hits come out best first.
+    let run = |subset: &[usize]| -> (Vec<Hit>, usize) {
+        let mut heap = BinaryHeap::new();
+        for &a in subset {
+            let mut y = y_lo;
+            while y < y_hi {
+                let mut x = x_lo;
+                while x < x_hi {
+                    let bound = score(top, a, x, y);
+                    if bound >= min_score {
+                        heap.push(Node {
+                            bound,
+                            depth: top,
+                            angle: a,
+                            x,
+                            y,
+                        });
+                    }
+                    x += block;
+                }
+                y += block;
+            }
+        }
+        let mut hits: Vec<Hit> = Vec::new();
+        let mut expansions = 0usize;
+        while let Some(node) = heap.pop() {
+            if hits.len() >= options.max_hits || expansions >= options.max_expansions {
+                break;
+            }
+            if node.depth == 0 {
+                let hit = to_hit(&node);
+                if !hits.iter().any(|h| near(h, &hit)) {
+                    hits.push(hit);
+                }
+                continue;
+            }
+            expansions += 1;
+            let d = node.depth - 1;
+            let half = 1i32 << d;
+            for (dx, dy) in [(0, 0), (half, 0), (0, half), (half, half)] {
+                let (x, y) = (node.x + dx, node.y + dy);
+                let bound = score(d, node.angle, x, y);
                 if bound >= min_score {
                     heap.push(Node {
                         bound,
-                        depth: top,
-                        angle: a,
+                        depth: d,
+                        angle: node.angle,
                         x,
                         y,
                     });
                 }
-                x += block;
             }
-            y += block;
         }
-    }
+        (hits, expansions)
+    };
 
-    let top_nodes = heap.len();
-    let top_bound = heap.peek().map_or(0, |n| n.bound);
+    // The angles are split into a fixed number of parts searched independently (in parallel
+    // when threads allow), so results do not depend on the machine. Each part's best distinct
+    // hits contain the overall best distinct hits that fall in it.
+    let parts: Vec<Vec<usize>> = (0..SEARCH_PARTS)
+        .map(|k| (k..angles.len()).step_by(SEARCH_PARTS).collect())
+        .collect();
+    let results: Vec<(Vec<Hit>, usize)> = if options.threads > 1 {
+        std::thread::scope(|scope| {
+            let handles: Vec<_> = parts.iter().map(|part| scope.spawn(|| run(part))).collect();
+            handles
+                .into_iter()
+                .zip(&parts)
+                .map(|(h, part)| h.join().unwrap_or_else(|_| run(part)))
+                .collect()
+        })
+    } else {
+        parts.iter().map(|part| run(part)).collect()
+    };
+    let expansions: usize = results.iter().map(|r| r.1).sum();
+    let mut all: Vec<Hit> = results.into_iter().flat_map(|r| r.0).collect();
+    all.sort_by(|a, b| {
+        b.score
+            .cmp(&a.score)
+            .then(a.theta.total_cmp(&b.theta))
+            .then(a.x.total_cmp(&b.x))
+            .then(a.y.total_cmp(&b.y))
+    });
     let mut hits: Vec<Hit> = Vec::new();
-    let mut expansions = 0usize;
-    while let Some(node) = heap.pop() {
-        if hits.len() >= options.max_hits || expansions >= options.max_expansions {
+    for h in all {
+        if hits.len() >= options.max_hits {
             break;
         }
-        if node.depth == 0 {
-            let theta = angles[node.angle];
-            // Raw points: q = R·(p - pivot) + t  =  R·p + (t - R·pivot).
-            let (s, c) = theta.sin_cos();
-            let rp = (c * pivot.x - s * pivot.y, s * pivot.x + c * pivot.y);
-            let hit = Hit {
-                theta,
-                x: f64::from(node.x) - rp.0,
-                y: f64::from(node.y) - rp.1,
-                score: node.bound,
-            };
-            let near = hits.iter().any(|h| {
-                let dth = crate::geometry::wrap_angle(h.theta - hit.theta).abs();
-                // Compare where the pivot lands, which is what a perturbation moves little.
-                let (hs, hc) = h.theta.sin_cos();
-                let hp = (
-                    hc * pivot.x - hs * pivot.y + h.x,
-                    hs * pivot.x + hc * pivot.y + h.y,
-                );
-                let d = ((hp.0 - f64::from(node.x)).powi(2) + (hp.1 - f64::from(node.y)).powi(2))
-                    .sqrt();
-                dth <= options.suppress_rad && d <= options.suppress_cells
-            });
-            if !near {
-                hits.push(hit);
-            }
-            continue;
-        }
-        expansions += 1;
-        let d = node.depth - 1;
-        let half = 1i32 << d;
-        for (dx, dy) in [(0, 0), (half, 0), (0, half), (half, half)] {
-            let (x, y) = (node.x + dx, node.y + dy);
-            let bound = score(d, node.angle, x, y);
-            if bound >= min_score {
-                heap.push(Node {
-                    bound,
-                    depth: d,
-                    angle: node.angle,
-                    x,
-                    y,
-                });
-            }
+        if !hits.iter().any(|k| near(k, &h)) {
+            hits.push(h);
         }
     }
     tracing::debug!(
         angles = angles.len(),
         points = points.len(),
         expansions,
-        top_nodes,
-        top_bound,
         best = hits.first().map_or(0, |h| h.score),
-        last_bound = heap.peek().map_or(0, |n| n.bound),
-        left = heap.len(),
         hits = hits.len(),
         "correlative search"
     );
     hits
 }
+
+/// Parts the angles are split into (see [`search`]).
+const SEARCH_PARTS: usize = 2;
 
 #[cfg(test)]
 mod tests {

@@ -73,7 +73,7 @@ pub struct FeatureOptions {
 impl Default for FeatureOptions {
     fn default() -> Self {
         Self {
-            max_features: 1500,
+            max_features: 800,
             levels: 4,
             scale_factor: 1.3,
             fast_threshold: 12,

@@ -69,14 +69,12 @@ pub struct Fields {
     pub free_interior: Vec<Point2<f64>>,
     /// `wall_penalty` on wall cells, zero elsewhere: what the other map's free space scores.
     pub wall_penalty: ScoreField,
-    /// Direction of each wall cell's normal, radians mod pi (same order as `walls`).
-    pub wall_normals: Vec<f32>,
     /// Centres of known cells, evenly subsampled to at most `MAX_KNOWN_SAMPLES`.
     pub known_samples: Vec<Point2<f64>>,
 }
 
 /// Known cells kept for measuring overlap.
-pub const MAX_KNOWN_SAMPLES: usize = 20_000;
+pub const MAX_KNOWN_SAMPLES: usize = 6_000;
 
 impl Fields {
     /// Builds the fields of a grid.
@@ -117,14 +115,12 @@ impl Fields {
             .collect();
         let w = width as usize;
         let centre = |i: usize| Point2::new((i % w) as f64 + 0.5, (i / w) as f64 + 0.5);
-        let wall_idx: Vec<usize> = kinds
+        let walls = kinds
             .iter()
             .enumerate()
             .filter(|(_, k)| **k == CellKind::Wall)
-            .map(|(i, _)| i)
+            .map(|(i, _)| centre(i))
             .collect();
-        let walls = wall_idx.iter().map(|&i| centre(i)).collect();
-        let wall_normals = wall_normal_angles(width, height, &kinds, &wall_idx)?;
         let free_interior = kinds
             .iter()
             .zip(&wall_distance)
@@ -168,7 +164,6 @@ impl Fields {
             kinds,
             score,
             walls,
-            wall_normals,
             known_samples,
             free_interior,
             wall_penalty,
@@ -225,48 +220,6 @@ impl Fields {
             self.wall_distance[(r * i64::from(self.width) + c) as usize]
         }
     }
-}
-
-/// Normal direction (mod pi) at each wall cell, from the gradient of the blurred wall image.
-fn wall_normal_angles(
-    width: u32,
-    height: u32,
-    kinds: &[CellKind],
-    wall_idx: &[usize],
-) -> Result<Vec<f32>, FeatureError> {
-    if wall_idx.is_empty() {
-        return Ok(Vec::new());
-    }
-    let img: Vec<u8> = kinds
-        .iter()
-        .map(|k| if *k == CellKind::Wall { 255 } else { 0 })
-        .collect();
-    let img = Mat::new_rows_cols_with_data(height as i32, width as i32, &img)?;
-    let mut blurred = Mat::default();
-    imgproc::gaussian_blur(
-        &img,
-        &mut blurred,
-        opencv::core::Size::new(0, 0),
-        2.0,
-        2.0,
-        opencv::core::BORDER_REPLICATE,
-    )?;
-    let (mut gx, mut gy) = (Mat::default(), Mat::default());
-    let depth = opencv::core::CV_32F;
-    let border = opencv::core::BORDER_REPLICATE;
-    imgproc::scharr(&blurred, &mut gx, depth, 1, 0, 1.0, 0.0, border)?;
-    imgproc::scharr(&blurred, &mut gy, depth, 0, 1, 1.0, 0.0, border)?;
-    let (gx, gy) = (gx.data_typed::<f32>()?, gy.data_typed::<f32>()?);
-    Ok(wall_idx
-        .iter()
-        .map(|&i| {
-            let (x, y) = (
-                gx.get(i).copied().unwrap_or(0.0),
-                gy.get(i).copied().unwrap_or(0.0),
-            );
-            y.atan2(x).rem_euclid(std::f32::consts::PI)
-        })
-        .collect())
 }
 
 /// Euclidean distance transform (OpenCV) from every cell to the nearest wall.

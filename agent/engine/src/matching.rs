@@ -31,18 +31,34 @@ impl Default for MatchOptions {
     }
 }
 
-fn hamming(x: &[u8; 32], y: &[u8; 32]) -> u32 {
-    x.iter().zip(y).map(|(a, b)| (a ^ b).count_ones()).sum()
+/// A descriptor as four words, so a distance is four XORs and popcounts.
+fn words(d: &[u8; 32]) -> [u64; 4] {
+    let mut w = [0u64; 4];
+    for (k, chunk) in d.chunks_exact(8).enumerate() {
+        let mut b = [0u8; 8];
+        b.copy_from_slice(chunk);
+        w[k] = u64::from_le_bytes(b);
+    }
+    w
+}
+
+fn hamming(x: &[u64; 4], y: &[u64; 4]) -> u32 {
+    (x[0] ^ y[0]).count_ones()
+        + (x[1] ^ y[1]).count_ones()
+        + (x[2] ^ y[2]).count_ones()
+        + (x[3] ^ y[3]).count_ones()
 }
 
 /// For each feature of `b`, its best and second-best distances into `a`, and the best index.
 fn nearest(from: &FeatureSet, into: &FeatureSet) -> Vec<Option<(usize, u32, u32)>> {
+    let into_words: Vec<[u64; 4]> = into.descriptors.iter().map(words).collect();
     from.descriptors
         .iter()
         .map(|d| {
+            let d = &words(d);
             let mut best = (usize::MAX, u32::MAX);
             let mut second = u32::MAX;
-            for (i, e) in into.descriptors.iter().enumerate() {
+            for (i, e) in into_words.iter().enumerate() {
                 let dist = hamming(d, e);
                 if dist < best.1 {
                     second = best.1;

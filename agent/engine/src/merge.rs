@@ -4,7 +4,7 @@
 //! the finest of the inputs. Map 0 is the reference: every placement is `map0_from_mapi`.
 //! Known poses and the previous round's estimate are priors: they seed and check, never decide.
 
-use crate::align::{self, AlignError, AlignOptions, PairAlignment, PreparedMap};
+use crate::align::{self, AlignError, AlignOptions, PairAlignment, PairPrior, PreparedMap};
 use crate::compose::{self, ComposeError, ComposeInput, ComposeOptions};
 use crate::geometry::Se2;
 use crate::grid::{GridGeometry, OccupancyGrid};
@@ -28,6 +28,8 @@ pub struct MergeOptions {
     pub link_sigma_cells: f64,
     /// Link heading uncertainty (radians).
     pub link_sigma_theta_rad: f64,
+    /// Pairs aligned at once (threads).
+    pub threads: usize,
 }
 
 impl Default for MergeOptions {
@@ -40,6 +42,7 @@ impl Default for MergeOptions {
             prior_sigma_theta_rad: 0.2,
             link_sigma_cells: 1.0,
             link_sigma_theta_rad: 0.01,
+            threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
         }
     }
 }
@@ -131,40 +134,85 @@ pub fn estimate(
     if n == 0 {
         return Err(MergeError::Empty);
     }
-    let guess = |i: usize| -> Option<Se2> {
+    // A pair's prior: last round's estimate if both maps had one (re-verified, not searched),
+    // else what the known poses imply (one more candidate).
+    let pose = |poses: &[Option<Se2>], i: usize| -> Option<Se2> {
         if i == 0 {
-            return Some(Se2::identity());
+            Some(Se2::identity())
+        } else {
+            poses.get(i).copied().flatten()
         }
-        previous
-            .get(i)
-            .copied()
-            .flatten()
-            .or(known.get(i).copied().flatten())
     };
-    let mut pairs = Vec::new();
-    for i in 0..n {
-        for j in i + 1..n {
-            let prior = guess(i).zip(guess(j)).map(|(gi, gj)| gi.inverse() * gj);
-            let alignment = align::align_pair(maps[i], maps[j], prior.as_ref(), &options.align)?;
-            tracing::info!(
-                i,
-                j,
-                keypoints = ?alignment.keypoints,
-                matches = alignment.matches,
-                orb_inliers = alignment.orb_inliers,
-                candidates = alignment.candidates,
-                acceptance = format_args!("{:.3}", alignment.agreement.acceptance()),
-                agree = alignment.agreement.agree,
-                conflict = alignment.agreement.conflict,
-                runner_up = format_args!("{:.3}", alignment.runner_up_ratio),
-                constraint = format_args!("{:.3}", alignment.agreement.constraint()),
-                overlap = format_args!("{:.3}", alignment.agreement.overlap_share()),
-                transform = ?alignment.a_map_from_b_map.map(|t| crate::geometry::xytheta(&t)),
-                verdict = ?alignment.verdict,
-                "pair aligned"
-            );
-            pairs.push(PairReport { i, j, alignment });
+    let pair_prior = |i: usize, j: usize| -> Option<PairPrior> {
+        let between = |poses: &[Option<Se2>]| {
+            pose(poses, i)
+                .zip(pose(poses, j))
+                .map(|(pi, pj)| pi.inverse() * pj)
+        };
+        between(previous)
+            .map(PairPrior::Previous)
+            .or_else(|| between(known).map(PairPrior::Guess))
+    };
+    let jobs: Vec<(usize, usize)> = (0..n)
+        .flat_map(|i| (i + 1..n).map(move |j| (i, j)))
+        .collect();
+    let workers = options.threads.clamp(1, jobs.len().max(1));
+    // Cores not used by parallel pairs go to each pair's search.
+    let mut align_options = options.align;
+    align_options.search.threads = (options.threads / workers).max(1);
+    let align = |&(i, j): &(usize, usize)| -> Result<PairReport, MergeError> {
+        let prior = pair_prior(i, j);
+        let alignment = align::align_pair(maps[i], maps[j], prior.as_ref(), &align_options)?;
+        Ok(PairReport { i, j, alignment })
+    };
+    // Pairs are independent: spread them over the cores, each result in its own slot, so the
+    // outcome does not depend on scheduling.
+    let mut slots: Vec<Option<Result<PairReport, MergeError>>> =
+        (0..jobs.len()).map(|_| None).collect();
+    std::thread::scope(|scope| {
+        let chunks: Vec<_> = slots
+            .chunks_mut(jobs.len().div_ceil(workers).max(1))
+            .zip(jobs.chunks(jobs.len().div_ceil(workers).max(1)))
+            .collect();
+        for (k, (out, todo)) in chunks.into_iter().enumerate() {
+            let run = move || {
+                for (slot, job) in out.iter_mut().zip(todo) {
+                    *slot = Some(align(job));
+                }
+            };
+            if std::thread::Builder::new()
+                .name(format!("align-{k}"))
+                .spawn_scoped(scope, run)
+                .is_err()
+            {
+                tracing::warn!("could not start an alignment thread; pairs left unaligned");
+            }
         }
+    });
+    let mut pairs = Vec::with_capacity(jobs.len());
+    for (slot, &(i, j)) in slots.into_iter().zip(&jobs) {
+        let report = match slot {
+            Some(r) => r?,
+            None => align(&(i, j))?,
+        };
+        let alignment = &report.alignment;
+        tracing::info!(
+            i,
+            j,
+            keypoints = ?alignment.keypoints,
+            matches = alignment.matches,
+            orb_inliers = alignment.orb_inliers,
+            candidates = alignment.candidates,
+            acceptance = format_args!("{:.3}", alignment.agreement.acceptance()),
+            agree = alignment.agreement.agree,
+            conflict = alignment.agreement.conflict,
+            runner_up = format_args!("{:.3}", alignment.runner_up_ratio),
+            overlap = format_args!("{:.3}", alignment.agreement.overlap_share()),
+            transform = ?alignment.a_map_from_b_map.map(|t| crate::geometry::xytheta(&t)),
+            verdict = ?alignment.verdict,
+            "pair aligned"
+        );
+        pairs.push(report);
     }
     let res = maps[0].grid().geometry().res_m_per_cell();
     let accepted: Vec<&PairReport> = pairs.iter().filter(|p| p.alignment.accepted()).collect();

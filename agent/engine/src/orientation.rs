@@ -16,8 +16,9 @@ use std::f64::consts::PI;
 
 /// Bins of the direction histogram over 180 degrees.
 pub const BINS: usize = 180;
-/// Blur before taking gradients, cells.
-const SMOOTH_SIGMA_CELLS: f64 = 2.5;
+/// Window over which gradients are averaged into one direction, in cells of the half-resolution
+/// image (so about 5 cells of the grid).
+const TENSOR_SIGMA_CELLS: f64 = 2.5;
 
 /// Wall directions of a grid, mod 180 degrees, smoothed.
 #[derive(Clone, Debug, PartialEq)]
@@ -43,7 +44,7 @@ impl Default for OrientationOptions {
         Self {
             peak_share: 0.5,
             max_peaks: 4,
-            window_rad: 5.0f64.to_radians(),
+            window_rad: 3.5f64.to_radians(),
             min_weight: 2_000.0,
         }
     }
@@ -57,47 +58,65 @@ impl OrientationHistogram {
             return Ok(Self { bins });
         }
         // Walls of a map turned by an arbitrary angle are staircases of cells whose local edges
-        // point along the grid axes and diagonals; blurring over a few cells recovers the wall's
-        // own direction.
-        let walls = feature_image(grid, &FeatureOptions::default())?;
+        // point along the grid axes and diagonals. The structure tensor, averaged over a window
+        // longer than a stair, recovers each wall's own direction.
+        let full = feature_image(grid, &FeatureOptions::default())?;
+        // Half resolution is plenty for directions and a quarter of the work.
+        let mut walls = Mat::default();
+        imgproc::resize(
+            &full,
+            &mut walls,
+            core::Size::new(0, 0),
+            0.5,
+            0.5,
+            imgproc::INTER_AREA,
+        )?;
+        let (rows, cols) = (walls.rows(), walls.cols());
         let mut img = Mat::default();
         imgproc::gaussian_blur(
             &walls,
             &mut img,
             core::Size::new(0, 0),
-            SMOOTH_SIGMA_CELLS,
-            SMOOTH_SIGMA_CELLS,
+            1.0,
+            1.0,
             core::BORDER_REPLICATE,
         )?;
         let (mut gx, mut gy) = (Mat::default(), Mat::default());
-        imgproc::scharr(
-            &img,
-            &mut gx,
-            core::CV_32F,
-            1,
-            0,
-            1.0,
-            0.0,
-            core::BORDER_REPLICATE,
-        )?;
-        imgproc::scharr(
-            &img,
-            &mut gy,
-            core::CV_32F,
-            0,
-            1,
-            1.0,
-            0.0,
-            core::BORDER_REPLICATE,
-        )?;
-        let (gx, gy) = (gx.data_typed::<f32>()?, gy.data_typed::<f32>()?);
-        for (&x, &y) in gx.iter().zip(gy) {
-            let m = f64::from(x).hypot(f64::from(y));
-            if m < 1.0 {
+        let (depth, border) = (core::CV_32F, core::BORDER_REPLICATE);
+        imgproc::scharr(&img, &mut gx, depth, 1, 0, 1.0, 0.0, border)?;
+        imgproc::scharr(&img, &mut gy, depth, 0, 1, 1.0, 0.0, border)?;
+        let (gxs, gys) = (gx.data_typed::<f32>()?, gy.data_typed::<f32>()?);
+        let products = |f: &dyn Fn(f32, f32) -> f32| -> Result<Mat, FeatureError> {
+            let v: Vec<f32> = gxs.iter().zip(gys).map(|(&x, &y)| f(x, y)).collect();
+            let m = Mat::new_rows_cols_with_data(rows, cols, &v)?;
+            let mut out = Mat::default();
+            imgproc::gaussian_blur(
+                &m,
+                &mut out,
+                core::Size::new(0, 0),
+                TENSOR_SIGMA_CELLS,
+                TENSOR_SIGMA_CELLS,
+                border,
+            )?;
+            Ok(out)
+        };
+        let jxx = products(&|x, _| x * x)?;
+        let jyy = products(&|_, y| y * y)?;
+        let jxy = products(&|x, y| x * y)?;
+        let (jxx, jyy, jxy) = (
+            jxx.data_typed::<f32>()?,
+            jyy.data_typed::<f32>()?,
+            jxy.data_typed::<f32>()?,
+        );
+        let wall_px = walls.data_typed::<u8>()?;
+        for (i, &w) in wall_px.iter().enumerate() {
+            if w < 64 {
                 continue;
             }
-            // Direction of the gradient mod 180 degrees (a wall's two faces point opposite ways).
-            let a = f64::from(y).atan2(f64::from(x)).rem_euclid(PI);
+            let (xx, yy, xy) = (f64::from(jxx[i]), f64::from(jyy[i]), f64::from(jxy[i]));
+            // Dominant gradient direction and how much stronger it is than the other (λ1 - λ2).
+            let a = (0.5 * (2.0 * xy).atan2(xx - yy)).rem_euclid(PI);
+            let m = (xx - yy).hypot(2.0 * xy).sqrt();
             let b = ((a / PI * BINS as f64) as usize).min(BINS - 1);
             bins[b] += m;
         }

@@ -29,7 +29,7 @@ impl Default for VerifyOptions {
             agree_cells: 1.5,
             conflict_cells: 2.5,
             conflict_weight: 2.0,
-            max_points: 20_000,
+            max_points: 6_000,
         }
     }
 }
@@ -53,8 +53,6 @@ pub struct Agreement {
     pub known_overlap_source: f64,
     /// Share of the target's known cells landing on the source's known cells.
     pub known_overlap_target: f64,
-    /// Sum of `(cos 2φ, sin 2φ)` of agreeing walls' normals, in the target frame.
-    pub normal_sum: (f64, f64),
 }
 
 impl Agreement {
@@ -66,16 +64,6 @@ impl Agreement {
         } else {
             self.agree as f64 / d as f64
         }
-    }
-
-    /// How much the agreeing walls pin down both directions of translation: 0 when they are all
-    /// parallel (a corridor: it could slide along), 1 when their directions are spread evenly.
-    pub fn constraint(&self) -> f64 {
-        if self.agree == 0 {
-            return 0.0;
-        }
-        let r = self.normal_sum.0.hypot(self.normal_sum.1) / self.agree as f64;
-        (1.0 - r).clamp(0.0, 1.0)
     }
 
     /// Overlap relative to the smaller map: the larger of the two known-cell overlap shares.
@@ -94,7 +82,6 @@ struct Tally {
     conflict: usize,
     overlap: usize,
     checked: usize,
-    normals: (f64, f64),
 }
 
 fn count(
@@ -108,12 +95,10 @@ fn count(
         conflict: 0,
         overlap: 0,
         checked: 0,
-        normals: (0.0, 0.0),
     };
     let walls = &from.walls;
-    let turn = onto_from_walls.rotation.angle();
     let stride = walls.len().div_ceil(options.max_points.max(1)).max(1);
-    for (k, p) in walls.iter().enumerate().step_by(stride) {
+    for p in walls.iter().step_by(stride) {
         let q = onto_from_walls * p;
         let (c, r) = (q.x.floor() as i64, q.y.floor() as i64);
         out.checked += 1;
@@ -125,9 +110,6 @@ fn count(
         let d = onto.distance(c, r);
         if d <= options.agree_cells {
             out.agree += 1;
-            let phi = 2.0 * (f64::from(from.wall_normals.get(k).copied().unwrap_or(0.0)) + turn);
-            out.normals.0 += phi.cos();
-            out.normals.1 += phi.sin();
         } else if kind == CellKind::Free && d > options.conflict_cells {
             out.conflict += 1;
         }
@@ -159,14 +141,7 @@ pub fn agreement(
 ) -> Agreement {
     let b_from_a = a_from_b.inverse();
     let ab = count(b, a, a_from_b, options);
-    let mut ba = count(a, b, &b_from_a, options);
-    // A's normals went through b_from_a; bring them back into A's frame.
-    let back = -2.0 * b_from_a.rotation.angle();
-    let (s, c) = back.sin_cos();
-    ba.normals = (
-        c * ba.normals.0 - s * ba.normals.1,
-        s * ba.normals.0 + c * ba.normals.1,
-    );
+    let ba = count(a, b, &b_from_a, options);
     Agreement {
         agree: ab.agree + ba.agree,
         conflict: ab.conflict + ba.conflict,
@@ -176,7 +151,6 @@ pub fn agreement(
         checked_target: ba.checked,
         known_overlap_source: known_overlap(b, a, a_from_b),
         known_overlap_target: known_overlap(a, b, &b_from_a),
-        normal_sum: (ab.normals.0 + ba.normals.0, ab.normals.1 + ba.normals.1),
     }
 }
 

@@ -164,8 +164,30 @@ fn a_good_prior_is_kept_and_a_wrong_one_is_not_trusted() {
     let pa = PreparedMap::new(a, &opts).unwrap();
     let pb = PreparedMap::new(b.clone(), &opts).unwrap();
     let wrong = se2(5.0, -3.0, 0.2);
-    let r = align_pair(&pa, &pb, Some(&wrong), &opts).unwrap();
+    let r = align_pair(&pa, &pb, Some(&PairPrior::Guess(wrong)), &opts).unwrap();
     assert!(r.accepted(), "{r:?}");
+    check_placed(&r.a_map_from_b_map.unwrap(), &wb, &b);
+    // A wrong previous estimate no longer verifies, so the search runs and finds the truth.
+    let r = align_pair(&pa, &pb, Some(&PairPrior::Previous(wrong)), &opts).unwrap();
+    assert!(r.candidates > 1, "{r:?}");
+    assert!(r.accepted(), "{r:?}");
+    check_placed(&r.a_map_from_b_map.unwrap(), &wb, &b);
+}
+
+#[test]
+fn a_previous_estimate_is_reverified_without_searching() {
+    let world = floor(600, 420, 21);
+    let opts = AlignOptions::default();
+    let wb = se2(1.5, -0.5, -2.0);
+    let a = piece(&world, rect(0, 0, 400, 320), &se2(0.0, 0.0, 0.0), 1);
+    let b = piece(&world, rect(150, 80, 420, 320), &wb, 2);
+    let pa = PreparedMap::new(a, &opts).unwrap();
+    let pb = PreparedMap::new(b.clone(), &opts).unwrap();
+    // Last round's estimate, a little off: refined back onto the walls from it alone.
+    let nudged = se2(0.08, -0.05, 0.01) * wb;
+    let r = align_pair(&pa, &pb, Some(&PairPrior::Previous(nudged)), &opts).unwrap();
+    assert!(r.accepted(), "{r:?}");
+    assert_eq!(r.candidates, 1, "searched although the prior held");
     check_placed(&r.a_map_from_b_map.unwrap(), &wb, &b);
 }
 
