@@ -529,25 +529,37 @@ pub fn align_pair(
     );
     // Best rank first; the sort is stable, so ties keep candidate order (deterministic).
     verified.sort_by(|x, y| y.2.total_cmp(&x.2));
-    let (best, agr, best_rank) = verified[0];
+    // The winner is the best candidate that is a plausible placement on its own; a wrong
+    // placement that lines up a few walls where the maps barely touch can outrank the true one
+    // but fails the overlap check. If none is plausible, the best overall says why not.
+    let winner = verified
+        .iter()
+        .position(|(_, agr, _)| absolute_verdict(agr, res, options).is_ok())
+        .unwrap_or(0);
+    let (best, agr, best_rank) = verified[winner];
     let pivot = Point2::from(
         b.fine.walls.iter().map(|p| p.coords).sum::<Vector2<f64>>() / b.fine.walls.len() as f64,
     );
+    // Rivals are other real placements (enough overlap to be true), whatever their agreement.
     let runner_up = verified
         .iter()
-        .skip(1)
-        .find(|(t, _, _)| {
-            !is_perturbation(
-                t,
-                &best,
-                pivot,
-                options.perturbation_m / res,
-                options.perturbation_rad,
-            )
+        .enumerate()
+        .filter(|(k, (t, agr, _))| {
+            *k != winner
+                && agr.overlap_share() >= options.min_overlap_share
+                && !is_perturbation(
+                    t,
+                    &best,
+                    pivot,
+                    options.perturbation_m / res,
+                    options.perturbation_rad,
+                )
         })
-        .map_or(0.0, |(_, _, r)| *r);
+        .map(|(_, (_, _, r))| *r)
+        .fold(f64::NEG_INFINITY, f64::max)
+        .max(0.0);
     let runner_up_ratio = if best_rank > 0.0 {
-        (runner_up.max(0.0) / best_rank).min(1.0)
+        (runner_up / best_rank).min(1.0)
     } else {
         1.0
     };
