@@ -80,7 +80,7 @@ impl Default for AlignOptions {
             coarse_cell_m: 0.2,
             coarse_max_points: 400,
             fine_max_points: 800,
-            min_acceptance: 0.7,
+            min_acceptance: 0.85,
             min_agree_m: 5.0,
             min_overlap_share: 0.08,
             max_runner_up_ratio: 0.8,

@@ -63,7 +63,7 @@ pub struct Fields {
     pub kinds: Vec<CellKind>,
     /// The score field over the grid.
     pub score: ScoreField,
-    /// Centres of every wall cell, in cells.
+    /// Centres of wall cells that touch another wall cell (speckle left out), in cells.
     pub walls: Vec<Point2<f64>>,
     /// Centres of interior free cells (farther than `interior_cells` from walls), in cells.
     pub free_interior: Vec<Point2<f64>>,
@@ -115,10 +115,25 @@ impl Fields {
             .collect();
         let w = width as usize;
         let centre = |i: usize| Point2::new((i % w) as f64 + 0.5, (i / w) as f64 + 0.5);
+        // Structure only: a lone occupied cell is speckle (a person, a chair leg, sensor noise),
+        // which differs from map to map and would count as a conflict wherever it lands.
+        let is_wall = |c: i64, r: i64| {
+            c >= 0
+                && r >= 0
+                && c < i64::from(width)
+                && r < i64::from(height)
+                && kinds[(r * i64::from(width) + c) as usize] == CellKind::Wall
+        };
         let walls = kinds
             .iter()
             .enumerate()
-            .filter(|(_, k)| **k == CellKind::Wall)
+            .filter(|(i, k)| {
+                let (c, r) = ((i % w) as i64, (i / w) as i64);
+                **k == CellKind::Wall
+                    && (-1..=1).any(|dr| {
+                        (-1..=1).any(|dc| (dc != 0 || dr != 0) && is_wall(c + dc, r + dr))
+                    })
+            })
             .map(|(i, _)| centre(i))
             .collect();
         let free_interior = kinds
