@@ -536,7 +536,16 @@ pub fn align_pair(
         .iter()
         .position(|(_, agr, _)| absolute_verdict(agr, res, options).is_ok())
         .unwrap_or(0);
-    let (best, agr, best_rank) = verified[winner];
+    let (mut best, mut agr, best_rank) = verified[winner];
+    // Polish the winner against every wall it has (up to the verification budget): sub-cell
+    // accuracy over the whole map, where a small overlap leaves the rotation least pinned.
+    let all_walls = subsample(&b.fine.walls, options.verify.max_points);
+    let polished = refine(&a.fine.score, &all_walls, &best, 0, 0, refiner.fine_step);
+    let polished_agr = verify::agreement(&a.fine, &b.fine, &polished, &options.verify);
+    if polished_agr.rank(&options.verify) >= agr.rank(&options.verify) {
+        best = polished;
+        agr = polished_agr;
+    }
     let pivot = Point2::from(
         b.fine.walls.iter().map(|p| p.coords).sum::<Vector2<f64>>() / b.fine.walls.len() as f64,
     );

@@ -29,7 +29,7 @@ impl Default for RansacOptions {
         Self {
             iterations: 600,
             inlier_tolerance: 3.0,
-            min_inliers: 4,
+            min_inliers: 6,
             max_hypotheses: 4,
             seed: 0x5eed,
         }
