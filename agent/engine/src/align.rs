@@ -469,17 +469,19 @@ pub fn align_pair(
     // The exhaustive coarse search, in coarse cells, scaled to fine cells.
     let windows = orientation::rotation_windows(&a.directions, &b.directions, &options.orientation);
     let coarse_points = subsample(&b.coarse.walls, options.coarse_max_points);
-    let coarse_free = subsample(&b.coarse.free_interior, options.coarse_max_points / 2);
-    let layers = [
-        Layer {
-            field: &a.coarse.score,
-            points: &coarse_points,
-        },
-        Layer {
-            field: &a.coarse.wall_penalty,
+    let coarse_free = b.coarse.search.as_ref().map_or_else(Vec::new, |s| {
+        subsample(&s.free_interior, options.coarse_max_points / 2)
+    });
+    let mut layers = vec![Layer {
+        field: &a.coarse.score,
+        points: &coarse_points,
+    }];
+    if let Some(s) = &a.coarse.search {
+        layers.push(Layer {
+            field: &s.wall_penalty,
             points: &coarse_free,
-        },
-    ];
+        });
+    }
     let hits = correlative::search(&layers, windows.as_deref(), &options.search);
     let t_search = clock.elapsed();
     let factor = f64::from(a.coarse_factor);

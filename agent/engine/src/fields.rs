@@ -50,6 +50,15 @@ pub enum CellKind {
     Wall,
 }
 
+/// The reverse-conflict layer of the coarse search.
+#[derive(Clone, Debug)]
+pub struct SearchLayer {
+    /// Centres of interior free cells (farther than `interior_cells` from walls), in cells.
+    pub free_interior: Vec<Point2<f64>>,
+    /// `wall_penalty` on wall cells, zero elsewhere: what the other map's free space scores.
+    pub wall_penalty: ScoreField,
+}
+
 /// One grid made ready for alignment at one resolution.
 #[derive(Clone, Debug)]
 pub struct Fields {
@@ -57,18 +66,17 @@ pub struct Fields {
     pub width: u32,
     /// Rows.
     pub height: u32,
-    /// Distance from each cell centre to the nearest wall cell centre (cells).
-    pub wall_distance: Vec<f32>,
+    /// Distance from each cell centre to the nearest wall cell centre, in tenths of a cell
+    /// (255: farther than 25 cells). A byte a cell keeps a 4000x4000 map's fields small.
+    wall_distance: Vec<u8>,
     /// State of each cell.
     pub kinds: Vec<CellKind>,
     /// The score field over the grid.
     pub score: ScoreField,
     /// Centres of wall cells that touch another wall cell (speckle left out), in cells.
     pub walls: Vec<Point2<f64>>,
-    /// Centres of interior free cells (farther than `interior_cells` from walls), in cells.
-    pub free_interior: Vec<Point2<f64>>,
-    /// `wall_penalty` on wall cells, zero elsewhere: what the other map's free space scores.
-    pub wall_penalty: ScoreField,
+    /// What the coarse search needs besides `score` (coarse fields only).
+    pub search: Option<SearchLayer>,
     /// Centres of known cells, evenly subsampled to at most `MAX_KNOWN_SAMPLES`.
     pub known_samples: Vec<Point2<f64>>,
 }
@@ -88,7 +96,7 @@ impl Fields {
                 _ => CellKind::Free,
             })
             .collect();
-        Self::from_kinds(grid.width(), grid.height(), kinds, options)
+        Self::from_kinds(grid.width(), grid.height(), kinds, options, false)
     }
 
     fn from_kinds(
@@ -96,6 +104,7 @@ impl Fields {
         height: u32,
         kinds: Vec<CellKind>,
         options: &FieldOptions,
+        with_search_layer: bool,
     ) -> Result<Self, FeatureError> {
         let wall_distance = distance_to_walls(width, height, &kinds)?;
         let two_s2 = 2.0 * options.sigma_cells * options.sigma_cells;
@@ -136,23 +145,6 @@ impl Fields {
             })
             .map(|(i, _)| centre(i))
             .collect();
-        let free_interior = kinds
-            .iter()
-            .zip(&wall_distance)
-            .enumerate()
-            .filter(|(_, (k, d))| **k == CellKind::Free && **d >= options.interior_cells)
-            .map(|(i, _)| centre(i))
-            .collect();
-        let penalties = kinds
-            .iter()
-            .map(|k| {
-                if *k == CellKind::Wall {
-                    options.wall_penalty
-                } else {
-                    0
-                }
-            })
-            .collect();
         let known = kinds.iter().filter(|k| **k != CellKind::Unknown).count();
         let stride = known.div_ceil(MAX_KNOWN_SAMPLES).max(1);
         let known_samples = kinds
@@ -171,7 +163,35 @@ impl Fields {
             })
         };
         let score = field(scores)?;
-        let wall_penalty = field(penalties)?;
+        let search = if with_search_layer {
+            let free_interior = kinds
+                .iter()
+                .zip(&wall_distance)
+                .enumerate()
+                .filter(|(_, (k, d))| **k == CellKind::Free && **d >= options.interior_cells)
+                .map(|(i, _)| centre(i))
+                .collect();
+            let penalties = kinds
+                .iter()
+                .map(|k| {
+                    if *k == CellKind::Wall {
+                        options.wall_penalty
+                    } else {
+                        0
+                    }
+                })
+                .collect();
+            Some(SearchLayer {
+                free_interior,
+                wall_penalty: field(penalties)?,
+            })
+        } else {
+            None
+        };
+        let wall_distance = wall_distance
+            .iter()
+            .map(|d| (d * 10.0).round().min(255.0) as u8)
+            .collect();
         Ok(Self {
             width,
             height,
@@ -180,8 +200,7 @@ impl Fields {
             score,
             walls,
             known_samples,
-            free_interior,
-            wall_penalty,
+            search,
         })
     }
 
@@ -213,7 +232,7 @@ impl Fields {
                 _ => CellKind::Unknown,
             };
         }
-        Self::from_kinds(cw, ch, kinds, options)
+        Self::from_kinds(cw, ch, kinds, options, true)
     }
 
     /// Kind of a cell; unknown outside.
@@ -232,7 +251,10 @@ impl Fields {
         if c < 0 || r < 0 || c >= i64::from(self.width) || r >= i64::from(self.height) {
             f32::INFINITY
         } else {
-            self.wall_distance[(r * i64::from(self.width) + c) as usize]
+            match self.wall_distance[(r * i64::from(self.width) + c) as usize] {
+                u8::MAX => f32::INFINITY,
+                d => f32::from(d) / 10.0,
+            }
         }
     }
 }
