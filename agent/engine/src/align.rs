@@ -398,8 +398,55 @@ fn absolute_verdict(agr: &Agreement, res: f64, options: &AlignOptions) -> Result
     }
 }
 
+impl PairPrior {
+    fn inverse(&self) -> Self {
+        match self {
+            PairPrior::Previous(t) => PairPrior::Previous(t.inverse()),
+            PairPrior::Guess(t) => PairPrior::Guess(t.inverse()),
+        }
+    }
+}
+
+impl PairAlignment {
+    /// The same result seen from the other map: A to B instead of B to A.
+    fn inverse(self) -> Self {
+        let g = self.agreement;
+        Self {
+            a_map_from_b_map: self.a_map_from_b_map.map(|t| t.inverse()),
+            agreement: Agreement {
+                overlap_source: g.overlap_target,
+                checked_source: g.checked_target,
+                overlap_target: g.overlap_source,
+                checked_target: g.checked_source,
+                known_overlap_source: g.known_overlap_target,
+                known_overlap_target: g.known_overlap_source,
+                ..g
+            },
+            keypoints: (self.keypoints.1, self.keypoints.0),
+            ..self
+        }
+    }
+}
+
 /// Aligns B to A, optionally starting from a prior (see [`PairPrior`]).
+///
+/// The map with fewer walls is moved over the other, whichever way round the pair was given:
+/// its smaller reach means fewer rotations to try and fewer points to score, and the verdict
+/// is measured in both directions either way.
 pub fn align_pair(
+    a: &PreparedMap,
+    b: &PreparedMap,
+    prior: Option<&PairPrior>,
+    options: &AlignOptions,
+) -> Result<PairAlignment, AlignError> {
+    if b.fine.walls.len() > a.fine.walls.len() {
+        let prior = prior.map(PairPrior::inverse);
+        return align_directed(b, a, prior.as_ref(), options).map(PairAlignment::inverse);
+    }
+    align_directed(a, b, prior, options)
+}
+
+fn align_directed(
     a: &PreparedMap,
     b: &PreparedMap,
     prior: Option<&PairPrior>,

@@ -166,7 +166,7 @@ impl Default for SearchOptions {
             max_hits: 8,
             suppress_cells: 4.0,
             suppress_rad: 0.09,
-            min_score_share: 0.05,
+            min_score_share: 0.1,
             max_expansions: 400_000,
             threads: 2,
         }
