@@ -326,6 +326,10 @@ pub enum PairPrior {
     /// A guess of unknown quality (a user's known pose, a peer's link): one more candidate,
     /// checked like the others, never trusted.
     Guess(Se2),
+    /// What other verified links already imply. Refined and re-verified like `Previous`; if
+    /// the maps do not overlap where the links put them, the pair is left out without a
+    /// search (there is nothing to check there), otherwise the search runs.
+    Implied(Se2),
 }
 
 /// Refinement and verification of candidates at full resolution.
@@ -403,6 +407,7 @@ impl PairPrior {
         match self {
             PairPrior::Previous(t) => PairPrior::Previous(t.inverse()),
             PairPrior::Guess(t) => PairPrior::Guess(t.inverse()),
+            PairPrior::Implied(t) => PairPrior::Implied(t.inverse()),
         }
     }
 }
@@ -475,11 +480,13 @@ fn align_directed(
     }
 
     // Re-verify last round's estimate: if it still holds, there is nothing to search for.
-    if let Some(PairPrior::Previous(p)) = prior {
+    if let Some(PairPrior::Previous(p) | PairPrior::Implied(p)) = prior {
         let (t, agr, _) = refiner.refine_and_verify(&cells_from_map(&a.grid, &b.grid, p, res));
-        if absolute_verdict(&agr, res, options).is_ok() {
+        let verdict = absolute_verdict(&agr, res, options);
+        let apart = agr.overlap_share() < options.min_overlap_share;
+        if verdict.is_ok() || (apart && matches!(prior, Some(PairPrior::Implied(_)))) {
             return Ok(PairAlignment {
-                verdict: Ok(()),
+                verdict,
                 a_map_from_b_map: Some(map_from_cells(&a.grid, &b.grid, &t, res)),
                 agreement: agr,
                 runner_up_ratio: 0.0,
@@ -492,7 +499,7 @@ fn align_directed(
         }
     }
     let mut candidates: Vec<Se2> = Vec::new();
-    if let Some(PairPrior::Previous(p) | PairPrior::Guess(p)) = prior {
+    if let Some(PairPrior::Previous(p) | PairPrior::Guess(p) | PairPrior::Implied(p)) = prior {
         candidates.push(cells_from_map(&a.grid, &b.grid, p, res));
     }
 

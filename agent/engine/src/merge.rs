@@ -153,48 +153,47 @@ pub fn estimate(
             .map(PairPrior::Previous)
             .or_else(|| between(known).map(PairPrior::Guess))
     };
-    let jobs: Vec<(usize, usize)> = (0..n)
+    let all_pairs: Vec<(usize, usize)> = (0..n)
         .flat_map(|i| (i + 1..n).map(move |j| (i, j)))
         .collect();
-    let workers = options.threads.clamp(1, jobs.len().max(1));
-    // Cores not used by parallel pairs go to each pair's search.
-    let mut align_options = options.align;
-    align_options.search.threads = (options.threads / workers).max(1);
-    let align = |&(i, j): &(usize, usize)| -> Result<PairReport, MergeError> {
-        let prior = pair_prior(i, j);
-        let alignment = align::align_pair(maps[i], maps[j], prior.as_ref(), &align_options)?;
-        Ok(PairReport { i, j, alignment })
+    let align_with = |i: usize, j: usize, prior: Option<PairPrior>, threads: usize| {
+        let mut align_options = options.align;
+        align_options.search.threads = threads;
+        align::align_pair(maps[i], maps[j], prior.as_ref(), &align_options)
+            .map(|alignment| PairReport { i, j, alignment })
+            .map_err(MergeError::from)
     };
-    // Pairs are independent: spread them over the cores, each result in its own slot, so the
-    // outcome does not depend on scheduling.
-    let mut slots: Vec<Option<Result<PairReport, MergeError>>> =
-        (0..jobs.len()).map(|_| None).collect();
-    std::thread::scope(|scope| {
-        let chunks: Vec<_> = slots
-            .chunks_mut(jobs.len().div_ceil(workers).max(1))
-            .zip(jobs.chunks(jobs.len().div_ceil(workers).max(1)))
-            .collect();
-        for (k, (out, todo)) in chunks.into_iter().enumerate() {
-            let run = move || {
-                for (slot, job) in out.iter_mut().zip(todo) {
-                    *slot = Some(align(job));
-                }
-            };
-            if std::thread::Builder::new()
-                .name(format!("align-{k}"))
-                .spawn_scoped(scope, run)
-                .is_err()
-            {
-                tracing::warn!("could not start an alignment thread; pairs left unaligned");
+    // Stage 1: every map against map 0, searched (or re-verified from last round).
+    let first: Vec<(usize, usize)> = all_pairs.iter().copied().filter(|p| p.0 == 0).collect();
+    let first_reports = in_parallel(&first, options.threads, |&(i, j), threads| {
+        align_with(i, j, pair_prior(i, j), threads)
+    })?;
+    // Stage 2: the other pairs. Where stage 1 placed both maps, their relation is implied: it is
+    // re-verified, and a pair the links put apart needs no search.
+    let placed: Vec<Option<Se2>> = (0..n)
+        .map(|i| {
+            if i == 0 {
+                return Some(Se2::identity());
             }
-        }
-    });
-    let mut pairs = Vec::with_capacity(jobs.len());
-    for (slot, &(i, j)) in slots.into_iter().zip(&jobs) {
-        let report = match slot {
-            Some(r) => r?,
-            None => align(&(i, j))?,
-        };
+            first_reports
+                .iter()
+                .find(|r| r.j == i && r.alignment.accepted())
+                .and_then(|r| r.alignment.a_map_from_b_map)
+        })
+        .collect();
+    let rest: Vec<(usize, usize)> = all_pairs.iter().copied().filter(|p| p.0 != 0).collect();
+    let rest_reports = in_parallel(&rest, options.threads, |&(i, j), threads| {
+        let implied = placed[i]
+            .zip(placed[j])
+            .map(|(pi, pj)| PairPrior::Implied(pi.inverse() * pj));
+        align_with(i, j, pair_prior(i, j).or(implied), threads)
+    })?;
+    let mut reports = first_reports;
+    reports.extend(rest_reports);
+    reports.sort_by_key(|r| (r.i, r.j));
+    let mut pairs = Vec::with_capacity(reports.len());
+    for report in reports {
+        let (i, j) = (report.i, report.j);
         let alignment = &report.alignment;
         tracing::info!(
             i,
@@ -281,6 +280,45 @@ pub fn estimate(
         pairs,
         solution,
     })
+}
+
+/// Runs `job` over `jobs` on up to `threads` threads, each result in its own slot so the
+/// outcome does not depend on scheduling; `job` is told how many threads it may use itself.
+fn in_parallel<J: Sync, R: Send>(
+    jobs: &[J],
+    threads: usize,
+    job: impl Fn(&J, usize) -> Result<R, MergeError> + Sync,
+) -> Result<Vec<R>, MergeError> {
+    if jobs.is_empty() {
+        return Ok(Vec::new());
+    }
+    let workers = threads.clamp(1, jobs.len());
+    // Cores not used by parallel jobs go to each job.
+    let inner = (threads / workers).max(1);
+    let chunk = jobs.len().div_ceil(workers);
+    let mut slots: Vec<Option<Result<R, MergeError>>> = (0..jobs.len()).map(|_| None).collect();
+    std::thread::scope(|scope| {
+        for (k, (out, todo)) in slots.chunks_mut(chunk).zip(jobs.chunks(chunk)).enumerate() {
+            let job = &job;
+            let run = move || {
+                for (slot, j) in out.iter_mut().zip(todo) {
+                    *slot = Some(job(j, inner));
+                }
+            };
+            if std::thread::Builder::new()
+                .name(format!("align-{k}"))
+                .spawn_scoped(scope, run)
+                .is_err()
+            {
+                tracing::warn!("could not start an alignment thread; running its jobs here");
+            }
+        }
+    });
+    slots
+        .into_iter()
+        .zip(jobs)
+        .map(|(slot, j)| slot.unwrap_or_else(|| job(j, threads)))
+        .collect()
 }
 
 /// Composes the placed maps into one grid in map 0's frame.

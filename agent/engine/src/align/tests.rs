@@ -192,6 +192,24 @@ fn a_previous_estimate_is_reverified_without_searching() {
 }
 
 #[test]
+fn an_implied_relation_between_maps_apart_needs_no_search() {
+    // Where other links put two maps side by side without overlap, the pair is left out at once.
+    let world = floor(900, 420, 5);
+    let opts = AlignOptions::default();
+    let wb = se2(1.0, 2.0, -1.0);
+    let a = piece(&world, rect(0, 0, 330, 420), &se2(0.0, 0.0, 0.0), 1);
+    let b = piece(&world, rect(560, 0, 340, 420), &wb, 2);
+    let pa = PreparedMap::new(a, &opts).unwrap();
+    let pb = PreparedMap::new(b, &opts).unwrap();
+    let r = align_pair(&pa, &pb, Some(&PairPrior::Implied(wb)), &opts).unwrap();
+    assert!(!r.accepted(), "{r:?}");
+    assert_eq!(
+        r.candidates, 1,
+        "searched although the maps are apart: {r:?}"
+    );
+}
+
+#[test]
 fn same_input_same_answer() {
     let world = floor(500, 400, 13);
     let opts = AlignOptions::default();
