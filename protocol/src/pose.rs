@@ -37,6 +37,15 @@ pub(crate) fn finite(field: &'static str, value: f64) -> Result<(), InvalidBody>
     }
 }
 
+/// A finite, strictly positive number (a resolution, say).
+pub(crate) fn positive(field: &'static str, value: f64) -> Result<(), InvalidBody> {
+    finite(field, value)?;
+    if value <= 0.0 {
+        return Err(InvalidBody::OutOfRange { field, value });
+    }
+    Ok(())
+}
+
 /// Where the sending robot is, in its own map frame.
 ///
 /// Robot clocks are not synchronised, so a receiver must not compare `stamp_nanos` with its own

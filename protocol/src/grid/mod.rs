@@ -32,7 +32,7 @@ use crate::codec::{
     MAX_GRID_CELLS, MAX_GRID_SIDE, MAX_TILES, TILE_CELLS, TILE_SIZE, blob, bounded_vec,
 };
 use crate::error::InvalidBody;
-use crate::pose::{Pose2, finite};
+use crate::pose::{Pose2, positive};
 
 /// Cell value of an unknown cell.
 pub const UNKNOWN: i8 = -1;
@@ -80,13 +80,7 @@ impl GridGeometry {
     /// resolution finite and positive, finite poses, offsets within [`MAX_ANCHOR_OFFSET`].
     pub fn validate(&self) -> Result<(), InvalidBody> {
         check_size(self.width, self.height)?;
-        finite("grid resolution", self.res_m_per_cell)?;
-        if self.res_m_per_cell <= 0.0 {
-            return Err(InvalidBody::OutOfRange {
-                field: "grid resolution",
-                value: self.res_m_per_cell,
-            });
-        }
+        positive("grid resolution", self.res_m_per_cell)?;
         self.origin.validate("grid origin")?;
         self.anchor.validate("grid anchor")?;
         if self.col_offset.unsigned_abs() > MAX_ANCHOR_OFFSET.unsigned_abs()
@@ -536,13 +530,7 @@ impl GridSnapshot {
                 got: self.cells.len() as u64,
             });
         }
-        finite("grid resolution", self.res_m_per_cell)?;
-        if self.res_m_per_cell <= 0.0 {
-            return Err(InvalidBody::OutOfRange {
-                field: "grid resolution",
-                value: self.res_m_per_cell,
-            });
-        }
+        positive("grid resolution", self.res_m_per_cell)?;
         self.origin.validate("grid origin")?;
         let bad = self
             .cells
