@@ -24,9 +24,7 @@ fn raw_keyframe(grid: &protocol::GridSnapshot) -> Vec<u8> {
         stamp_nanos: 0,
     };
     let message = encode(&meta, &Body::Grid(body)).unwrap();
-    let at = 10 + 1 + 24;
-    let raw_len = u32::from_le_bytes(message[at..at + 4].try_into().unwrap()) as usize;
-    zstd::bulk::decompress(&message[at + 8..message.len() - 4], raw_len).unwrap()
+    support::raw_body_of(&message)
 }
 
 fn compression(c: &mut Criterion) {

@@ -6,15 +6,18 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 #![allow(unsafe_code)]
 
+mod support;
+
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use protocol::codec::crc32;
 use protocol::{
     Body, GridEncoder, GridEncoderConfig, GridSnapshot, MAX_DECOMPRESSED_BYTES, Meta, Pose2,
     RobotId, decode, encode,
 };
+use protocol::{PROTOCOL_MAJOR, PROTOCOL_MINOR};
+use support::frame_raw;
 
 struct Counting;
 
@@ -52,15 +55,14 @@ fn peak_during(f: impl FnOnce()) -> usize {
 }
 
 fn frame(kind: u8, compression: u8, raw_len: u32, body: &[u8]) -> Vec<u8> {
-    let mut out = b"SWRM\x01\x00\x00".to_vec();
-    out.extend_from_slice(&[kind, compression, 1, b'r']);
-    out.extend_from_slice(&[0; 24]);
-    out.extend_from_slice(&raw_len.to_le_bytes());
-    out.extend_from_slice(&(body.len() as u32).to_le_bytes());
-    out.extend_from_slice(body);
-    let crc = crc32(&out);
-    out.extend_from_slice(&crc.to_le_bytes());
-    out
+    frame_raw(
+        kind,
+        compression,
+        raw_len,
+        body,
+        PROTOCOL_MAJOR,
+        PROTOCOL_MINOR,
+    )
 }
 
 fn claim(kind: u8, prefix: &[u8], count: u64) -> Vec<u8> {

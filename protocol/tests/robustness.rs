@@ -2,6 +2,8 @@
 // Test and benchmark code: a panic is how it reports a failure.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod support;
+
 use proptest::prelude::*;
 use protocol::codec::crc32;
 use protocol::{
@@ -9,6 +11,7 @@ use protocol::{
     Keypoint, Link, LinksBody, MAX_DECOMPRESSED_BYTES, Meta, PROTOCOL_MAJOR, PROTOCOL_MINOR, Pose2,
     PoseBody, RobotId, SnapshotBody, decode, encode,
 };
+use support::{frame_raw, raw_body_of};
 
 fn meta() -> Meta {
     Meta {
@@ -101,51 +104,12 @@ fn frame(kind: u8, raw: &[u8], zstd: bool, major: u8, minor: u16) -> Vec<u8> {
     frame_raw(kind, u8::from(zstd), raw.len() as u32, &body, major, minor)
 }
 
-fn frame_raw(
-    kind: u8,
-    compression: u8,
-    raw_len: u32,
-    body: &[u8],
-    major: u8,
-    minor: u16,
-) -> Vec<u8> {
-    let id = b"robot-7";
-    let mut out = b"SWRM".to_vec();
-    out.push(major);
-    out.extend_from_slice(&minor.to_le_bytes());
-    out.push(kind);
-    out.push(compression);
-    out.push(id.len() as u8);
-    out.extend_from_slice(id);
-    out.extend_from_slice(&1u64.to_le_bytes());
-    out.extend_from_slice(&2u64.to_le_bytes());
-    out.extend_from_slice(&3u64.to_le_bytes());
-    out.extend_from_slice(&raw_len.to_le_bytes());
-    out.extend_from_slice(&(body.len() as u32).to_le_bytes());
-    out.extend_from_slice(body);
-    let crc = crc32(&out);
-    out.extend_from_slice(&crc.to_le_bytes());
-    out
-}
-
 /// Recomputes the trailing checksum so that a mutation reaches the body parser.
 fn fix_crc(bytes: &mut [u8]) {
     if bytes.len() >= 4 {
         let end = bytes.len() - 4;
         let crc = crc32(&bytes[..end]);
         bytes[end..].copy_from_slice(&crc.to_le_bytes());
-    }
-}
-
-/// The raw (uncompressed) body of a valid message, recovered through the codec.
-fn raw_body_of(message: &[u8]) -> Vec<u8> {
-    let id_len = message[9] as usize;
-    let at = 10 + id_len + 24;
-    let raw_len = u32::from_le_bytes(message[at..at + 4].try_into().unwrap()) as usize;
-    let body = &message[at + 8..message.len() - 4];
-    match message[8] {
-        0 => body.to_vec(),
-        _ => zstd::bulk::decompress(body, raw_len).unwrap(),
     }
 }
 

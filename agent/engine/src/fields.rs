@@ -50,6 +50,17 @@ pub enum CellKind {
     Wall,
 }
 
+impl CellKind {
+    /// The kind of a grid value.
+    pub fn of(v: i8) -> Self {
+        match v {
+            UNKNOWN => CellKind::Unknown,
+            v if v >= WALL_THRESHOLD => CellKind::Wall,
+            _ => CellKind::Free,
+        }
+    }
+}
+
 /// The reverse-conflict layer of the coarse search.
 #[derive(Clone, Debug)]
 pub struct SearchLayer {
@@ -87,15 +98,7 @@ pub const MAX_KNOWN_SAMPLES: usize = 6_000;
 impl Fields {
     /// Builds the fields of a grid.
     pub fn new(grid: &OccupancyGrid, options: &FieldOptions) -> Result<Self, FeatureError> {
-        let kinds: Vec<CellKind> = grid
-            .cells()
-            .iter()
-            .map(|&v| match v {
-                UNKNOWN => CellKind::Unknown,
-                v if v >= WALL_THRESHOLD => CellKind::Wall,
-                _ => CellKind::Free,
-            })
-            .collect();
+        let kinds: Vec<CellKind> = grid.cells().iter().map(|&v| CellKind::of(v)).collect();
         Self::from_kinds(grid.width(), grid.height(), kinds, options, false)
     }
 
@@ -221,11 +224,7 @@ impl Fields {
                 (i / w as usize) as u32 / factor,
             );
             let slot = &mut kinds[(r * cw + c) as usize];
-            let k = match v {
-                UNKNOWN => CellKind::Unknown,
-                v if v >= WALL_THRESHOLD => CellKind::Wall,
-                _ => CellKind::Free,
-            };
+            let k = CellKind::of(v);
             *slot = match (*slot, k) {
                 (CellKind::Wall, _) | (_, CellKind::Wall) => CellKind::Wall,
                 (CellKind::Free, _) | (_, CellKind::Free) => CellKind::Free,

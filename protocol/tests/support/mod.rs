@@ -3,6 +3,7 @@
 
 use std::collections::VecDeque;
 
+use protocol::codec::crc32;
 use protocol::{Body, GridEncoder, GridEncoderConfig, GridSnapshot, Meta, Pose2, RobotId, encode};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -333,4 +334,45 @@ pub fn simulate_stream(
         }
     }
     (stats, explorer.seen.clone())
+}
+
+/// Frames `body` by hand as the envelope layout says (sender `robot-7`, epoch 1, seq 2,
+/// stamp 3), with any sizes and versions, so tests can build messages the encoder never would.
+pub fn frame_raw(
+    kind: u8,
+    compression: u8,
+    raw_len: u32,
+    body: &[u8],
+    major: u8,
+    minor: u16,
+) -> Vec<u8> {
+    let id = b"robot-7";
+    let mut out = b"SWRM".to_vec();
+    out.push(major);
+    out.extend_from_slice(&minor.to_le_bytes());
+    out.push(kind);
+    out.push(compression);
+    out.push(id.len() as u8);
+    out.extend_from_slice(id);
+    out.extend_from_slice(&1u64.to_le_bytes());
+    out.extend_from_slice(&2u64.to_le_bytes());
+    out.extend_from_slice(&3u64.to_le_bytes());
+    out.extend_from_slice(&raw_len.to_le_bytes());
+    out.extend_from_slice(&(body.len() as u32).to_le_bytes());
+    out.extend_from_slice(body);
+    let crc = crc32(&out);
+    out.extend_from_slice(&crc.to_le_bytes());
+    out
+}
+
+/// The raw (uncompressed) body of a valid message, read by the envelope layout.
+pub fn raw_body_of(message: &[u8]) -> Vec<u8> {
+    let id_len = message[9] as usize;
+    let at = 10 + id_len + 24;
+    let raw_len = u32::from_le_bytes(message[at..at + 4].try_into().unwrap()) as usize;
+    let body = &message[at + 8..message.len() - 4];
+    match message[8] {
+        0 => body.to_vec(),
+        _ => zstd::bulk::decompress(body, raw_len).unwrap(),
+    }
 }
