@@ -150,11 +150,34 @@ pub fn merge_files(request: &MergeRequest) -> Result<ReportJson, MergeFilesError
     let prepared = prepare_all(&grids, res, &request.options)?;
     let prepared_at = started.elapsed();
     let prepared_refs: Vec<&PreparedMap> = prepared.iter().collect();
-    let estimate = merge::estimate(&prepared_refs, &known, &[], &request.options)?;
+    let estimate = merge::estimate(
+        &prepared_refs,
+        &merge::Priors {
+            known: &known,
+            ..merge::Priors::default()
+        },
+        &request.options,
+    )?;
     let estimated_at = started.elapsed();
     let merged = merge::compose_placed(&refs, &estimate.placements, &request.options)?;
     let elapsed = started.elapsed();
     let elapsed_ms = elapsed.as_secs_f64() * 1e3;
+    for pair in &estimate.pairs {
+        let a = &pair.alignment;
+        tracing::info!(
+            i = pair.i,
+            j = pair.j,
+            keypoints = ?a.keypoints,
+            matches = a.matches,
+            orb_inliers = a.orb_inliers,
+            candidates = a.candidates,
+            acceptance = format_args!("{:.3}", a.agreement.acceptance()),
+            runner_up = format_args!("{:.3}", a.runner_up_ratio),
+            overlap = format_args!("{:.3}", a.agreement.overlap_share()),
+            verdict = ?a.verdict,
+            "pair aligned"
+        );
+    }
     tracing::debug!(
         prepare_ms = prepared_at.as_secs_f64() * 1e3,
         estimate_ms = (estimated_at - prepared_at).as_secs_f64() * 1e3,

@@ -116,6 +116,25 @@ pub struct PreparedMap {
 impl PreparedMap {
     /// Builds fields and features for a grid.
     pub fn new(grid: OccupancyGrid, options: &AlignOptions) -> Result<Self, AlignError> {
+        Self::build(grid, None, options)
+    }
+
+    /// Builds fields for a grid whose ORB features were computed elsewhere (a peer publishes
+    /// its own, for the same grid revision), saving the extraction. Features only propose
+    /// candidates; every verdict is still measured on the grid.
+    pub fn with_features(
+        grid: OccupancyGrid,
+        features: FeatureSet,
+        options: &AlignOptions,
+    ) -> Result<Self, AlignError> {
+        Self::build(grid, Some(features), options)
+    }
+
+    fn build(
+        grid: OccupancyGrid,
+        features: Option<FeatureSet>,
+        options: &AlignOptions,
+    ) -> Result<Self, AlignError> {
         let res = grid.geometry().res_m_per_cell();
         let coarse_factor = (options.coarse_cell_m / res).round().clamp(1.0, 64.0) as u32;
         let clock = std::time::Instant::now();
@@ -123,7 +142,10 @@ impl PreparedMap {
         let t_fine = clock.elapsed();
         let coarse = Fields::coarsen(&grid, coarse_factor, &options.coarse_field)?;
         let t_coarse = clock.elapsed();
-        let features = features::extract(&grid, &options.features)?;
+        let features = match features {
+            Some(given) => given,
+            None => features::extract(&grid, &options.features)?,
+        };
         let t_orb = clock.elapsed();
         let directions = OrientationHistogram::new(&grid)?;
         tracing::debug!(

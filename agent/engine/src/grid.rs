@@ -407,6 +407,13 @@ pub struct Census {
     pub occupied: usize,
 }
 
+impl Census {
+    /// Cells that are not unknown.
+    pub fn known_cells(&self) -> usize {
+        self.free + self.occupied
+    }
+}
+
 /// A borrowed rectangle of a grid, with its own geometry (same frame, shifted origin).
 #[derive(Clone, Copy, Debug)]
 pub struct GridView<'a> {

@@ -122,14 +122,39 @@ pub fn at_resolution(grid: &OccupancyGrid, res_m_per_cell: f64) -> OccupancyGrid
     }
 }
 
-/// Aligns every pair and solves for every map's pose in map 0's frame.
-/// `known[i]` is a user-given `map0_from_mapi`; `previous[i]` the last round's estimate.
+/// A relation between two inputs that someone else verified (a peer's published link).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PairHint {
+    /// One input.
+    pub i: usize,
+    /// The other.
+    pub j: usize,
+    /// `mapi_from_mapj`.
+    pub i_from_j: Se2,
+}
+
+/// What is already believed about the inputs' poses; all of it is checked, none of it trusted.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Priors<'a> {
+    /// `known[i]`: a user-given `map0_from_mapi` (one more candidate, and a pose-graph prior).
+    pub known: &'a [Option<Se2>],
+    /// `previous[i]`: the last round's `map0_from_mapi` (re-verified instead of searched).
+    pub previous: &'a [Option<Se2>],
+    /// Pairs verified elsewhere (re-verified instead of searched, like `previous`).
+    pub pair_hints: &'a [PairHint],
+}
+
+/// Aligns every pair and solves for every map's pose in map 0's frame, from `priors`.
 pub fn estimate(
     maps: &[&PreparedMap],
-    known: &[Option<Se2>],
-    previous: &[Option<Se2>],
+    priors: &Priors<'_>,
     options: &MergeOptions,
 ) -> Result<Estimate, MergeError> {
+    let Priors {
+        known,
+        previous,
+        pair_hints,
+    } = *priors;
     let n = maps.len();
     if n == 0 {
         return Err(MergeError::Empty);
@@ -149,7 +174,13 @@ pub fn estimate(
                 .zip(pose(poses, j))
                 .map(|(pi, pj)| pi.inverse() * pj)
         };
+        let hinted = pair_hints.iter().find_map(|h| match (h.i, h.j) {
+            (a, b) if (a, b) == (i, j) => Some(h.i_from_j),
+            (a, b) if (a, b) == (j, i) => Some(h.i_from_j.inverse()),
+            _ => None,
+        });
         between(previous)
+            .or(hinted)
             .map(PairPrior::Previous)
             .or_else(|| between(known).map(PairPrior::Guess))
     };
@@ -195,7 +226,7 @@ pub fn estimate(
     for report in reports {
         let (i, j) = (report.i, report.j);
         let alignment = &report.alignment;
-        tracing::info!(
+        tracing::debug!(
             i,
             j,
             keypoints = ?alignment.keypoints,
@@ -360,7 +391,7 @@ mod tests {
     #[test]
     fn empty_input_is_an_error() {
         assert!(matches!(
-            estimate(&[], &[], &[], &MergeOptions::default()),
+            estimate(&[], &Priors::default(), &MergeOptions::default()),
             Err(MergeError::Empty)
         ));
     }
