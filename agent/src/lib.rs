@@ -8,6 +8,15 @@
 //! The merge engine itself lives in the `engine` crate, which knows nothing of files, tasks or
 //! the network; this crate is the edge where bytes on disk become grids and back.
 
+pub mod clock;
+pub mod config;
+pub mod convert;
 pub mod fsutil;
+pub mod http;
 pub mod mapfile;
 pub mod merge_files;
+pub mod mesh;
+pub mod node;
+pub mod runtime;
+pub mod source;
+pub mod status;

@@ -1,5 +1,6 @@
 //! `swarm-agent`: the program every robot of the swarm runs.
 
+use agent::config::{Config, RunArgs};
 use agent::mapfile::{self, BarePlacement, LoadOptions, MapMode, SaveOptions};
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand, ValueEnum};
@@ -20,11 +21,25 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Run the agent: share this robot's map over the Zenoh mesh and merge everyone's, locally.
+    Run(Box<RunArgs>),
+    /// Print the configuration.
+    Config(ConfigArgs),
     /// Merge maps in unknown relative poses into one, in map 0's frame.
     Merge(MergeArgs),
     /// Inspect and convert map_server map files.
     #[command(subcommand)]
     Map(MapCommand),
+}
+
+#[derive(Args)]
+struct ConfigArgs {
+    /// Print the default config file, every key commented.
+    #[arg(long)]
+    print_default: bool,
+    /// Print the config that `run` would use with these flags, as TOML.
+    #[command(flatten)]
+    run: Box<RunArgs>,
 }
 
 #[derive(Args)]
@@ -158,6 +173,17 @@ fn parse_known_pose(s: &str) -> Result<(usize, [f64; 3]), String> {
 
 fn run(cli: Cli) -> Result<ExitCode> {
     match cli.command {
+        Command::Run(args) => return run_agent(&args),
+        Command::Config(args) => {
+            let mut stdout = std::io::stdout().lock();
+            if args.print_default {
+                stdout.write_all(agent::config::DEFAULT_TOML.as_bytes())?;
+            } else {
+                let config = Config::from_args(&args.run)?;
+                config.resolve(0)?;
+                stdout.write_all(toml::to_string(&config)?.as_bytes())?;
+            }
+        }
         Command::Merge(args) => {
             let request = agent::merge_files::MergeRequest {
                 inputs: args.maps,
@@ -260,4 +286,149 @@ fn map_info(path: &Path, options: &LoadOptions) -> Result<()> {
         None => bail!("{}: every cell is unknown", path.display()),
     }
     Ok(())
+}
+
+/// `swarm-agent run`: the mesh, the map source, the HTTP view and the loop, until a signal.
+fn run_agent(args: &RunArgs) -> Result<ExitCode> {
+    let config = Config::from_args(args)?;
+    let settings = config.resolve(rand::random::<u64>())?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .thread_name("swarm-agent")
+        .build()
+        .context("cannot start the async runtime")?;
+    runtime.block_on(serve_agent(settings))?;
+    Ok(ExitCode::SUCCESS)
+}
+
+async fn serve_agent(settings: agent::config::Settings) -> Result<()> {
+    use agent::clock::SystemClock;
+    use agent::mesh::zenoh::ZenohMesh;
+    use agent::runtime::{self, RuntimeOptions};
+    use agent::source::{ChannelSource, FileSource, MapSource};
+    use std::sync::Arc;
+
+    let node_config = settings.node.clone();
+    tracing::info!(robot = %node_config.robot, swarm = %node_config.swarm, epoch = node_config.epoch, "starting");
+    let mesh = ZenohMesh::open(&settings.zenoh, &node_config.swarm, &node_config.robot)
+        .await
+        .context("cannot join the Zenoh mesh")?;
+    for locator in mesh.locators().await {
+        tracing::info!(%locator, "listening");
+    }
+    let source: Box<dyn MapSource> = match &settings.map_file {
+        Some(path) => {
+            // Fail early on a map that is not there at all; later read errors are retried.
+            if !path.exists() {
+                bail!("map file {} does not exist", path.display());
+            }
+            Box::new(FileSource::new(
+                path,
+                LoadOptions {
+                    max_side_cells: settings.max_side_cells,
+                    bare: None,
+                },
+                settings.map_check_interval,
+            ))
+        }
+        None => {
+            tracing::warn!("no --map: relaying only, nothing to merge into");
+            Box::new(ChannelSource::new().0)
+        }
+    };
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
+        // Ends when the flag is set or the sender is gone; both mean stop.
+        while !*rx.borrow_and_update() {
+            if rx.changed().await.is_err() {
+                break;
+            }
+        }
+    };
+    let clock = SystemClock::shared();
+    let node = agent::node::Node::new(node_config);
+    let initial = agent::http::View {
+        status: agent::status::StatusJson::of(&node, agent::node::Now::of(&*clock)),
+        merged: None,
+    };
+    let (view_tx, view_rx) = tokio::sync::watch::channel(Arc::new(initial));
+    let http = match settings.http {
+        Some(addr) => {
+            if !addr.ip().is_loopback() {
+                tracing::warn!(%addr, "HTTP view reachable beyond this machine: it shows the whole map to anyone on the network");
+            }
+            let listener = tokio::net::TcpListener::bind(addr)
+                .await
+                .with_context(|| format!("cannot listen for HTTP on {addr}"))?;
+            let serve = agent::http::serve(listener, view_rx, stopped(stop_rx.clone()));
+            Some(tokio::spawn(serve))
+        }
+        None => None,
+    };
+    let signals = tokio::spawn(async move {
+        wait_for_signal().await;
+        tracing::info!("shutting down");
+        // Fails only if everyone already stopped.
+        if stop_tx.send(true).is_err() {
+            tracing::debug!("nobody left to stop");
+        }
+    });
+    let options = RuntimeOptions {
+        tick: settings
+            .node
+            .timing
+            .compose_interval
+            .min(std::time::Duration::from_millis(50)),
+        output_dir: settings.output_dir.clone(),
+        output_interval: settings.output_interval,
+        ..RuntimeOptions::default()
+    };
+    let summary = runtime::run(
+        node,
+        mesh,
+        source,
+        clock,
+        options,
+        view_tx,
+        stopped(stop_rx),
+    )
+    .await;
+    signals.abort();
+    if let Some(http) = http {
+        match http.await {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => tracing::warn!(error = %e, "HTTP view failed"),
+            Err(e) => tracing::warn!(error = %e, "HTTP view task failed"),
+        }
+    }
+    tracing::info!(writes = summary.writes, "bye");
+    Ok(())
+}
+
+/// Resolves on SIGINT or SIGTERM (systemd stops services with SIGTERM).
+async fn wait_for_signal() {
+    let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+        Ok(term) => Some(term),
+        Err(e) => {
+            tracing::warn!(error = %e, "cannot watch SIGTERM; only Ctrl-C stops the agent");
+            None
+        }
+    };
+    tokio::select! {
+        // Ctrl-C or SIGINT.
+        result = tokio::signal::ctrl_c() => {
+            if let Err(e) = result {
+                tracing::warn!(error = %e, "cannot watch SIGINT");
+                std::future::pending::<()>().await;
+            }
+        }
+        // systemd's stop.
+        () = async {
+            match term.as_mut() {
+                Some(term) => { term.recv().await; }
+                None => std::future::pending::<()>().await,
+            }
+        } => {}
+    }
 }

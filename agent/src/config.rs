@@ -1,0 +1,619 @@
+//! `swarm-agent run`'s configuration: a TOML file, every key also a flag and an environment
+//! variable `SWARM_<KEY>`, with flag > environment > file > default.
+//!
+//! [`Config`] is the file's shape (an edge type, with serde); [`RunArgs`] the flags (clap reads
+//! the environment too); [`Config::overlay`] applies the flags; [`Config::resolve`] checks
+//! everything and gives [`Settings`], the typed values the runtime uses.
+
+use crate::mesh::zenoh::ZenohSettings;
+use crate::node::{NodeConfig, Timing};
+use clap::Args;
+use engine::merge::MergeOptions;
+use protocol::{RobotId, SwarmId};
+use serde::{Deserialize, Serialize};
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+/// The default config, with every key commented; `swarm-agent config --print-default`.
+pub const DEFAULT_TOML: &str = r#"# swarm-agent configuration. Every key is also a flag (--robot-id, --merge-hz, ...) and an
+# environment variable (SWARM_ROBOT_ID, SWARM_MERGE_HZ, ...); flag > environment > file > default.
+
+# This robot's id, [a-z0-9_-]{1,32}, unique in the swarm.
+# Default: the hostname plus the first 6 hex digits of /etc/machine-id ("raspberrypi-3fa9c2").
+# robot_id = "tb3-0"
+
+# Swarm id: namespaces every key, so two swarms can share a LAN.
+swarm = "default"
+
+[map]
+# The robot's own map: a map_server YAML, re-read when it changes. Without one the agent
+# still relays and shows its peers, but merges nothing (a merge needs a map frame of its own).
+# file = "/var/lib/swarm-agent/map.yaml"
+# How often to look for a new map file, milliseconds.
+check_interval_ms = 1000
+# Refuse map images wider or taller than this many cells.
+max_side_cells = 20000
+
+[zenoh]
+# Endpoints to listen on, e.g. ["tcp/0.0.0.0:7447"]. Empty: Zenoh's default.
+listen = []
+# Endpoints to connect to: peers or a Zenoh router (several LANs, rmw_zenoh set-ups).
+connect = []
+# Find peers on the LAN by UDP multicast scouting.
+multicast = true
+# A Zenoh JSON5 configuration file to start from; the keys above are applied on top.
+# config_file = "/etc/swarm-agent/zenoh.json5"
+
+[rates]
+# Recomposition of the merged map when something changed, per second.
+merge_hz = 20.0
+# Most grid messages (keyframes and deltas) per second.
+grid_hz = 4.0
+# Pose messages per second.
+pose_hz = 5.0
+# Least time between two starts of the merge engine (alignment and correction), milliseconds.
+estimate_interval_ms = 500
+# Links are re-sent this often for late joiners, milliseconds.
+links_interval_ms = 5000
+# Grid deltas between two keyframes.
+keyframe_interval = 50
+
+[output]
+# Folder for merged.pgm, merged.yaml and status.json, written atomically. Unset: no files.
+# dir = "/var/lib/swarm-agent/out"
+# How often to write them while the merged map changes, milliseconds (and always on shutdown).
+interval_ms = 5000
+
+[http]
+# Serve the live view (/, /map.png, /status.json). Unset: off. Beyond loopback is your choice:
+# the view is read-only but shows the whole map to anyone who can reach it.
+# addr = "127.0.0.1:8080"
+"#;
+
+/// The config file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    /// This robot's id.
+    pub robot_id: Option<String>,
+    /// Swarm id.
+    pub swarm: String,
+    /// The map source.
+    pub map: MapConfig,
+    /// Zenoh.
+    pub zenoh: ZenohConfig,
+    /// Rates.
+    pub rates: RatesConfig,
+    /// Output files.
+    pub output: OutputConfig,
+    /// HTTP view.
+    pub http: HttpConfig,
+}
+
+/// `[map]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MapConfig {
+    /// map_server YAML.
+    pub file: Option<PathBuf>,
+    /// Check interval, milliseconds.
+    pub check_interval_ms: u64,
+    /// Largest image side accepted.
+    pub max_side_cells: u32,
+}
+
+/// `[zenoh]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ZenohConfig {
+    /// Listen endpoints.
+    pub listen: Vec<String>,
+    /// Connect endpoints.
+    pub connect: Vec<String>,
+    /// Multicast scouting.
+    pub multicast: bool,
+    /// Zenoh JSON5 file.
+    pub config_file: Option<PathBuf>,
+}
+
+/// `[rates]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RatesConfig {
+    /// Compositions per second.
+    pub merge_hz: f64,
+    /// Grid messages per second.
+    pub grid_hz: f64,
+    /// Pose messages per second.
+    pub pose_hz: f64,
+    /// Estimate interval, milliseconds.
+    pub estimate_interval_ms: u64,
+    /// Links interval, milliseconds.
+    pub links_interval_ms: u64,
+    /// Deltas per keyframe.
+    pub keyframe_interval: u32,
+}
+
+/// `[output]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct OutputConfig {
+    /// Folder.
+    pub dir: Option<PathBuf>,
+    /// Interval, milliseconds.
+    pub interval_ms: u64,
+}
+
+/// `[http]`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct HttpConfig {
+    /// Listen address.
+    pub addr: Option<String>,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self {
+            robot_id: None,
+            swarm: "default".to_owned(),
+            map: MapConfig::default(),
+            zenoh: ZenohConfig::default(),
+            rates: RatesConfig::default(),
+            output: OutputConfig::default(),
+            http: HttpConfig::default(),
+        }
+    }
+}
+
+impl Default for MapConfig {
+    fn default() -> Self {
+        Self {
+            file: None,
+            check_interval_ms: 1000,
+            max_side_cells: crate::mapfile::DEFAULT_MAX_SIDE_CELLS,
+        }
+    }
+}
+
+impl Default for ZenohConfig {
+    fn default() -> Self {
+        Self {
+            listen: Vec::new(),
+            connect: Vec::new(),
+            multicast: true,
+            config_file: None,
+        }
+    }
+}
+
+impl Default for RatesConfig {
+    fn default() -> Self {
+        Self {
+            merge_hz: 20.0,
+            grid_hz: 4.0,
+            pose_hz: 5.0,
+            estimate_interval_ms: 500,
+            links_interval_ms: 5000,
+            keyframe_interval: 50,
+        }
+    }
+}
+
+impl Default for OutputConfig {
+    fn default() -> Self {
+        Self {
+            dir: None,
+            interval_ms: 5000,
+        }
+    }
+}
+
+/// A configuration that cannot be used.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("cannot read config file {path}: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// The file is not valid TOML for this config.
+    #[error("config file {path}: {message}")]
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// What the parser said (with line and column).
+        message: String,
+    },
+    /// A value is out of range.
+    #[error("{key}: {message}")]
+    Invalid {
+        /// The config key.
+        key: &'static str,
+        /// Why.
+        message: String,
+    },
+}
+
+/// `swarm-agent run`'s flags; each also reads `SWARM_<KEY>` from the environment.
+#[derive(Debug, Clone, Default, Args)]
+pub struct RunArgs {
+    /// TOML config file (see `swarm-agent config --print-default`).
+    #[arg(long, env = "SWARM_CONFIG")]
+    pub config: Option<PathBuf>,
+    /// This robot's id, [a-z0-9_-]{1,32} [default: hostname-machineid]
+    #[arg(long, env = "SWARM_ROBOT_ID")]
+    pub robot_id: Option<String>,
+    /// Swarm id [default: default]
+    #[arg(long, env = "SWARM_SWARM")]
+    pub swarm: Option<String>,
+    /// The robot's map (map_server YAML), re-read when it changes.
+    #[arg(long, env = "SWARM_MAP")]
+    pub map: Option<PathBuf>,
+    /// How often to look for a new map file, milliseconds [default: 1000]
+    #[arg(long, env = "SWARM_MAP_CHECK_INTERVAL_MS")]
+    pub map_check_interval_ms: Option<u64>,
+    /// Refuse map images larger than this on a side [default: 20000]
+    #[arg(long, env = "SWARM_MAX_SIDE_CELLS")]
+    pub max_side_cells: Option<u32>,
+    /// Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; comma-separated in the
+    /// environment).
+    #[arg(long, env = "SWARM_LISTEN", value_delimiter = ',')]
+    pub listen: Vec<String>,
+    /// Zenoh endpoint to connect to, e.g. tcp/192.168.1.10:7447: a peer or a router
+    /// (repeatable; comma-separated in the environment).
+    #[arg(long, env = "SWARM_CONNECT", value_delimiter = ',')]
+    pub connect: Vec<String>,
+    /// Turn off multicast scouting (use --listen/--connect or a router).
+    #[arg(long)]
+    pub no_multicast: bool,
+    /// Multicast scouting on or off [default: true]
+    #[arg(long, env = "SWARM_MULTICAST", conflicts_with = "no_multicast")]
+    pub multicast: Option<bool>,
+    /// A Zenoh JSON5 config file to start from.
+    #[arg(long, env = "SWARM_ZENOH_CONFIG")]
+    pub zenoh_config: Option<PathBuf>,
+    /// Merged-map recompositions per second when something changed [default: 20]
+    #[arg(long, env = "SWARM_MERGE_HZ")]
+    pub merge_hz: Option<f64>,
+    /// Most grid messages per second [default: 4]
+    #[arg(long, env = "SWARM_GRID_HZ")]
+    pub grid_hz: Option<f64>,
+    /// Pose messages per second [default: 5]
+    #[arg(long, env = "SWARM_POSE_HZ")]
+    pub pose_hz: Option<f64>,
+    /// Least time between two merge-engine runs, milliseconds [default: 500]
+    #[arg(long, env = "SWARM_ESTIMATE_INTERVAL_MS")]
+    pub estimate_interval_ms: Option<u64>,
+    /// Links re-sent this often, milliseconds [default: 5000]
+    #[arg(long, env = "SWARM_LINKS_INTERVAL_MS")]
+    pub links_interval_ms: Option<u64>,
+    /// Grid deltas between two keyframes [default: 50]
+    #[arg(long, env = "SWARM_KEYFRAME_INTERVAL")]
+    pub keyframe_interval: Option<u32>,
+    /// Folder for merged.pgm, merged.yaml and status.json.
+    #[arg(long, visible_alias = "out", env = "SWARM_OUTPUT")]
+    pub output: Option<PathBuf>,
+    /// Output interval, milliseconds [default: 5000]
+    #[arg(long, env = "SWARM_OUTPUT_INTERVAL_MS")]
+    pub output_interval_ms: Option<u64>,
+    /// Serve the live view here, e.g. 127.0.0.1:8080 [default: off]
+    #[arg(long, env = "SWARM_HTTP")]
+    pub http: Option<String>,
+}
+
+/// Everything the runtime needs, checked.
+#[derive(Debug, Clone)]
+pub struct Settings {
+    /// The node.
+    pub node: NodeConfig,
+    /// The Zenoh session.
+    pub zenoh: ZenohSettings,
+    /// The map file.
+    pub map_file: Option<PathBuf>,
+    /// How often to check it.
+    pub map_check_interval: Duration,
+    /// Largest image side.
+    pub max_side_cells: u32,
+    /// Output folder.
+    pub output_dir: Option<PathBuf>,
+    /// Output interval.
+    pub output_interval: Duration,
+    /// HTTP address.
+    pub http: Option<SocketAddr>,
+}
+
+impl Config {
+    /// Reads a config file.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
+        toml::from_str(&text).map_err(|e| ConfigError::Parse {
+            path: path.to_owned(),
+            message: e.to_string(),
+        })
+    }
+
+    /// The file's config (or the defaults) with the flags and environment on top.
+    pub fn from_args(args: &RunArgs) -> Result<Self, ConfigError> {
+        let mut config = match &args.config {
+            Some(path) => Self::load(path)?,
+            None => Self::default(),
+        };
+        config.overlay(args);
+        Ok(config)
+    }
+
+    /// Applies flags (and the environment, which clap already folded into them).
+    pub fn overlay(&mut self, args: &RunArgs) {
+        fn set<T: Clone>(slot: &mut T, value: &Option<T>) {
+            if let Some(v) = value {
+                *slot = v.clone();
+            }
+        }
+        if args.robot_id.is_some() {
+            self.robot_id.clone_from(&args.robot_id);
+        }
+        set(&mut self.swarm, &args.swarm);
+        if args.map.is_some() {
+            self.map.file.clone_from(&args.map);
+        }
+        set(&mut self.map.check_interval_ms, &args.map_check_interval_ms);
+        set(&mut self.map.max_side_cells, &args.max_side_cells);
+        if !args.listen.is_empty() {
+            self.zenoh.listen.clone_from(&args.listen);
+        }
+        if !args.connect.is_empty() {
+            self.zenoh.connect.clone_from(&args.connect);
+        }
+        set(&mut self.zenoh.multicast, &args.multicast);
+        if args.no_multicast {
+            self.zenoh.multicast = false;
+        }
+        if args.zenoh_config.is_some() {
+            self.zenoh.config_file.clone_from(&args.zenoh_config);
+        }
+        set(&mut self.rates.merge_hz, &args.merge_hz);
+        set(&mut self.rates.grid_hz, &args.grid_hz);
+        set(&mut self.rates.pose_hz, &args.pose_hz);
+        set(
+            &mut self.rates.estimate_interval_ms,
+            &args.estimate_interval_ms,
+        );
+        set(&mut self.rates.links_interval_ms, &args.links_interval_ms);
+        set(&mut self.rates.keyframe_interval, &args.keyframe_interval);
+        if args.output.is_some() {
+            self.output.dir.clone_from(&args.output);
+        }
+        set(&mut self.output.interval_ms, &args.output_interval_ms);
+        if args.http.is_some() {
+            self.http.addr.clone_from(&args.http);
+        }
+    }
+
+    /// Checks every value; `epoch` is this run's map epoch.
+    pub fn resolve(&self, epoch: u64) -> Result<Settings, ConfigError> {
+        let robot_text = self.robot_id.clone().unwrap_or_else(default_robot_id);
+        let robot = RobotId::new(&robot_text).map_err(|e| ConfigError::Invalid {
+            key: "robot_id",
+            message: e.to_string(),
+        })?;
+        let swarm = SwarmId::new(&self.swarm).map_err(|e| ConfigError::Invalid {
+            key: "swarm",
+            message: e.to_string(),
+        })?;
+        let period = |key: &'static str, hz: f64| {
+            if hz.is_finite() && hz > 0.0 && hz <= 1000.0 {
+                Ok(Duration::from_secs_f64(1.0 / hz))
+            } else {
+                Err(ConfigError::Invalid {
+                    key,
+                    message: format!("{hz} per second; give a rate in (0, 1000]"),
+                })
+            }
+        };
+        let http = self
+            .http
+            .addr
+            .as_deref()
+            .map(|a| {
+                a.parse::<SocketAddr>().map_err(|e| ConfigError::Invalid {
+                    key: "http.addr",
+                    message: format!("`{a}`: {e} (give IP:PORT, e.g. 127.0.0.1:8080)"),
+                })
+            })
+            .transpose()?;
+        let timing = Timing {
+            grid_interval: period("rates.grid_hz", self.rates.grid_hz)?,
+            pose_interval: period("rates.pose_hz", self.rates.pose_hz)?,
+            links_interval: Duration::from_millis(self.rates.links_interval_ms.max(100)),
+            estimate_interval: Duration::from_millis(self.rates.estimate_interval_ms),
+            compose_interval: period("rates.merge_hz", self.rates.merge_hz)?,
+            ..Timing::default()
+        };
+        Ok(Settings {
+            node: NodeConfig {
+                swarm,
+                robot,
+                epoch,
+                timing,
+                keyframe_interval: self.rates.keyframe_interval,
+                merge: MergeOptions::default(),
+            },
+            zenoh: ZenohSettings {
+                listen: self.zenoh.listen.clone(),
+                connect: self.zenoh.connect.clone(),
+                multicast: self.zenoh.multicast,
+                config_file: self.zenoh.config_file.clone(),
+            },
+            map_file: self.map.file.clone(),
+            map_check_interval: Duration::from_millis(self.map.check_interval_ms.max(10)),
+            max_side_cells: self.map.max_side_cells,
+            output_dir: self.output.dir.clone(),
+            output_interval: Duration::from_millis(self.output.interval_ms.max(100)),
+            http,
+        })
+    }
+}
+
+/// The hostname made into a robot id, with a machine-specific suffix so that a fleet of
+/// freshly flashed Pis (all called `raspberrypi`) still gets unique ids.
+pub fn default_robot_id() -> String {
+    let host = gethostname::gethostname().to_string_lossy().to_lowercase();
+    let machine = std::fs::read_to_string("/etc/machine-id").unwrap_or_default();
+    robot_id_from(&host, machine.trim())
+}
+
+/// See [`default_robot_id`].
+pub fn robot_id_from(host: &str, machine_id: &str) -> String {
+    let mut base: String = host
+        .chars()
+        .map(|c| match c.to_ascii_lowercase() {
+            c @ ('a'..='z' | '0'..='9' | '_' | '-') => c,
+            _ => '-',
+        })
+        .collect();
+    if base.is_empty() {
+        base = "robot".to_owned();
+    }
+    let suffix: String = machine_id
+        .chars()
+        .filter(char::is_ascii_hexdigit)
+        .take(6)
+        .collect::<String>()
+        .to_lowercase();
+    let room = protocol::MAX_ID_LEN
+        - if suffix.is_empty() {
+            0
+        } else {
+            suffix.len() + 1
+        };
+    base.truncate(room);
+    if suffix.is_empty() {
+        base
+    } else {
+        format!("{base}-{suffix}")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        run: RunArgs,
+    }
+
+    #[test]
+    fn the_printed_default_is_the_default() {
+        let parsed: Config = toml::from_str(DEFAULT_TOML).unwrap();
+        assert_eq!(parsed, Config::default());
+    }
+
+    #[test]
+    fn flags_override_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("agent.toml");
+        std::fs::write(
+            &path,
+            "robot_id = \"from-file\"\nswarm = \"lab\"\n[rates]\nmerge_hz = 10.0\n[zenoh]\nconnect = [\"tcp/127.0.0.1:7000\"]\n",
+        )
+        .unwrap();
+        let cli = Cli::parse_from([
+            "x",
+            "--config",
+            path.to_str().unwrap(),
+            "--robot-id",
+            "from-flag",
+            "--no-multicast",
+            "--listen",
+            "tcp/127.0.0.1:0",
+            "--http",
+            "127.0.0.1:8080",
+        ]);
+        let config = Config::from_args(&cli.run).unwrap();
+        assert_eq!(config.robot_id.as_deref(), Some("from-flag"));
+        assert_eq!(config.swarm, "lab");
+        assert_eq!(config.rates.merge_hz, 10.0);
+        assert!(!config.zenoh.multicast);
+        assert_eq!(config.zenoh.connect, vec!["tcp/127.0.0.1:7000".to_owned()]);
+        assert_eq!(config.zenoh.listen, vec!["tcp/127.0.0.1:0".to_owned()]);
+        let settings = config.resolve(5).unwrap();
+        assert_eq!(settings.node.robot.as_str(), "from-flag");
+        assert_eq!(
+            settings.node.timing.compose_interval,
+            Duration::from_millis(100)
+        );
+        assert_eq!(settings.http.map(|a| a.port()), Some(8080));
+    }
+
+    #[test]
+    fn bad_values_name_their_key() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("agent.toml");
+        std::fs::write(&path, "[rates]\nmerge_hz = \"fast\"\n").unwrap();
+        let err = Config::load(&path).unwrap_err().to_string();
+        assert!(
+            err.contains("agent.toml") && err.contains("merge_hz"),
+            "{err}"
+        );
+        std::fs::write(&path, "colour = 1\n").unwrap();
+        assert!(
+            Config::load(&path)
+                .unwrap_err()
+                .to_string()
+                .contains("colour")
+        );
+        let mut config = Config::default();
+        config.rates.merge_hz = 0.0;
+        assert!(
+            config
+                .resolve(1)
+                .unwrap_err()
+                .to_string()
+                .contains("rates.merge_hz")
+        );
+        let mut config = Config {
+            robot_id: Some("Bad Name!".into()),
+            ..Config::default()
+        };
+        assert!(
+            config
+                .resolve(1)
+                .unwrap_err()
+                .to_string()
+                .contains("robot_id")
+        );
+        config.robot_id = Some("ok".into());
+        config.http.addr = Some("localhost".into());
+        assert!(
+            config
+                .resolve(1)
+                .unwrap_err()
+                .to_string()
+                .contains("http.addr")
+        );
+    }
+
+    #[test]
+    fn default_ids_are_valid_and_machine_specific() {
+        let a = robot_id_from("raspberrypi", "3fa9c2d1e0");
+        assert_eq!(a, "raspberrypi-3fa9c2");
+        assert!(RobotId::new(&a).is_ok());
+        let long = robot_id_from("A Very.Long Hostname For A Robot In The Lab", "abcdef0123");
+        assert!(RobotId::new(&long).is_ok(), "{long}");
+        assert!(long.ends_with("-abcdef"));
+        assert_eq!(robot_id_from("", ""), "robot");
+        assert!(RobotId::new(&default_robot_id()).is_ok());
+    }
+}

@@ -1,0 +1,908 @@
+//! The agent's core, without I/O: a state machine fed with mesh events, local map updates and
+//! the time, that says what to publish and when to merge. The async runtime
+//! ([`crate::runtime`]) and the simulator drive it; tests step it by hand.
+//!
+//! - [`peers`]: the peer table (per robot and per map).
+//! - [`merger`]: estimate jobs (pure, run on any thread) and composition.
+//!
+//! A node never waits: [`Node::poll`] returns messages to send, [`Node::start_estimate`] hands
+//! out a job when one is due, and [`Node::finish_estimate`] takes its outcome back. Time comes
+//! in as [`Now`] on every call.
+
+pub mod merger;
+pub mod peers;
+
+use crate::convert;
+use crate::mesh::MeshEvent;
+use engine::features::FeatureSet;
+use engine::geometry::{Se2, xytheta};
+use engine::grid::OccupancyGrid;
+use engine::merge::{MergeOptions, PairHint};
+use merger::{EstimateJob, EstimateOutcome, MergeInput, Placed, Prepared};
+use peers::{GridOutcome, MapKey, PeerPose, PeerTable};
+use protocol::{
+    Body, GridEncoder, GridEncoderConfig, KeyKind, Link, LinksBody, Meta, PoseBody, RobotId,
+    SnapshotBody, SwarmId, key, parse_key, swarm_wildcard,
+};
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::time::Duration;
+
+/// The time, as every node call takes it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Now {
+    /// Monotonic time: rates, timeouts and ages.
+    pub mono: Duration,
+    /// This robot's wall clock, for stamps only.
+    pub unix_nanos: u64,
+}
+
+impl Now {
+    /// Reads a clock.
+    pub fn of(clock: &dyn crate::clock::Clock) -> Self {
+        Self {
+            mono: clock.now(),
+            unix_nanos: clock.unix_nanos(),
+        }
+    }
+}
+
+/// Rates and intervals of a node.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Timing {
+    /// Least time between two grid messages.
+    pub grid_interval: Duration,
+    /// Time between two pose messages.
+    pub pose_interval: Duration,
+    /// Time between two links messages when nothing changed (late joiners get them).
+    pub links_interval: Duration,
+    /// Least time between the starts of two estimates.
+    pub estimate_interval: Duration,
+    /// Least time between two compositions of the merged map (20 Hz by default).
+    pub compose_interval: Duration,
+    /// Least time between two snapshot requests to one peer.
+    pub snapshot_retry: Duration,
+}
+
+impl Default for Timing {
+    fn default() -> Self {
+        Self {
+            grid_interval: Duration::from_millis(250),
+            pose_interval: Duration::from_millis(200),
+            links_interval: Duration::from_secs(5),
+            estimate_interval: Duration::from_millis(500),
+            compose_interval: Duration::from_millis(50),
+            snapshot_retry: Duration::from_secs(1),
+        }
+    }
+}
+
+/// Everything a node is made from.
+#[derive(Debug, Clone)]
+pub struct NodeConfig {
+    /// The swarm.
+    pub swarm: SwarmId,
+    /// This robot.
+    pub robot: RobotId,
+    /// Random id of this robot's map frame.
+    pub epoch: u64,
+    /// Rates.
+    pub timing: Timing,
+    /// Deltas between two grid keyframes (0: only when needed).
+    pub keyframe_interval: u32,
+    /// Merge engine parameters.
+    pub merge: MergeOptions,
+}
+
+/// Something the node wants sent.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Outgoing {
+    /// Publish `payload` on `key`.
+    Put {
+        /// Key expression.
+        key: String,
+        /// Encoded envelope.
+        payload: Vec<u8>,
+    },
+    /// Ask the queryables matching `selector` for their snapshots.
+    Request {
+        /// Key expression, maybe with wildcards.
+        selector: String,
+    },
+}
+
+/// Counters, for the status page, logs and benchmarks.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct NodeStats {
+    /// Messages accepted.
+    pub received: u64,
+    /// Messages refused (undecodable, misaddressed, invalid).
+    pub rejected: u64,
+    /// Snapshot requests sent.
+    pub snapshot_requests: u64,
+    /// Estimates finished.
+    pub estimates: u64,
+    /// Duration of the last estimate.
+    pub last_estimate: Duration,
+    /// Pairs in the last estimate, and how many of them were re-verified rather than searched.
+    pub last_pairs: (usize, usize),
+    /// Compositions of the merged map.
+    pub compositions: u64,
+    /// Duration of the last composition.
+    pub last_compose: Duration,
+}
+
+/// A peer as the status reports it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PeerStatus {
+    /// Its id.
+    pub robot: RobotId,
+    /// Its liveliness token is present.
+    pub alive: bool,
+    /// How long ago we heard from it.
+    pub last_seen_ago: Option<Duration>,
+    /// Its current map epoch.
+    pub epoch: Option<u64>,
+    /// Its current map's revision here.
+    pub grid_revision: Option<u64>,
+    /// Where its current map sits in mine, if merged.
+    pub placed: Option<Placed>,
+    /// Its pose in my map frame.
+    pub pose: Option<Se2>,
+    /// Standard deviation of that pose: (position metres, heading radians).
+    pub pose_sigma: Option<(f64, f64)>,
+    /// Maps of earlier epochs still merged.
+    pub older_maps: usize,
+}
+
+struct Local {
+    grid: Option<Arc<OccupancyGrid>>,
+    revision: u64,
+    pose: Option<(Se2, [f64; 9], Duration)>,
+    features: Option<(u64, Arc<FeatureSet>)>,
+}
+
+struct Publisher {
+    encoder: GridEncoder,
+    seq: BTreeMap<KeyKind, u64>,
+    grid_sent_at: Option<Duration>,
+    pose_sent_at: Option<Duration>,
+    links_sent_at: Option<Duration>,
+    features_sent: Option<u64>,
+    links_changed: bool,
+    asked_everyone: bool,
+}
+
+impl Publisher {
+    /// The next sequence number on `kind`'s stream.
+    fn next_seq(&mut self, kind: KeyKind) -> u64 {
+        let seq = self.seq.entry(kind).or_insert(0);
+        *seq += 1;
+        *seq
+    }
+
+    fn last_seq(&self, kind: KeyKind) -> u64 {
+        self.seq.get(&kind).copied().unwrap_or(0)
+    }
+}
+
+/// The merge's state in the node.
+#[derive(Default)]
+struct MergeState {
+    cache: BTreeMap<MapKey, Prepared>,
+    placed: BTreeMap<MapKey, Placed>,
+    estimated: Vec<(MapKey, u64)>,
+    hints_seen: u64,
+    hints_version: u64,
+    in_flight: bool,
+    started_at: Option<Duration>,
+    merged: Option<Arc<OccupancyGrid>>,
+    compose_dirty: bool,
+    composed_at: Option<Duration>,
+}
+
+/// The agent's core; see the [module docs](self).
+pub struct Node {
+    config: NodeConfig,
+    me: MapKey,
+    local: Local,
+    publisher: Publisher,
+    peers: PeerTable,
+    want_snapshot: Vec<RobotId>,
+    merge: MergeState,
+    stats: NodeStats,
+}
+
+/// Stream numbers for [`peers::Peer::fresh`].
+const STREAM_POSE: u8 = 0;
+const STREAM_LINKS: u8 = 1;
+const STREAM_FEATURES: u8 = 2;
+
+impl Node {
+    /// A node that knows nothing yet.
+    pub fn new(config: NodeConfig) -> Self {
+        let encoder = GridEncoder::new(GridEncoderConfig {
+            keyframe_interval: config.keyframe_interval,
+        });
+        let me = MapKey {
+            robot: config.robot.clone(),
+            epoch: config.epoch,
+        };
+        Self {
+            config,
+            me,
+            local: Local {
+                grid: None,
+                revision: 0,
+                pose: None,
+                features: None,
+            },
+            publisher: Publisher {
+                encoder,
+                seq: BTreeMap::new(),
+                grid_sent_at: None,
+                pose_sent_at: None,
+                links_sent_at: None,
+                features_sent: None,
+                links_changed: false,
+                asked_everyone: false,
+            },
+            peers: PeerTable::default(),
+            want_snapshot: Vec::new(),
+            merge: MergeState::default(),
+            stats: NodeStats::default(),
+        }
+    }
+
+    /// This node's configuration.
+    pub fn config(&self) -> &NodeConfig {
+        &self.config
+    }
+
+    /// Counters.
+    pub fn stats(&self) -> NodeStats {
+        self.stats
+    }
+
+    /// The local map changed. A grid equal to the current one is ignored.
+    pub fn set_local_grid(&mut self, grid: OccupancyGrid) {
+        if let Some(current) = &self.local.grid {
+            if current.geometry() == grid.geometry() && current.cells() == grid.cells() {
+                return;
+            }
+        }
+        self.local.grid = Some(Arc::new(grid));
+        self.local.revision += 1;
+        self.merge.compose_dirty = true;
+    }
+
+    /// The robot moved: `map_from_robot` in its own map frame, observed at `observed_at`.
+    pub fn set_local_pose(&mut self, map_from_robot: Se2, covariance: [f64; 9], now: Now) {
+        self.local.pose = Some((map_from_robot, covariance, now.mono));
+    }
+
+    /// The local grid, if any.
+    pub fn local_grid(&self) -> Option<&Arc<OccupancyGrid>> {
+        self.local.grid.as_ref()
+    }
+
+    /// The merged map, in my map frame.
+    pub fn merged(&self) -> Option<&Arc<OccupancyGrid>> {
+        self.merge.merged.as_ref()
+    }
+
+    /// The peer table.
+    pub fn peers(&self) -> &PeerTable {
+        &self.peers
+    }
+
+    fn meta(&mut self, kind: KeyKind, now: Now) -> Meta {
+        Meta {
+            sender: self.config.robot.clone(),
+            map_epoch: self.config.epoch,
+            seq: self.publisher.next_seq(kind),
+            stamp_nanos: now.unix_nanos,
+        }
+    }
+
+    fn put(&mut self, kind: KeyKind, body: &Body, now: Now, out: &mut Vec<Outgoing>) {
+        let meta = self.meta(kind, now);
+        match protocol::encode(&meta, body) {
+            Ok(payload) => out.push(Outgoing::Put {
+                key: key(&self.config.swarm, &self.config.robot, kind),
+                payload,
+            }),
+            Err(e) => tracing::error!(%kind, error = %e, "could not encode a message; not sent"),
+        }
+    }
+
+    /// Takes one mesh event.
+    pub fn handle(&mut self, event: MeshEvent, now: Now) {
+        match event {
+            MeshEvent::Sample { key, payload } => self.on_message(&key, &payload, false, now),
+            MeshEvent::Reply { key, payload } => self.on_message(&key, &payload, true, now),
+            MeshEvent::Liveliness { robot, alive } => self.on_liveliness(robot, alive, now),
+            MeshEvent::Query { key, reply } => {
+                if let Some(bytes) = self.snapshot_bytes(now) {
+                    reply.send(bytes);
+                } else {
+                    tracing::debug!(%key, "asked for a snapshot before having a grid");
+                }
+            }
+        }
+    }
+
+    fn on_liveliness(&mut self, robot: RobotId, alive: bool, now: Now) {
+        if robot == self.config.robot {
+            return;
+        }
+        let Some(peer) = self.peers.peer_mut(&robot) else {
+            tracing::warn!(%robot, "too many peers; ignoring one more");
+            return;
+        };
+        peer.alive = alive;
+        if alive {
+            peer.last_seen = Some(now.mono);
+            let has_grid = peer.epoch.is_some_and(|epoch| {
+                self.peers
+                    .map(&MapKey {
+                        robot: robot.clone(),
+                        epoch,
+                    })
+                    .is_some_and(|m| m.grid().is_some())
+            });
+            if !has_grid {
+                self.want_snapshot.push(robot.clone());
+            }
+            tracing::info!(%robot, "peer is alive");
+        } else {
+            tracing::info!(%robot, "peer left; its map stays in the merge");
+        }
+    }
+
+    fn reject(&mut self, key: &str, why: impl std::fmt::Display) {
+        self.stats.rejected += 1;
+        tracing::warn!(%key, reason = %why, "message refused");
+    }
+
+    fn on_message(&mut self, key_expr: &str, payload: &[u8], is_reply: bool, now: Now) {
+        let parsed = match parse_key(key_expr) {
+            Ok(parsed) => parsed,
+            Err(e) => return self.reject(key_expr, e),
+        };
+        if parsed.swarm != self.config.swarm || parsed.robot == self.config.robot {
+            return;
+        }
+        let message = match protocol::decode(payload) {
+            Ok(message) => message,
+            Err(e) => return self.reject(key_expr, e),
+        };
+        let meta = &message.header.meta;
+        if meta.sender != parsed.robot {
+            return self.reject(
+                key_expr,
+                format!("sent by `{}` on another robot's key", meta.sender),
+            );
+        }
+        let expected = match message.body {
+            Body::Grid(_) => KeyKind::Grid,
+            Body::Features(_) => KeyKind::Features,
+            Body::Pose(_) => KeyKind::Pose,
+            Body::Links(_) => KeyKind::Links,
+            Body::Snapshot(_) => KeyKind::Snapshot,
+            _ => return self.reject(key_expr, "unknown body"),
+        };
+        if expected != parsed.kind || (expected == KeyKind::Snapshot) != is_reply {
+            return self.reject(
+                key_expr,
+                format!("a {expected} body on a {} key", parsed.kind),
+            );
+        }
+        let robot = parsed.robot;
+        let epoch = meta.map_epoch;
+        let seq = meta.seq;
+        let Some(peer) = self.peers.peer_mut(&robot) else {
+            tracing::warn!(%robot, "too many peers; ignoring one more");
+            return;
+        };
+        self.stats.received += 1;
+        peer.last_seen = Some(now.mono);
+        if peer.epoch != Some(epoch) {
+            if let Some(old) = peer.epoch {
+                tracing::info!(%robot, old, new = epoch, "peer started a new map");
+            }
+            peer.epoch = Some(epoch);
+        }
+        let map_key = MapKey {
+            robot: robot.clone(),
+            epoch,
+        };
+        match message.body {
+            Body::Grid(body) => {
+                let outcome = self
+                    .peers
+                    .map_mut(&map_key)
+                    .apply_grid(seq, &body, now.mono);
+                self.on_grid_outcome(&map_key, outcome, key_expr);
+            }
+            Body::Snapshot(snapshot) => {
+                let outcome = self.peers.map_mut(&map_key).apply_snapshot(
+                    seq,
+                    &snapshot.grid,
+                    snapshot.features.as_ref(),
+                    now.mono,
+                );
+                self.on_grid_outcome(&map_key, outcome, key_expr);
+            }
+            Body::Features(body) if peer.fresh(epoch, STREAM_FEATURES, seq) => {
+                self.peers.map_mut(&map_key).set_features(&body);
+            }
+            Body::Pose(body) if peer.fresh(epoch, STREAM_POSE, seq) => {
+                let age = Duration::from_nanos(body.age_nanos);
+                peer.pose = Some(PeerPose {
+                    epoch,
+                    map_from_robot: convert::se2_of(&body.map_from_robot),
+                    covariance: body.covariance,
+                    observed_at: now.mono.saturating_sub(age),
+                });
+            }
+            Body::Links(body) if peer.fresh(epoch, STREAM_LINKS, seq) => {
+                // Links are re-sent now and then; only news is worth a new estimate.
+                let news = peer
+                    .links
+                    .as_ref()
+                    .is_none_or(|(e, old)| *e != epoch || !same_links(old, &body.links));
+                peer.links = Some((epoch, body.links));
+                if news {
+                    self.merge.hints_version += 1;
+                }
+            }
+            _ => {}
+        }
+    }
+
+    fn on_grid_outcome(&mut self, map_key: &MapKey, outcome: GridOutcome, key_expr: &str) {
+        match outcome {
+            GridOutcome::Applied(revision) => {
+                tracing::debug!(robot = %map_key.robot, revision, "peer grid updated");
+                if self.merge.placed.contains_key(map_key) {
+                    self.merge.compose_dirty = true;
+                }
+            }
+            GridOutcome::Stale => {}
+            GridOutcome::NeedSnapshot => {
+                tracing::debug!(robot = %map_key.robot, "gap in a peer's grid stream");
+                self.want_snapshot.push(map_key.robot.clone());
+            }
+            GridOutcome::Invalid(why) => self.reject(key_expr, why),
+        }
+    }
+
+    /// Our snapshot, encoded: the keyframe our next delta builds on, and our features.
+    fn snapshot_bytes(&mut self, now: Now) -> Option<Vec<u8>> {
+        let grid = self.publisher.encoder.current_keyframe()?;
+        let features = self.local.features.as_ref().and_then(|(revision, f)| {
+            (Some(*revision) == self.publisher.encoder.revision())
+                .then(|| convert::features_body_of(f, *revision))
+        });
+        let meta = Meta {
+            sender: self.config.robot.clone(),
+            map_epoch: self.config.epoch,
+            seq: self.publisher.last_seq(KeyKind::Grid),
+            stamp_nanos: now.unix_nanos,
+        };
+        let body = Body::Snapshot(Box::new(SnapshotBody { grid, features }));
+        match protocol::encode(&meta, &body) {
+            Ok(bytes) => Some(bytes),
+            Err(e) => {
+                tracing::error!(error = %e, "could not encode our snapshot");
+                None
+            }
+        }
+    }
+
+    /// What to send now.
+    pub fn poll(&mut self, now: Now) -> Vec<Outgoing> {
+        let mut out = Vec::new();
+        let timing = self.config.timing;
+        let due = |last: Option<Duration>, every: Duration| {
+            last.is_none_or(|t| now.mono.saturating_sub(t) >= every)
+        };
+        if !self.publisher.asked_everyone {
+            self.publisher.asked_everyone = true;
+            out.push(Outgoing::Request {
+                selector: swarm_wildcard(&self.config.swarm, KeyKind::Snapshot),
+            });
+        }
+        // Grid: keyframes and deltas, at most at the grid rate.
+        if let Some(grid) = self.local.grid.clone() {
+            let unsent = self.publisher.encoder.revision() != Some(self.local.revision);
+            if unsent && due(self.publisher.grid_sent_at, timing.grid_interval) {
+                let snapshot = convert::snapshot_of(&grid, self.local.revision);
+                match self.publisher.encoder.next(&snapshot) {
+                    Ok(Some(body)) => {
+                        self.publisher.grid_sent_at = Some(now.mono);
+                        self.put(KeyKind::Grid, &Body::Grid(body), now, &mut out);
+                    }
+                    Ok(None) => {}
+                    Err(e) => tracing::error!(error = %e, "local grid cannot be sent"),
+                }
+            }
+        }
+        // Features: once per revision they were computed on, if that revision went out.
+        if let Some((revision, features)) = self.local.features.clone() {
+            let sent = self.publisher.encoder.revision() == Some(revision);
+            if sent && self.publisher.features_sent != Some(revision) {
+                self.publisher.features_sent = Some(revision);
+                let body = Body::Features(convert::features_body_of(&features, revision));
+                self.put(KeyKind::Features, &body, now, &mut out);
+            }
+        }
+        // Pose, at the pose rate.
+        if let Some((map_from_robot, covariance, observed_at)) = self.local.pose {
+            if due(self.publisher.pose_sent_at, timing.pose_interval) {
+                self.publisher.pose_sent_at = Some(now.mono);
+                let age = now.mono.saturating_sub(observed_at);
+                let body = Body::Pose(PoseBody {
+                    map_from_robot: convert::pose2_of(&map_from_robot),
+                    covariance,
+                    stamp_nanos: now.unix_nanos,
+                    age_nanos: u64::try_from(age.as_nanos()).unwrap_or(u64::MAX),
+                });
+                self.put(KeyKind::Pose, &body, now, &mut out);
+            }
+        }
+        // Links: when they change, and now and then for late joiners.
+        let links = self.links();
+        if !links.is_empty()
+            && (self.publisher.links_changed
+                || due(self.publisher.links_sent_at, timing.links_interval))
+        {
+            self.publisher.links_changed = false;
+            self.publisher.links_sent_at = Some(now.mono);
+            self.put(
+                KeyKind::Links,
+                &Body::Links(LinksBody { links }),
+                now,
+                &mut out,
+            );
+        }
+        // Snapshots of peers whose streams we cannot follow.
+        let mut asked: Vec<RobotId> = std::mem::take(&mut self.want_snapshot);
+        asked.sort();
+        asked.dedup();
+        for robot in asked {
+            let Some(peer) = self.peers.peer_mut(&robot) else {
+                continue;
+            };
+            if !due(peer.snapshot_asked_at, timing.snapshot_retry) {
+                // Asked recently; ask again later if still needed.
+                self.want_snapshot.push(robot);
+                continue;
+            }
+            peer.snapshot_asked_at = Some(now.mono);
+            self.stats.snapshot_requests += 1;
+            out.push(Outgoing::Request {
+                selector: key(&self.config.swarm, &robot, KeyKind::Snapshot),
+            });
+        }
+        out
+    }
+
+    /// Our links: where each merged peer map sits in mine.
+    fn links(&self) -> Vec<Link> {
+        self.merge
+            .placed
+            .iter()
+            .filter(|(k, _)| **k != self.me)
+            .take(protocol::MAX_LINKS)
+            .map(|(k, p)| Link {
+                peer: k.robot.clone(),
+                sender_map_epoch: self.config.epoch,
+                peer_map_epoch: k.epoch,
+                sender_map_from_peer_map: convert::pose2_of(&p.my_from_map),
+                confidence: p.confidence as f32,
+                acceptance: p.confidence as f32,
+                inliers: 0,
+                sender_grid_revision: self.local.revision,
+                peer_grid_revision: self
+                    .peers
+                    .map(k)
+                    .and_then(peers::PeerMap::revision)
+                    .unwrap_or(0),
+            })
+            .collect()
+    }
+
+    fn inputs(&self) -> Vec<MergeInput> {
+        let mut inputs = Vec::new();
+        if let Some(grid) = &self.local.grid {
+            inputs.push(MergeInput {
+                key: self.me.clone(),
+                grid: Arc::clone(grid),
+                revision: self.local.revision,
+                features: None,
+            });
+        }
+        for (k, m) in self.peers.maps() {
+            if let (Some(grid), Some(revision)) = (m.grid(), m.revision()) {
+                inputs.push(MergeInput {
+                    key: k.clone(),
+                    grid: Arc::clone(grid),
+                    revision,
+                    features: m.features().cloned(),
+                });
+            }
+        }
+        inputs
+    }
+
+    /// Links peers published, as hints between inputs.
+    fn hints(&self, inputs: &[MergeInput]) -> Vec<PairHint> {
+        let index = |robot: &RobotId, epoch: u64| {
+            inputs
+                .iter()
+                .position(|i| i.key.robot == *robot && i.key.epoch == epoch)
+        };
+        let mut hints = Vec::new();
+        for (robot, peer) in self.peers.peers() {
+            let Some((epoch, links)) = &peer.links else {
+                continue;
+            };
+            let Some(i) = index(robot, *epoch) else {
+                continue;
+            };
+            for link in links {
+                if let Some(j) = index(&link.peer, link.peer_map_epoch) {
+                    if i != j {
+                        hints.push(PairHint {
+                            i,
+                            j,
+                            i_from_j: convert::se2_of(&link.sender_map_from_peer_map),
+                        });
+                    }
+                }
+            }
+        }
+        hints
+    }
+
+    /// An estimate job, if one is due: some map changed (or a peer published new links) since
+    /// the last estimate, none is running, and the estimate interval has passed.
+    pub fn start_estimate(&mut self, now: Now) -> Option<EstimateJob> {
+        if self.merge.in_flight {
+            return None;
+        }
+        let interval = self.config.timing.estimate_interval;
+        if self
+            .merge
+            .started_at
+            .is_some_and(|t| now.mono.saturating_sub(t) < interval)
+        {
+            return None;
+        }
+        let inputs = self.inputs();
+        if inputs.first().map(|i| &i.key) != Some(&self.me) {
+            return None;
+        }
+        let revisions: Vec<(MapKey, u64)> =
+            inputs.iter().map(|i| (i.key.clone(), i.revision)).collect();
+        let new_hints = self.merge.hints_version != self.merge.hints_seen;
+        if revisions == self.merge.estimated && !new_hints {
+            return None;
+        }
+        self.merge.in_flight = true;
+        self.merge.started_at = Some(now.mono);
+        self.merge.hints_seen = self.merge.hints_version;
+        let hints = self.hints(&inputs);
+        let placed = &self.merge.placed;
+        Some(EstimateJob::new(
+            inputs,
+            &self.merge.cache,
+            |k| placed.get(k).map(|p| p.my_from_map),
+            hints,
+            self.config.merge,
+        ))
+    }
+
+    /// Takes an estimate's outcome.
+    pub fn finish_estimate(&mut self, outcome: EstimateOutcome) {
+        self.merge.in_flight = false;
+        self.stats.estimates += 1;
+        self.stats.last_estimate = outcome.elapsed;
+        self.stats.last_pairs = (outcome.pairs, outcome.reverified_pairs);
+        for (k, p) in outcome.prepared {
+            if k == self.me && self.local.revision == p.revision {
+                self.local.features = Some((p.revision, Arc::new(p.map.features().clone())));
+            }
+            self.merge.cache.insert(k, p);
+        }
+        let present: Vec<MapKey> = outcome.inputs.iter().map(|(k, _)| k.clone()).collect();
+        self.merge.cache.retain(|k, _| present.contains(k));
+        self.merge.estimated = outcome.inputs;
+        match outcome.placed {
+            Ok(placed) => {
+                // Re-verified placements wobble by a hair between rounds; only a real move
+                // is worth recomposing and telling the peers about.
+                let changed = placed.len() != self.merge.placed.len()
+                    || placed.iter().any(|(k, p)| {
+                        self.merge
+                            .placed
+                            .get(k)
+                            .is_none_or(|old| !same_pose(&old.my_from_map, &p.my_from_map))
+                    });
+                if changed {
+                    for k in placed.keys() {
+                        if !self.merge.placed.contains_key(k) && *k != self.me {
+                            tracing::info!(robot = %k.robot, epoch = k.epoch, "peer map merged");
+                        }
+                    }
+                    self.merge.compose_dirty = true;
+                    self.publisher.links_changed = true;
+                    self.merge.placed = placed;
+                }
+            }
+            Err(e) => tracing::warn!(error = %e, "estimate failed; keeping the last placements"),
+        }
+        tracing::debug!(
+            ms = merger::ms(self.stats.last_estimate),
+            pairs = self.stats.last_pairs.0,
+            reverified = self.stats.last_pairs.1,
+            placed = self.merge.placed.len(),
+            "estimate done"
+        );
+    }
+
+    /// Whether an estimate is running.
+    pub fn estimate_in_flight(&self) -> bool {
+        self.merge.in_flight
+    }
+
+    /// Recomposes the merged map if something changed and the compose interval has passed.
+    /// Returns whether it did.
+    pub fn compose(&mut self, now: Now) -> bool {
+        if !self.merge.compose_dirty {
+            return false;
+        }
+        let interval = self.config.timing.compose_interval;
+        if self
+            .merge
+            .composed_at
+            .is_some_and(|t| now.mono.saturating_sub(t) < interval)
+        {
+            return false;
+        }
+        self.recompose(now)
+    }
+
+    /// Recomposes the merged map now if something changed, whatever the interval (a final
+    /// flush). Returns whether it did.
+    pub fn recompose(&mut self, now: Now) -> bool {
+        if !self.merge.compose_dirty {
+            return false;
+        }
+        let Some(own) = self.local.grid.clone() else {
+            return false;
+        };
+        self.merge.compose_dirty = false;
+        self.merge.composed_at = Some(now.mono);
+        let clock = std::time::Instant::now();
+        let mut grids: Vec<(Arc<OccupancyGrid>, Se2)> = vec![(own, Se2::identity())];
+        for (k, p) in &self.merge.placed {
+            if *k == self.me {
+                continue;
+            }
+            if let Some(grid) = self.peers.map(k).and_then(|m| m.grid()) {
+                grids.push((Arc::clone(grid), p.my_from_map));
+            }
+        }
+        let refs: Vec<(&OccupancyGrid, Se2)> = grids.iter().map(|(g, t)| (&**g, *t)).collect();
+        match merger::compose(&refs, &self.config.merge) {
+            Ok(merged) => {
+                self.merge.merged = Some(Arc::new(merged));
+                self.stats.compositions += 1;
+                self.stats.last_compose = clock.elapsed();
+                true
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, "merged map not composed");
+                false
+            }
+        }
+    }
+
+    /// Where a map sits in mine, if merged.
+    pub fn placement(&self, key: &MapKey) -> Option<&Placed> {
+        self.merge.placed.get(key)
+    }
+
+    /// This node's own map key.
+    pub fn me(&self) -> &MapKey {
+        &self.me
+    }
+
+    /// This robot's own pose in its map.
+    pub fn local_pose(&self) -> Option<Se2> {
+        self.local.pose.map(|(p, _, _)| p)
+    }
+
+    /// Every peer's state, sorted by id.
+    pub fn peer_status(&self, now: Now) -> Vec<PeerStatus> {
+        self.peers
+            .peers()
+            .map(|(robot, peer)| {
+                let current = peer.epoch.map(|epoch| MapKey {
+                    robot: robot.clone(),
+                    epoch,
+                });
+                let placed = current
+                    .as_ref()
+                    .and_then(|k| self.merge.placed.get(k))
+                    .copied();
+                let older_maps = self
+                    .merge
+                    .placed
+                    .keys()
+                    .filter(|k| k.robot == *robot && Some(k.epoch) != peer.epoch)
+                    .count();
+                let pose_in_mine = peer.pose.as_ref().and_then(|pose| {
+                    let key = MapKey {
+                        robot: robot.clone(),
+                        epoch: pose.epoch,
+                    };
+                    let p = self.merge.placed.get(&key)?;
+                    Some((p.my_from_map * pose.map_from_robot, pose_sigma(p, pose)))
+                });
+                PeerStatus {
+                    robot: robot.clone(),
+                    alive: peer.alive,
+                    last_seen_ago: peer.last_seen.map(|t| now.mono.saturating_sub(t)),
+                    epoch: peer.epoch,
+                    grid_revision: current
+                        .as_ref()
+                        .and_then(|k| self.peers.map(k))
+                        .and_then(peers::PeerMap::revision),
+                    placed,
+                    pose: pose_in_mine.map(|(p, _)| p),
+                    pose_sigma: pose_in_mine.map(|(_, s)| s),
+                    older_maps,
+                }
+            })
+            .collect()
+    }
+}
+
+/// Uncertainty of a peer's pose carried into my frame: the placement's and the pose's own,
+/// with the heading error of the placement acting over the robot's distance from its origin.
+fn pose_sigma(placed: &Placed, pose: &PeerPose) -> (f64, f64) {
+    let (sx, sy, st) = placed.sigma.map_or((0.0, 0.0, 0.0), |s| (s.x, s.y, s.z));
+    let c = &pose.covariance;
+    let lever = pose.map_from_robot.translation.vector.norm();
+    let xy = (sx * sx + sy * sy + c[0].max(0.0) + c[4].max(0.0) + (lever * st).powi(2)).sqrt();
+    let theta = (st * st + c[8].max(0.0)).sqrt();
+    (xy, theta)
+}
+
+/// A placement that moved less than this is the same placement (a fifth of a 5 cm cell).
+const SAME_POSE_M: f64 = 0.01;
+/// The same for headings (about 0.1 degree).
+const SAME_POSE_RAD: f64 = 0.002;
+
+fn same_pose(a: &Se2, b: &Se2) -> bool {
+    let (ax, ay, at) = xytheta(a);
+    let (bx, by, bt) = xytheta(b);
+    (ax - bx).hypot(ay - by) < SAME_POSE_M
+        && engine::geometry::wrap_angle(at - bt).abs() < SAME_POSE_RAD
+}
+
+fn same_links(a: &[Link], b: &[Link]) -> bool {
+    a.len() == b.len()
+        && a.iter().zip(b).all(|(x, y)| {
+            x.peer == y.peer
+                && x.peer_map_epoch == y.peer_map_epoch
+                && same_pose(
+                    &convert::se2_of(&x.sender_map_from_peer_map),
+                    &convert::se2_of(&y.sender_map_from_peer_map),
+                )
+        })
+}

@@ -1,0 +1,254 @@
+//! What this agent knows of its peers: per robot its liveliness, last pose and links, and per
+//! map (robot and map epoch) the last consistent grid and the features computed on it.
+//!
+//! A map is the unit of merging: a robot that restarts with a new SLAM map gets a new epoch and
+//! a new map here, and its old map stays (its knowledge is not lost). Everything is bounded:
+//! [`MAX_PEERS`] robots, [`MAX_EPOCHS_PER_PEER`] maps each (the oldest goes first).
+
+use crate::convert;
+use engine::features::FeatureSet;
+use engine::geometry::Se2;
+use engine::grid::OccupancyGrid;
+use protocol::{ApplyError, FeaturesBody, GridAssembler, GridBody, Link, RobotId};
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::time::Duration;
+
+/// Most robots tracked; messages from more are ignored (and logged).
+pub const MAX_PEERS: usize = 64;
+/// Most maps (epochs) kept per robot.
+pub const MAX_EPOCHS_PER_PEER: usize = 3;
+
+/// A map: whose, and which of its map frames.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub struct MapKey {
+    /// The robot.
+    pub robot: RobotId,
+    /// Its map epoch.
+    pub epoch: u64,
+}
+
+/// A peer's map as rebuilt from its stream.
+#[derive(Debug, Default)]
+pub struct PeerMap {
+    assembler: GridAssembler,
+    grid: Option<Arc<OccupancyGrid>>,
+    features: Option<(u64, Arc<FeatureSet>)>,
+    last_grid_seq: Option<u64>,
+    /// When the grid last changed (monotonic).
+    pub updated_at: Option<Duration>,
+}
+
+/// What applying a grid message did.
+#[derive(Debug, PartialEq, Eq)]
+pub enum GridOutcome {
+    /// The grid changed to this revision.
+    Applied(u64),
+    /// An old or repeated message; nothing changed.
+    Stale,
+    /// The stream has a gap (or we never had a keyframe): a snapshot is needed.
+    NeedSnapshot,
+    /// The body contradicts the protocol.
+    Invalid(String),
+}
+
+impl PeerMap {
+    /// The last consistent grid.
+    pub fn grid(&self) -> Option<&Arc<OccupancyGrid>> {
+        self.grid.as_ref()
+    }
+
+    /// Its revision.
+    pub fn revision(&self) -> Option<u64> {
+        self.assembler.revision()
+    }
+
+    /// The peer's features, if they were computed on the current revision.
+    pub fn features(&self) -> Option<&Arc<FeatureSet>> {
+        let (revision, features) = self.features.as_ref()?;
+        (Some(*revision) == self.revision()).then_some(features)
+    }
+
+    /// Applies a grid message with sequence number `seq`.
+    pub fn apply_grid(&mut self, seq: u64, body: &GridBody, now: Duration) -> GridOutcome {
+        if self.last_grid_seq.is_some_and(|last| seq <= last) {
+            return GridOutcome::Stale;
+        }
+        match self.assembler.apply(body) {
+            Ok(applied) => {
+                self.last_grid_seq = Some(seq);
+                self.refresh(now);
+                GridOutcome::Applied(applied.revision)
+            }
+            Err(ApplyError::NeedKeyframe(_)) => GridOutcome::NeedSnapshot,
+            Err(e) => GridOutcome::Invalid(e.to_string()),
+        }
+    }
+
+    /// Replaces the grid with a snapshot's keyframe; `seq` is the grid stream's position it
+    /// stands for.
+    pub fn apply_snapshot(
+        &mut self,
+        seq: u64,
+        keyframe: &GridBody,
+        features: Option<&FeaturesBody>,
+        now: Duration,
+    ) -> GridOutcome {
+        if self.last_grid_seq.is_some_and(|last| seq < last) {
+            return GridOutcome::Stale;
+        }
+        let mut fresh = GridAssembler::new();
+        if let Err(e) = fresh.apply(keyframe) {
+            return GridOutcome::Invalid(e.to_string());
+        }
+        let revision = fresh.revision().unwrap_or_default();
+        let changed = self.assembler.revision() != Some(revision) || self.grid.is_none();
+        self.assembler = fresh;
+        self.last_grid_seq = Some(seq);
+        if let Some(f) = features {
+            self.set_features(f);
+        }
+        if changed {
+            self.refresh(now);
+            GridOutcome::Applied(revision)
+        } else {
+            GridOutcome::Stale
+        }
+    }
+
+    /// Keeps features (used only while their revision is the grid's).
+    pub fn set_features(&mut self, body: &FeaturesBody) {
+        self.features = Some((body.grid_revision, Arc::new(convert::feature_set_of(body))));
+    }
+
+    fn refresh(&mut self, now: Duration) {
+        self.grid = self
+            .assembler
+            .grid()
+            .and_then(|snapshot| convert::grid_of(snapshot).ok())
+            .map(Arc::new);
+        self.updated_at = Some(now);
+    }
+}
+
+/// A peer's last pose, as it sent it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PeerPose {
+    /// The map epoch the pose is in.
+    pub epoch: u64,
+    /// `peer_map_from_robot`.
+    pub map_from_robot: Se2,
+    /// Covariance of (x, y, theta), row-major.
+    pub covariance: [f64; 9],
+    /// When it arrived (our monotonic clock) minus its stated age: when it was observed.
+    pub observed_at: Duration,
+}
+
+/// One robot of the swarm.
+#[derive(Debug)]
+pub struct Peer {
+    /// Whether its liveliness token is present.
+    pub alive: bool,
+    /// When we last heard anything from it.
+    pub last_seen: Option<Duration>,
+    /// Its current map epoch (the last one it spoke from).
+    pub epoch: Option<u64>,
+    /// Its last pose.
+    pub pose: Option<PeerPose>,
+    /// Its last published links, with the epoch of the map they start from.
+    pub links: Option<(u64, Vec<Link>)>,
+    /// When we last asked for its snapshot.
+    pub snapshot_asked_at: Option<Duration>,
+    last_seq: BTreeMap<(u64, u8), u64>,
+}
+
+impl Peer {
+    fn new() -> Self {
+        Self {
+            alive: false,
+            last_seen: None,
+            epoch: None,
+            pose: None,
+            links: None,
+            snapshot_asked_at: None,
+            last_seq: BTreeMap::new(),
+        }
+    }
+
+    /// Whether message `seq` of stream `stream` (pose, links, features) from `epoch` is newer
+    /// than what we have; records it if so.
+    pub fn fresh(&mut self, epoch: u64, stream: u8, seq: u64) -> bool {
+        if self
+            .last_seq
+            .get(&(epoch, stream))
+            .is_some_and(|&last| seq <= last)
+        {
+            return false;
+        }
+        self.last_seq.insert((epoch, stream), seq);
+        true
+    }
+}
+
+/// Every peer and every peer map.
+#[derive(Debug, Default)]
+pub struct PeerTable {
+    peers: BTreeMap<RobotId, Peer>,
+    maps: BTreeMap<MapKey, PeerMap>,
+}
+
+impl PeerTable {
+    /// The peer, created if there is room.
+    pub fn peer_mut(&mut self, robot: &RobotId) -> Option<&mut Peer> {
+        if !self.peers.contains_key(robot) {
+            if self.peers.len() >= MAX_PEERS {
+                return None;
+            }
+            self.peers.insert(robot.clone(), Peer::new());
+        }
+        self.peers.get_mut(robot)
+    }
+
+    /// A peer, if known.
+    pub fn peer(&self, robot: &RobotId) -> Option<&Peer> {
+        self.peers.get(robot)
+    }
+
+    /// Every peer, sorted by id.
+    pub fn peers(&self) -> impl Iterator<Item = (&RobotId, &Peer)> {
+        self.peers.iter()
+    }
+
+    /// The map of `key`, created if there is room (dropping the robot's oldest map).
+    pub fn map_mut(&mut self, key: &MapKey) -> &mut PeerMap {
+        if !self.maps.contains_key(key) {
+            let mine: Vec<MapKey> = self
+                .maps
+                .iter()
+                .filter(|(k, _)| k.robot == key.robot)
+                .map(|(k, _)| k.clone())
+                .collect();
+            if mine.len() >= MAX_EPOCHS_PER_PEER {
+                // Oldest by last change; maps never updated go first.
+                if let Some(oldest) = mine
+                    .iter()
+                    .min_by_key(|k| self.maps.get(*k).and_then(|m| m.updated_at))
+                {
+                    tracing::info!(robot = %oldest.robot, epoch = oldest.epoch, "dropping a peer's oldest map");
+                    self.maps.remove(oldest);
+                }
+            }
+        }
+        self.maps.entry(key.clone()).or_default()
+    }
+
+    /// A map, if known.
+    pub fn map(&self, key: &MapKey) -> Option<&PeerMap> {
+        self.maps.get(key)
+    }
+
+    /// Every map, sorted by key.
+    pub fn maps(&self) -> impl Iterator<Item = (&MapKey, &PeerMap)> {
+        self.maps.iter()
+    }
+}
