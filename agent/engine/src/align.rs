@@ -342,8 +342,9 @@ fn is_perturbation(x: &Se2, y: &Se2, pivot: Point2<f64>, cells: f64, rad: f64) -
 /// A guess of `a_map_from_b_map` handed to [`align_pair`].
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum PairPrior {
-    /// An estimate this pair already passed verification with (the previous round's): it is
-    /// refined and re-verified, and the search runs only if it no longer holds.
+    /// An estimate this pair already passed verification with (the previous round's, or a
+    /// peer's link): it is refined and re-verified, and the search runs only if it no longer
+    /// holds where the maps overlap (apart, there is nothing to check, as for `Implied`).
     Previous(Se2),
     /// A guess of unknown quality (a user's known pose, a peer's link): one more candidate,
     /// checked like the others, never trusted.
@@ -506,7 +507,7 @@ fn align_directed(
         let (t, agr, _) = refiner.refine_and_verify(&cells_from_map(&a.grid, &b.grid, p, res));
         let verdict = absolute_verdict(&agr, res, options);
         let apart = agr.overlap_share() < options.min_overlap_share;
-        if verdict.is_ok() || (apart && matches!(prior, Some(PairPrior::Implied(_)))) {
+        if verdict.is_ok() || apart {
             return Ok(PairAlignment {
                 verdict,
                 a_map_from_b_map: Some(map_from_cells(&a.grid, &b.grid, &t, res)),

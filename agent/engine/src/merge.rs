@@ -8,8 +8,10 @@ use crate::align::{self, AlignError, AlignOptions, PairAlignment, PairPrior, Pre
 use crate::compose::{self, ComposeError, ComposeInput, ComposeOptions};
 use crate::geometry::Se2;
 use crate::grid::{GridGeometry, OccupancyGrid};
+use crate::matching;
 use crate::posegraph::{self, Link, PoseGraphError, PoseGraphOptions, Prior, Solution};
 use nalgebra::Vector3;
+use std::collections::{BTreeMap, BTreeSet};
 
 /// Every merge parameter.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -199,9 +201,7 @@ pub fn estimate(
     let first_reports = in_parallel(&first, options.threads, |&(i, j), threads| {
         align_with(i, j, pair_prior(i, j), threads)
     })?;
-    // Stage 2: the other pairs. Where stage 1 placed both maps, their relation is implied: it is
-    // re-verified, and a pair the links put apart needs no search.
-    let placed: Vec<Option<Se2>> = (0..n)
+    let mut placed: Vec<Option<Se2>> = (0..n)
         .map(|i| {
             if i == 0 {
                 return Some(Se2::identity());
@@ -212,14 +212,72 @@ pub fn estimate(
                 .and_then(|r| r.alignment.a_map_from_b_map)
         })
         .collect();
-    let rest: Vec<(usize, usize)> = all_pairs.iter().copied().filter(|p| p.0 != 0).collect();
+    let mut tried: BTreeSet<(usize, usize)> = first.iter().copied().collect();
+    let mut reports = first_reports;
+    // Stage 2: maps stage 1 left out grow from the placed ones. Each round, every unplaced map
+    // tries its likeliest untried placed partner (most ORB matches); the first verified link
+    // places it, and its other pairs become implied (stage 3) instead of searched.
+    let mut match_counts: BTreeMap<(usize, usize), usize> = BTreeMap::new();
+    loop {
+        let mut batch: Vec<(usize, usize)> = Vec::new();
+        for u in (1..n).filter(|&u| placed[u].is_none()) {
+            let partners: Vec<usize> = (0..n)
+                .filter(|&p| p != u && placed[p].is_some() && !tried.contains(&ordered(p, u)))
+                .collect();
+            let best = partners.into_iter().max_by_key(|&p| {
+                let count = *match_counts.entry(ordered(p, u)).or_insert_with(|| {
+                    matching::match_features(
+                        maps[p].features(),
+                        maps[u].features(),
+                        &options.align.matching,
+                    )
+                    .len()
+                });
+                (count, std::cmp::Reverse(p))
+            });
+            if let Some(p) = best {
+                batch.push(ordered(p, u));
+            }
+        }
+        batch.sort_unstable();
+        batch.dedup();
+        if batch.is_empty() {
+            break;
+        }
+        let batch_reports = in_parallel(&batch, options.threads, |&(i, j), threads| {
+            align_with(i, j, pair_prior(i, j), threads)
+        })?;
+        for r in &batch_reports {
+            tried.insert((r.i, r.j));
+            let Some(i_from_j) = r
+                .alignment
+                .a_map_from_b_map
+                .filter(|_| r.alignment.accepted())
+            else {
+                continue;
+            };
+            match (placed[r.i], placed[r.j]) {
+                (Some(pi), None) => placed[r.j] = Some(pi * i_from_j),
+                (None, Some(pj)) => placed[r.i] = Some(pj * i_from_j.inverse()),
+                _ => {}
+            }
+        }
+        reports.extend(batch_reports);
+    }
+    // Stage 3: the other pairs of placed maps. Their relation is implied: it is re-verified,
+    // and a pair the links put apart needs no search. Pairs with a map that nothing placed
+    // cannot connect it to map 0 and are left out.
+    let rest: Vec<(usize, usize)> = all_pairs
+        .iter()
+        .copied()
+        .filter(|&(i, j)| !tried.contains(&(i, j)) && placed[i].is_some() && placed[j].is_some())
+        .collect();
     let rest_reports = in_parallel(&rest, options.threads, |&(i, j), threads| {
         let implied = placed[i]
             .zip(placed[j])
             .map(|(pi, pj)| PairPrior::Implied(pi.inverse() * pj));
         align_with(i, j, pair_prior(i, j).or(implied), threads)
     })?;
-    let mut reports = first_reports;
     reports.extend(rest_reports);
     reports.sort_by_key(|r| (r.i, r.j));
     let mut pairs = Vec::with_capacity(reports.len());
@@ -311,6 +369,11 @@ pub fn estimate(
         pairs,
         solution,
     })
+}
+
+/// A pair with its lower index first.
+fn ordered(a: usize, b: usize) -> (usize, usize) {
+    (a.min(b), a.max(b))
 }
 
 /// Runs `job` over `jobs` on up to `threads` threads, each result in its own slot so the

@@ -167,8 +167,16 @@ fn a_good_prior_is_kept_and_a_wrong_one_is_not_trusted() {
     let r = align_pair(&pa, &pb, Some(&PairPrior::Guess(wrong)), &opts).unwrap();
     assert!(r.accepted(), "{r:?}");
     check_placed(&r.a_map_from_b_map.unwrap(), &wb, &b);
-    // A wrong previous estimate no longer verifies, so the search runs and finds the truth.
+    // A wrong previous estimate that puts the maps apart is not trusted, and not searched
+    // either: nothing overlaps there to check (the caller drops the placement and searches
+    // next round, without a prior).
     let r = align_pair(&pa, &pb, Some(&PairPrior::Previous(wrong)), &opts).unwrap();
+    assert_eq!(r.candidates, 1, "{r:?}");
+    assert!(!r.accepted(), "{r:?}");
+    // A wrong previous estimate where the maps do overlap no longer verifies, so the search
+    // runs and finds the truth.
+    let near_miss = wb * se2(0.6, -0.4, 0.15);
+    let r = align_pair(&pa, &pb, Some(&PairPrior::Previous(near_miss)), &opts).unwrap();
     assert!(r.candidates > 1, "{r:?}");
     assert!(r.accepted(), "{r:?}");
     check_placed(&r.a_map_from_b_map.unwrap(), &wb, &b);

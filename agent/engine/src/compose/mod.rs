@@ -1,0 +1,209 @@
+//! Composing the merged map (merge stage 9): many grids, each with its pose in the merged frame,
+//! fused into one [`OccupancyGrid`].
+//!
+//! **Frame and lattice.** The output lives in the merged frame (usually map 0's frame: each
+//! input gives `merged_from_map`). Its resolution is the finest input's. Its grid axes are those
+//! of the reference input `inputs[0]` (`merged_from_map · map_from_grid`), and its cell corners
+//! lie on the reference grid's lattice at the output resolution, so at equal resolution every
+//! output cell coincides with a reference cell: composing map 0 alone gives back map 0's cells
+//! exactly (on an extent cropped or grown to its known cells plus a margin). The extent is the
+//! bounding box of every input's known cells in that lattice, plus `margin_cells`, and must not
+//! exceed `max_cells`: a wildly wrong transform gives an error instead of a huge allocation.
+//!
+//! **Sampling.** Each output cell centre is mapped into each input grid and read by nearest
+//! neighbour. Input cell coordinates are affine in the output `(col, row)`, so rows are walked
+//! incrementally (as [`OccupancyGrid::resample_nearest`] does), and only over the part of each
+//! row that falls inside the input's known bounds.
+//!
+//! **Fusion** is in log-odds, so every observation counts and none is final. Trinary maps hold
+//! 0 and 100, whose log-odds are infinite, so values are first squeezed into
+//! `[p_free_clamp, p_occ_clamp]`, piecewise linearly with 50 fixed at 0.5 (no evidence): 0 maps
+//! to `p_free_clamp`, 100 to `p_occ_clamp`. (A plain clamp of `v/100` would turn a lone map's
+//! 0 into 12 and merge 1..=11 together; the squeeze keeps every value distinct, so it can be
+//! undone.) The log-odds of every input that knows a cell are summed and the sum mapped back
+//! through the inverse squeeze, rounded, to 0..=100. A cell known by exactly one input keeps that
+//! input's value exactly. Unknown never overwrites known: a cell is unknown in the output only if
+//! no input knows it.
+//!
+//! The clamps are asymmetric on purpose: `|logit(p_occ_clamp)|` (3.48 at 0.97) exceeds
+//! `|logit(p_free_clamp)|` (1.99 at 0.12), so one robot's wall over another robot's free cell
+//! (a slight misalignment, a thin wall seen from one side only, a door since opened) stays a
+//! wall (84), while two robots' free against one wall gives an uncertain 34, not a wall. Free
+//! space is seen everywhere and is cheap evidence; walls are what navigation must not lose.
+
+mod compositor;
+mod sample;
+
+pub use compositor::{ComposeItem, Compositor};
+
+use crate::geometry::Se2;
+use crate::grid::{CellRect, GridError, OccupancyGrid, UNKNOWN};
+
+/// One grid to compose and where it goes.
+#[derive(Clone, Copy, Debug)]
+pub struct ComposeInput<'a> {
+    /// The input map.
+    pub grid: &'a OccupancyGrid,
+    /// Takes the input's map-frame points into the merged frame.
+    pub merged_from_map: Se2,
+}
+
+/// Fusion clamps and size limits of [`compose`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ComposeOptions {
+    /// Probability a free cell (value 0) stands for, in (0, 0.5). Default 0.12 (see the module
+    /// docs for why it is weaker than the occupied clamp).
+    pub p_free_clamp: f64,
+    /// Probability an occupied cell (value 100) stands for, in (0.5, 1). Default 0.97.
+    pub p_occ_clamp: f64,
+    /// Unknown cells added around the known extent on every side. Default 1.
+    pub margin_cells: u32,
+    /// Most output cells (width × height). Default 64 Mi: 256 MiB of accumulator plus 64 MiB
+    /// of cells, a 400 m square at 5 cm.
+    pub max_cells: u64,
+}
+
+impl Default for ComposeOptions {
+    fn default() -> Self {
+        Self {
+            p_free_clamp: 0.12,
+            p_occ_clamp: 0.97,
+            margin_cells: 1,
+            max_cells: 64 << 20,
+        }
+    }
+}
+
+/// Why a merged map could not be composed.
+#[derive(Debug, thiserror::Error, PartialEq)]
+#[non_exhaustive]
+pub enum ComposeError {
+    /// Nothing to compose.
+    #[error("no input maps to compose")]
+    NoInputs,
+    /// An input's `merged_from_map` is not finite.
+    #[error("input {index} has a non-finite transform into the merged frame")]
+    NonFiniteTransform {
+        /// Index of the input.
+        index: usize,
+    },
+    /// The clamps must satisfy `0 < p_free_clamp < 0.5 < p_occ_clamp < 1`.
+    #[error("fusion clamps free {p_free} / occupied {p_occ} must satisfy 0 < free < 0.5 < occ < 1")]
+    BadClamps {
+        /// `p_free_clamp` given.
+        p_free: f64,
+        /// `p_occ_clamp` given.
+        p_occ: f64,
+    },
+    /// The merged extent is larger than `max_cells` (usually a wrong transform).
+    #[error(
+        "merged map would be {width_cells:.0} x {height_cells:.0} cells, over the limit of \
+         {max_cells}; an input transform is probably wrong"
+    )]
+    TooLarge {
+        /// Columns the extent needs.
+        width_cells: f64,
+        /// Rows the extent needs.
+        height_cells: f64,
+        /// The limit.
+        max_cells: u64,
+    },
+    /// The output geometry could not be built.
+    #[error(transparent)]
+    Grid(#[from] GridError),
+}
+
+/// Fuses `inputs` into one grid in the merged frame; see the module docs.
+///
+/// When no input knows any cell the result is an empty (0 × 0) grid at the reference origin.
+/// A [`Compositor`] gives the same result and, kept across calls, redoes only what changed.
+pub fn compose(
+    inputs: &[ComposeInput<'_>],
+    options: &ComposeOptions,
+) -> Result<OccupancyGrid, ComposeError> {
+    let items: Vec<ComposeItem<'_>> = inputs
+        .iter()
+        .enumerate()
+        .map(|(k, input)| ComposeItem {
+            id: k as u64,
+            revision: 0,
+            input: *input,
+        })
+        .collect();
+    Compositor::new(*options, 0)?.update(&items)
+}
+
+/// The same rectangle as [`OccupancyGrid::known_bounds`], found by scanning each row from both
+/// ends only as far as its first known cell; `known_bounds` divides at every known cell, which
+/// on 1000x1000 maps cost as much as sampling them.
+fn known_rect(grid: &OccupancyGrid) -> Option<CellRect> {
+    let w = grid.width() as usize;
+    let (mut c0, mut c1, mut rows) = (usize::MAX, 0, None);
+    for (r, row) in grid.cells().chunks_exact(w.max(1)).enumerate() {
+        let Some(first) = row.iter().position(|&v| v != UNKNOWN) else {
+            continue;
+        };
+        let last = row.iter().rposition(|&v| v != UNKNOWN).unwrap_or(first);
+        c0 = c0.min(first);
+        c1 = c1.max(last);
+        rows = Some(rows.map_or((r, r), |(r0, _)| (r0, r)));
+    }
+    let (r0, r1) = rows?;
+    // Every index is below the grid's u32 width and height.
+    Some(CellRect {
+        col: c0 as u32,
+        row: r0 as u32,
+        width: (c1 - c0 + 1) as u32,
+        height: (r1 - r0 + 1) as u32,
+    })
+}
+
+/// Fixed-point scale of log-odds sums: integer sums add and subtract exactly, so a compositor
+/// that removes an input gets what it would have got without it. One unit is 1/4096; adjacent
+/// values differ by at least 0.03 in log-odds, so a lone value always reads back exactly.
+const LOGODDS_SCALE: f64 = 4096.0;
+
+/// Log-odds of each input value, and the boundaries that turn a sum back into a value.
+struct LogOdds {
+    of_value: [i32; 101],
+    /// `thresholds[k]` is the scaled log-odds of value `k + 0.5`; increasing.
+    thresholds: [f64; 100],
+}
+
+impl LogOdds {
+    fn new(options: &ComposeOptions) -> Result<Self, ComposeError> {
+        let (pf, po) = (options.p_free_clamp, options.p_occ_clamp);
+        if !(pf > 0.0 && pf < 0.5 && po > 0.5 && po < 1.0) {
+            return Err(ComposeError::BadClamps {
+                p_free: pf,
+                p_occ: po,
+            });
+        }
+        let logit = |v: f64| {
+            let p = if v <= 50.0 {
+                pf + (0.5 - pf) * v / 50.0
+            } else {
+                0.5 + (po - 0.5) * (v - 50.0) / 50.0
+            };
+            (p / (1.0 - p)).ln() * LOGODDS_SCALE
+        };
+        Ok(Self {
+            of_value: std::array::from_fn(|v| logit(v as f64).round() as i32),
+            thresholds: std::array::from_fn(|k| logit(k as f64 + 0.5)),
+        })
+    }
+
+    /// Scaled log-odds of a known value (0..=100).
+    fn of(&self, v: i8) -> i32 {
+        self.of_value[v.clamp(0, 100) as usize]
+    }
+
+    /// The value (0..=100) whose log-odds interval holds `sum`.
+    fn value(&self, sum: i32) -> i8 {
+        let sum = f64::from(sum);
+        self.thresholds.partition_point(|&t| t <= sum) as i8
+    }
+}
+
+#[cfg(test)]
+mod tests;
