@@ -20,6 +20,7 @@ use agent::node::{Node, NodeConfig, Now, Timing};
 use agent::runtime::{self, RuntimeOptions};
 use agent::source::ChannelSource;
 use agent::status::StatusJson;
+use engine::compose::{ComposeInput, ComposeItem, Compositor};
 use engine::geometry::{Se2, se2};
 use engine::grid::{CellRect, GridGeometry, OccupancyGrid};
 use engine::merge::MergeOptions;
@@ -150,23 +151,45 @@ fn main() {
     let maps = maps();
     println!("maps: 9 x {SIDE}x{SIDE} cells at {RES} m/cell");
 
-    // Recomposition alone, from 9 placed maps (what the node does at up to 20 Hz).
-    let grids: Vec<(&OccupancyGrid, Se2)> = maps
-        .iter()
-        .map(|(t, g)| (g, maps[0].0.inverse() * t))
-        .collect();
-    let mut times: Vec<f64> = (0..15)
-        .map(|_| {
+    // Recomposition alone, from 9 placed maps (what the node does at up to 20 Hz): all of it
+    // once, then with one map changed (a peer's new revision), as a live agent does.
+    let options = MergeOptions::default().compose;
+    let placed: Vec<Se2> = maps.iter().map(|(t, _)| maps[0].0.inverse() * t).collect();
+    let items = |revision: u64| -> Vec<ComposeItem<'_>> {
+        maps.iter()
+            .zip(&placed)
+            .enumerate()
+            .map(|(k, ((_, g), t))| ComposeItem {
+                id: k as u64,
+                revision: if k == 8 { revision } else { 0 },
+                input: ComposeInput {
+                    grid: g,
+                    merged_from_map: *t,
+                },
+            })
+            .collect()
+    };
+    let mut full = Vec::new();
+    let mut one = Vec::new();
+    for round in 0..10 {
+        let mut compositor = Compositor::new(options, 64).unwrap();
+        let t = Instant::now();
+        std::hint::black_box(compositor.update(&items(0)).unwrap());
+        full.push(t.elapsed().as_secs_f64() * 1e3);
+        for r in 1..4 {
             let t = Instant::now();
-            let merged = agent::node::merger::compose(&grids, &MergeOptions::default()).unwrap();
-            std::hint::black_box(merged);
-            t.elapsed().as_secs_f64() * 1e3
-        })
-        .collect();
-    times.sort_by(f64::total_cmp);
+            std::hint::black_box(compositor.update(&items(round * 10 + r)).unwrap());
+            one.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    full.sort_by(f64::total_cmp);
+    one.sort_by(f64::total_cmp);
     println!(
-        "recompose 9 maps: median {:.1} ms, min {:.1} ms (15 runs)",
-        times[7], times[0]
+        "recompose 9 maps: all {:.1} ms, one changed {:.1} ms (medians of {} and {})",
+        full[full.len() / 2],
+        one[one.len() / 2],
+        full.len(),
+        one.len()
     );
 
     let rt = tokio::runtime::Builder::new_multi_thread()

@@ -235,21 +235,6 @@ fn placements(
         .collect()
 }
 
-/// Composes the placed maps (own map first) into the merged map in my map frame.
-pub fn compose(
-    grids: &[(&OccupancyGrid, Se2)],
-    options: &MergeOptions,
-) -> Result<OccupancyGrid, engine::compose::ComposeError> {
-    let inputs: Vec<engine::compose::ComposeInput<'_>> = grids
-        .iter()
-        .map(|(grid, t)| engine::compose::ComposeInput {
-            grid,
-            merged_from_map: *t,
-        })
-        .collect();
-    engine::compose::compose(&inputs, &options.compose)
-}
-
 /// Durations are reported in milliseconds.
 pub fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3

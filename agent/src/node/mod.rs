@@ -14,6 +14,7 @@ pub mod peers;
 
 use crate::convert;
 use crate::mesh::MeshEvent;
+use engine::compose::{ComposeInput, ComposeItem, Compositor};
 use engine::features::FeatureSet;
 use engine::geometry::{Se2, xytheta};
 use engine::grid::OccupancyGrid;
@@ -199,6 +200,8 @@ struct MergeState {
     merged: Option<Arc<OccupancyGrid>>,
     compose_dirty: bool,
     composed_at: Option<Duration>,
+    compositor: Option<Compositor>,
+    compose_ids: BTreeMap<MapKey, u64>,
 }
 
 /// The agent's core; see the [module docs](self).
@@ -212,6 +215,10 @@ pub struct Node {
     merge: MergeState,
     stats: NodeStats,
 }
+
+/// Room kept around the merged map's extent for maps that grow (cells on each side), so that
+/// exploring robots rarely force a full recomposition.
+const COMPOSE_SLACK_CELLS: u32 = 64;
 
 /// Stream numbers for [`peers::Peer::fresh`].
 const STREAM_POSE: u8 = 0;
@@ -787,17 +794,50 @@ impl Node {
         self.merge.compose_dirty = false;
         self.merge.composed_at = Some(now.mono);
         let clock = std::time::Instant::now();
-        let mut grids: Vec<(Arc<OccupancyGrid>, Se2)> = vec![(own, Se2::identity())];
+        let mut inputs: Vec<(MapKey, u64, Arc<OccupancyGrid>, Se2)> =
+            vec![(self.me.clone(), self.local.revision, own, Se2::identity())];
         for (k, p) in &self.merge.placed {
             if *k == self.me {
                 continue;
             }
-            if let Some(grid) = self.peers.map(k).and_then(|m| m.grid()) {
-                grids.push((Arc::clone(grid), p.my_from_map));
+            let Some(map) = self.peers.map(k) else {
+                continue;
+            };
+            if let (Some(grid), Some(revision)) = (map.grid(), map.revision()) {
+                inputs.push((k.clone(), revision, Arc::clone(grid), p.my_from_map));
             }
         }
-        let refs: Vec<(&OccupancyGrid, Se2)> = grids.iter().map(|(g, t)| (&**g, *t)).collect();
-        match merger::compose(&refs, &self.config.merge) {
+        // Each map keeps one id for the compositor for as long as this node runs.
+        let ids: Vec<u64> = inputs
+            .iter()
+            .map(|(k, ..)| {
+                let fresh = self.merge.compose_ids.len() as u64;
+                *self.merge.compose_ids.entry(k.clone()).or_insert(fresh)
+            })
+            .collect();
+        let items: Vec<ComposeItem<'_>> = inputs
+            .iter()
+            .zip(&ids)
+            .map(|((_, revision, grid, t), &id)| ComposeItem {
+                id,
+                revision: *revision,
+                input: ComposeInput {
+                    grid,
+                    merged_from_map: *t,
+                },
+            })
+            .collect();
+        let compositor = match &mut self.merge.compositor {
+            Some(c) => c,
+            slot => match Compositor::new(self.config.merge.compose, COMPOSE_SLACK_CELLS) {
+                Ok(c) => slot.insert(c),
+                Err(e) => {
+                    tracing::error!(error = %e, "bad composition options; no merged map");
+                    return false;
+                }
+            },
+        };
+        match compositor.update(&items) {
             Ok(merged) => {
                 self.merge.merged = Some(Arc::new(merged));
                 self.stats.compositions += 1;

@@ -37,7 +37,8 @@ mod sample;
 pub use compositor::{ComposeItem, Compositor};
 
 use crate::geometry::Se2;
-use crate::grid::{CellRect, GridError, OccupancyGrid, UNKNOWN};
+use crate::grid::{CellRect, GridError, GridGeometry, OccupancyGrid, UNKNOWN};
+use nalgebra::Point2;
 
 /// One grid to compose and where it goes.
 #[derive(Clone, Copy, Debug)]
@@ -121,16 +122,103 @@ pub fn compose(
     inputs: &[ComposeInput<'_>],
     options: &ComposeOptions,
 ) -> Result<OccupancyGrid, ComposeError> {
-    let items: Vec<ComposeItem<'_>> = inputs
+    let Some(reference) = inputs.first() else {
+        return Err(ComposeError::NoInputs);
+    };
+    let table = LogOdds::new(options)?;
+    for (index, input) in inputs.iter().enumerate() {
+        let t = &input.merged_from_map;
+        if !(t.translation.vector.iter().all(|v| v.is_finite()) && t.rotation.angle().is_finite()) {
+            return Err(ComposeError::NonFiniteTransform { index });
+        }
+    }
+    let res = inputs
         .iter()
-        .enumerate()
-        .map(|(k, input)| ComposeItem {
-            id: k as u64,
-            revision: 0,
-            input: *input,
-        })
-        .collect();
-    Compositor::new(*options, 0)?.update(&items)
+        .map(|i| i.grid.geometry().res_m_per_cell())
+        .fold(f64::INFINITY, f64::min);
+    let merged_from_lattice = reference.merged_from_map * reference.grid.geometry().map_from_grid();
+    let empty = || GridGeometry::new(0, 0, res, merged_from_lattice);
+
+    // Extent in lattice cells (reference grid frame divided by the output resolution).
+    let (mut lo, mut hi) = (
+        Point2::new(f64::INFINITY, f64::INFINITY),
+        Point2::new(f64::NEG_INFINITY, f64::NEG_INFINITY),
+    );
+    // Scanning for known cells costs as much as sampling them: do it once per input.
+    let known: Vec<Option<CellRect>> = inputs.iter().map(|i| known_rect(i.grid)).collect();
+    for (input, rect) in inputs.iter().zip(&known) {
+        let Some(rect) = *rect else {
+            continue;
+        };
+        let g = input.grid.geometry();
+        let lattice_from_grid =
+            merged_from_lattice.inverse() * input.merged_from_map * g.map_from_grid();
+        let r = g.res_m_per_cell();
+        for (c, rr) in [
+            (rect.col, rect.row),
+            (rect.col + rect.width, rect.row),
+            (rect.col, rect.row + rect.height),
+            (rect.col + rect.width, rect.row + rect.height),
+        ] {
+            let p = lattice_from_grid * Point2::new(f64::from(c) * r, f64::from(rr) * r) / res;
+            lo = lo.inf(&p);
+            hi = hi.sup(&p);
+        }
+    }
+    if lo.x > hi.x {
+        return Ok(OccupancyGrid::filled(empty()?, UNKNOWN));
+    }
+    // Snap to whole cells, forgiving rounding noise on exact lattice corners.
+    let margin = f64::from(options.margin_cells);
+    let (c0, r0) = (
+        (lo.x + 1e-9).floor() - margin,
+        (lo.y + 1e-9).floor() - margin,
+    );
+    let (c1, r1) = ((hi.x - 1e-9).ceil() + margin, (hi.y - 1e-9).ceil() + margin);
+    let (width_cells, height_cells) = (c1 - c0, r1 - r0);
+    let too_large = ComposeError::TooLarge {
+        width_cells,
+        height_cells,
+        max_cells: options.max_cells,
+    };
+    // Written so that NaN fails too.
+    let fits = width_cells * height_cells <= options.max_cells as f64
+        && width_cells <= f64::from(u32::MAX)
+        && height_cells <= f64::from(u32::MAX);
+    if !fits {
+        return Err(too_large);
+    }
+    let (width, height) = (width_cells as u32, height_cells as u32);
+    let geometry = GridGeometry::new(
+        width,
+        height,
+        res,
+        merged_from_lattice * Se2::translation(c0 * res, r0 * res),
+    )?;
+
+    let mut cells = vec![UNKNOWN; geometry.len()];
+    let mut sums = vec![0i32; geometry.len()];
+    for (input, rect) in inputs.iter().zip(&known) {
+        if let Some(rect) = *rect {
+            sample::sample(input, rect, &geometry, |i, v| {
+                if let (Some(cell), Some(sum)) = (cells.get_mut(i), sums.get_mut(i)) {
+                    if *cell == UNKNOWN {
+                        *cell = v;
+                        *sum = table.of(v);
+                    } else {
+                        *cell = SEVERAL;
+                        *sum += table.of(v);
+                    }
+                }
+            });
+        }
+    }
+    for (cell, &sum) in cells.iter_mut().zip(&sums) {
+        if *cell == SEVERAL {
+            *cell = table.value(sum);
+        }
+    }
+    Ok(OccupancyGrid::new(geometry, cells)?)
 }
 
 /// The same rectangle as [`OccupancyGrid::known_bounds`], found by scanning each row from both
@@ -158,6 +246,9 @@ fn known_rect(grid: &OccupancyGrid) -> Option<CellRect> {
     })
 }
 
+/// Marks, during fusion, a cell that more than one input knows (its value is in the sums).
+const SEVERAL: i8 = -2;
+
 /// Fixed-point scale of log-odds sums: integer sums add and subtract exactly, so a compositor
 /// that removes an input gets what it would have got without it. One unit is 1/4096; adjacent
 /// values differ by at least 0.03 in log-odds, so a lone value always reads back exactly.
@@ -166,8 +257,10 @@ const LOGODDS_SCALE: f64 = 4096.0;
 /// Log-odds of each input value, and the boundaries that turn a sum back into a value.
 struct LogOdds {
     of_value: [i32; 101],
-    /// `thresholds[k]` is the scaled log-odds of value `k + 0.5`; increasing.
-    thresholds: [f64; 100],
+    /// The value of every sum from `lut_lo` on: sums below read 0, sums past the end 100.
+    /// (A search over the 100 boundaries per cell cost more than sampling the cell.)
+    lut: Vec<i8>,
+    lut_lo: i32,
 }
 
 impl LogOdds {
@@ -187,9 +280,17 @@ impl LogOdds {
             };
             (p / (1.0 - p)).ln() * LOGODDS_SCALE
         };
+        // `thresholds[k]` is the scaled log-odds of value `k + 0.5`; increasing.
+        let thresholds: [f64; 100] = std::array::from_fn(|k| logit(k as f64 + 0.5));
+        let lut_lo = thresholds[0].floor() as i32;
+        let lut_hi = thresholds[99].ceil() as i32;
+        let lut = (lut_lo..=lut_hi)
+            .map(|sum| thresholds.partition_point(|&t| t <= f64::from(sum)) as i8)
+            .collect();
         Ok(Self {
             of_value: std::array::from_fn(|v| logit(v as f64).round() as i32),
-            thresholds: std::array::from_fn(|k| logit(k as f64 + 0.5)),
+            lut,
+            lut_lo,
         })
     }
 
@@ -200,8 +301,11 @@ impl LogOdds {
 
     /// The value (0..=100) whose log-odds interval holds `sum`.
     fn value(&self, sum: i32) -> i8 {
-        let sum = f64::from(sum);
-        self.thresholds.partition_point(|&t| t <= sum) as i8
+        if sum < self.lut_lo {
+            return 0;
+        }
+        let offset = usize::try_from(i64::from(sum) - i64::from(self.lut_lo)).unwrap_or(usize::MAX);
+        self.lut.get(offset).copied().unwrap_or(100)
     }
 }
 
