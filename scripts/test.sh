@@ -8,3 +8,5 @@ cargo fmt --all --check
 cargo clippy --workspace --all-targets --locked -- -D warnings
 scripts/check-invariants.sh
 cargo test --workspace --locked
+# The deploy examples against the binary the tests just built.
+scripts/check-deploy.sh

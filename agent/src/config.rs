@@ -52,8 +52,9 @@ merge_hz = 20.0
 grid_hz = 4.0
 # Pose messages per second.
 pose_hz = 5.0
-# Least time between two starts of the merge engine (alignment and correction), milliseconds.
-estimate_interval_ms = 500
+# Least time between two runs of the merge engine (alignment, correction) for maps that
+# changed, milliseconds; a map not seen before is placed at once.
+estimate_interval_ms = 2000
 # Links are re-sent this often for late joiners, milliseconds.
 links_interval_ms = 5000
 # Grid deltas between two keyframes.
@@ -194,7 +195,7 @@ impl Default for RatesConfig {
             merge_hz: 20.0,
             grid_hz: 4.0,
             pose_hz: 5.0,
-            estimate_interval_ms: 500,
+            estimate_interval_ms: 2000,
             links_interval_ms: 5000,
             keyframe_interval: 50,
         }
@@ -287,7 +288,7 @@ pub struct RunArgs {
     /// Pose messages per second [default: 5]
     #[arg(long, env = "SWARM_POSE_HZ")]
     pub pose_hz: Option<f64>,
-    /// Least time between two merge-engine runs, milliseconds [default: 500]
+    /// Least time between two merge-engine runs for changed maps, milliseconds [default: 2000]
     #[arg(long, env = "SWARM_ESTIMATE_INTERVAL_MS")]
     pub estimate_interval_ms: Option<u64>,
     /// Links re-sent this often, milliseconds [default: 5000]

@@ -319,9 +319,10 @@ async fn serve_agent(settings: agent::config::Settings) -> Result<()> {
     }
     let source: Box<dyn MapSource> = match &settings.map_file {
         Some(path) => {
-            // Fail early on a map that is not there at all; later read errors are retried.
+            // A robot's first boot may come before SLAM has written a map: wait for it (the
+            // source retries and logs the problem once).
             if !path.exists() {
-                bail!("map file {} does not exist", path.display());
+                tracing::warn!(path = %path.display(), "map file not there yet; waiting for it");
             }
             Box::new(FileSource::new(
                 path,

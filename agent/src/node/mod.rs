@@ -57,7 +57,8 @@ pub struct Timing {
     pub pose_interval: Duration,
     /// Time between two links messages when nothing changed (late joiners get them).
     pub links_interval: Duration,
-    /// Least time between the starts of two estimates.
+    /// Least time between the starts of two estimates for maps that changed (a new map is
+    /// estimated at once).
     pub estimate_interval: Duration,
     /// Least time between two compositions of the merged map (20 Hz by default).
     pub compose_interval: Duration,
@@ -71,7 +72,7 @@ impl Default for Timing {
             grid_interval: Duration::from_millis(250),
             pose_interval: Duration::from_millis(200),
             links_interval: Duration::from_secs(5),
-            estimate_interval: Duration::from_millis(500),
+            estimate_interval: Duration::from_secs(2),
             compose_interval: Duration::from_millis(50),
             snapshot_retry: Duration::from_secs(1),
         }
@@ -347,7 +348,12 @@ impl Node {
             tracing::warn!(%robot, "too many peers; ignoring one more");
             return;
         };
+        let arrived = alive && !peer.alive;
         peer.alive = alive;
+        if arrived {
+            // A newcomer should hear our links before it searches what we already found.
+            self.publisher.links_changed = true;
+        }
         if alive {
             peer.last_seen = Some(now.mono);
             let has_grid = peer.epoch.is_some_and(|epoch| {
@@ -674,21 +680,25 @@ impl Node {
         hints
     }
 
-    /// An estimate job, if one is due: some map changed (or a peer published new links) since
-    /// the last estimate, none is running, and the estimate interval has passed.
+    /// An estimate job, if one is due and none is running: a map not seen before arrived
+    /// (placed as soon as possible), or some map changed or a peer published new links and
+    /// the estimate interval has passed since the last start.
     pub fn start_estimate(&mut self, now: Now) -> Option<EstimateJob> {
         if self.merge.in_flight {
             return None;
         }
+        let inputs = self.inputs();
+        let new_map = inputs
+            .iter()
+            .any(|i| !self.merge.estimated.iter().any(|(k, _)| *k == i.key));
         let interval = self.config.timing.estimate_interval;
-        if self
+        let waited = self
             .merge
             .started_at
-            .is_some_and(|t| now.mono.saturating_sub(t) < interval)
-        {
+            .is_none_or(|t| now.mono.saturating_sub(t) >= interval);
+        if !(new_map || waited) {
             return None;
         }
-        let inputs = self.inputs();
         if inputs.first().map(|i| &i.key) != Some(&self.me) {
             return None;
         }
