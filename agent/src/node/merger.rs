@@ -56,6 +56,12 @@ pub struct Placed {
     pub confidence: f64,
     /// Standard deviations of (x, y, theta) from the global correction.
     pub sigma: Option<Vector3<f64>>,
+    /// Acceptance index of the best verified pair the map took part in.
+    pub acceptance: f64,
+    /// Agreeing wall cells of that pair.
+    pub agreeing_cells: usize,
+    /// The map's grid revision the estimate used.
+    pub revision: u64,
 }
 
 /// What an estimate found.
@@ -221,14 +227,24 @@ fn placements(
         .placements
         .iter()
         .zip(slots)
-        .filter_map(|(p, &input)| {
-            let key = keys.get(input)?.0.clone();
+        .enumerate()
+        .filter_map(|(k, (p, &input))| {
+            let (key, revision) = keys.get(input)?.clone();
+            // The best verified pair this map took part in, for the links we publish.
+            let best = estimate
+                .pairs
+                .iter()
+                .filter(|r| (r.i == k || r.j == k) && r.alignment.accepted())
+                .max_by(|a, b| a.alignment.confidence.total_cmp(&b.alignment.confidence));
             Some((
                 key,
                 Placed {
                     my_from_map: p.map0_from_map?,
                     confidence: p.confidence,
                     sigma: p.sigma,
+                    acceptance: best.map_or(0.0, |r| r.alignment.agreement.acceptance()),
+                    agreeing_cells: best.map_or(0, |r| r.alignment.agreement.agree),
+                    revision,
                 },
             ))
         })

@@ -615,14 +615,10 @@ impl Node {
                 peer_map_epoch: k.epoch,
                 sender_map_from_peer_map: convert::pose2_of(&p.my_from_map),
                 confidence: p.confidence as f32,
-                acceptance: p.confidence as f32,
-                inliers: 0,
-                sender_grid_revision: self.local.revision,
-                peer_grid_revision: self
-                    .peers
-                    .map(k)
-                    .and_then(peers::PeerMap::revision)
-                    .unwrap_or(0),
+                acceptance: p.acceptance as f32,
+                inliers: u32::try_from(p.agreeing_cells).unwrap_or(u32::MAX),
+                sender_grid_revision: self.merge.placed.get(&self.me).map_or(0, |me| me.revision),
+                peer_grid_revision: p.revision,
             })
             .collect()
     }
