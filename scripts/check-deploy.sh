@@ -2,11 +2,11 @@
 # Quick check of deploy/: every example config is accepted by the agent, the Zenoh JSON5 file
 # parses, install.sh --dry-run works for every example, the systemd unit verifies (where
 # systemd-analyze exists) and the shell scripts parse. No root; builds nothing: it uses
-# ${SWARM_AGENT:-target/debug/swarm-agent}.
+# ${SWARM_AGENT:-${CARGO_TARGET_DIR:-target}/debug/swarm-agent}.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-agent="${SWARM_AGENT:-target/debug/swarm-agent}"
+agent="${SWARM_AGENT:-${CARGO_TARGET_DIR:-target}/debug/swarm-agent}"
 if [ ! -x "$agent" ]; then
   echo "check-deploy: no agent binary at $agent: build it first, or set SWARM_AGENT" >&2
   exit 1

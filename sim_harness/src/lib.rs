@@ -8,3 +8,7 @@
 //! `protocol`, and nothing depends on it but the integration tests.
 
 pub mod carmen;
+pub mod lidar;
+pub mod noise;
+pub mod raycast;
+pub mod world;
