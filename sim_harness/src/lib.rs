@@ -11,4 +11,5 @@ pub mod carmen;
 pub mod lidar;
 pub mod noise;
 pub mod raycast;
+pub mod robot;
 pub mod world;
