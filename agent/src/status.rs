@@ -64,6 +64,8 @@ pub struct PeerJson {
     pub confidence: f64,
     /// Maps of its earlier epochs still in the merge.
     pub older_maps: usize,
+    /// The frontier it is heading for, `[x, y]` in my map frame, if merged and claimed.
+    pub goal: Option<[f64; 2]>,
 }
 
 /// Merge counters.
@@ -149,6 +151,7 @@ impl From<&PeerStatus> for PeerJson {
             pose_sigma_rad: p.pose_sigma.map(|s| s.1),
             confidence: p.placed.map_or(0.0, |q| q.confidence),
             older_maps: p.older_maps,
+            goal: p.goal.map(|g| [g.x, g.y]),
         }
     }
 }

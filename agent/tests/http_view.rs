@@ -96,6 +96,7 @@ fn status(robot_id: &str, grid: Option<&OccupancyGrid>) -> StatusJson {
             pose_sigma_rad: Some(0.01),
             confidence: 0.9,
             older_maps: 0,
+            goal: Some([2.0, 1.0]),
         }],
     }
 }

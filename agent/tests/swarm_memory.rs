@@ -376,6 +376,35 @@ fn peer_poses_are_carried_into_my_frame() {
 }
 
 #[test]
+fn exploration_goals_are_carried_into_my_frame_withdrawn_and_expired() {
+    let mut swarm = Swarm::new(Faults::default());
+    swarm.join(0, 50, map_of_robot(0));
+    swarm.join(1, 51, map_of_robot(1));
+    let goal_in_1 = nalgebra::Point2::new(2.0, -1.5);
+    swarm.agents[1].node.set_goal(Some(goal_in_1));
+    swarm.run_until(Duration::from_secs(20), "merged", |s| s.merged_all(0, &[1]));
+    swarm.run_for(Duration::from_millis(500));
+    let goal_of_1 = |s: &Swarm| {
+        let status = s.agents[0].node.peer_status(s.now());
+        status.iter().find(|p| p.robot == robot(1)).unwrap().goal
+    };
+    let goal = goal_of_1(&swarm).expect("a goal in my frame");
+    let err = (goal - support::truth(0, 1) * goal_in_1).norm();
+    assert!(err < 0.2, "goal off by {err:.3} m");
+    // A withdrawal goes out at once.
+    swarm.agents[1].node.set_goal(None);
+    swarm.run_for(Duration::from_millis(200));
+    assert_eq!(goal_of_1(&swarm), None);
+    // A claim that stops being heard expires.
+    swarm.agents[1].node.set_goal(Some(goal_in_1));
+    swarm.run_for(Duration::from_millis(500));
+    assert!(goal_of_1(&swarm).is_some());
+    swarm.leave(1);
+    swarm.run_for(Timing::default().goal_expiry + Duration::from_millis(500));
+    assert_eq!(goal_of_1(&swarm), None, "an unheard claim expired");
+}
+
+#[test]
 fn garbage_from_the_network_is_refused_and_counted() {
     let mut swarm = Swarm::new(Faults::default());
     swarm.join(0, 50, map_of_robot(0));

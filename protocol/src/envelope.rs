@@ -5,7 +5,7 @@
 //!      0     4  magic "SWRM"
 //!      4     1  major version            (checked first: another major is refused)
 //!      5     2  minor version
-//!      7     1  body kind                (1 grid, 2 features, 3 pose, 4 links, 5 snapshot)
+//!      7     1  body kind                (1 grid, 2 features, 3 pose, 4 links, 5 snapshot, 6 goal)
 //!      8     1  compression              (0 none, 1 zstd)
 //!      9     1  sender id length n       (1..=32)
 //!     10     n  sender robot id          ([a-z0-9_-])
@@ -27,6 +27,7 @@ use crate::codec::{
 };
 use crate::error::{DecodeError, EncodeError, InvalidBody};
 use crate::features::FeaturesBody;
+use crate::goal::GoalBody;
 use crate::grid::GridBody;
 use crate::keys::{MAX_ID_LEN, RobotId};
 use crate::links::LinksBody;
@@ -38,8 +39,8 @@ pub const MAGIC: [u8; 4] = *b"SWRM";
 /// Major version: messages of another major are refused ([`DecodeError::UnsupportedVersion`]).
 pub const PROTOCOL_MAJOR: u8 = 1;
 /// Minor version: a newer minor may append fields at the end of a body, which this version
-/// ignores.
-pub const PROTOCOL_MINOR: u16 = 0;
+/// ignores, or add a body kind, which this version reports as unknown. Minor 1 added goals.
+pub const PROTOCOL_MINOR: u16 = 1;
 /// Bytes of the header before the sender id.
 const FIXED_PREFIX: usize = 10;
 /// Bytes of the header after the sender id.
@@ -61,6 +62,8 @@ pub enum BodyKind {
     Links,
     /// [`SnapshotBody`].
     Snapshot,
+    /// [`GoalBody`].
+    Goal,
 }
 
 impl BodyKind {
@@ -71,6 +74,7 @@ impl BodyKind {
             BodyKind::Pose => 3,
             BodyKind::Links => 4,
             BodyKind::Snapshot => 5,
+            BodyKind::Goal => 6,
         }
     }
 
@@ -81,6 +85,7 @@ impl BodyKind {
             3 => BodyKind::Pose,
             4 => BodyKind::Links,
             5 => BodyKind::Snapshot,
+            6 => BodyKind::Goal,
             other => return Err(DecodeError::UnknownKind(other)),
         })
     }
@@ -123,6 +128,8 @@ pub enum Body {
     Links(LinksBody),
     /// Grid and features, the reply of `…/snapshot`.
     Snapshot(Box<SnapshotBody>),
+    /// The sender's exploration goal, on `…/goal`.
+    Goal(GoalBody),
 }
 
 impl Body {
@@ -134,6 +141,7 @@ impl Body {
             Body::Pose(_) => BodyKind::Pose,
             Body::Links(_) => BodyKind::Links,
             Body::Snapshot(_) => BodyKind::Snapshot,
+            Body::Goal(_) => BodyKind::Goal,
         }
     }
 
@@ -145,6 +153,7 @@ impl Body {
             Body::Pose(body) => body.validate(),
             Body::Links(body) => body.validate(),
             Body::Snapshot(body) => body.validate(),
+            Body::Goal(body) => body.validate(),
         }
     }
 }
@@ -199,6 +208,7 @@ pub fn encode(meta: &Meta, body: &Body) -> Result<Vec<u8>, EncodeError> {
         Body::Pose(body) => to_bytes(body)?,
         Body::Links(body) => to_bytes(body)?,
         Body::Snapshot(body) => to_bytes(body.as_ref())?,
+        Body::Goal(body) => to_bytes(body)?,
     };
     let too_large = |len: usize| EncodeError::TooLarge {
         what: "body",
@@ -409,6 +419,7 @@ pub fn decode(bytes: &[u8]) -> Result<Message, DecodeError> {
         BodyKind::Snapshot => {
             from_bytes::<SnapshotBody>(raw).map(|(b, n)| (Body::Snapshot(Box::new(b)), n))?
         }
+        BodyKind::Goal => from_bytes(raw).map(|(b, n)| (Body::Goal(b), n))?,
     };
     let trailing = raw.len().saturating_sub(used);
     let from_newer_minor = header.minor > PROTOCOL_MINOR;

@@ -122,17 +122,20 @@ pub enum KeyKind {
     /// `snapshot`: the queryable answering with a full grid and features
     /// ([`crate::SnapshotBody`]).
     Snapshot,
+    /// `goal`: the frontier the robot is heading for ([`crate::GoalBody`]).
+    Goal,
 }
 
 impl KeyKind {
     /// Every kind, in key order.
-    pub const ALL: [KeyKind; 6] = [
+    pub const ALL: [KeyKind; 7] = [
         KeyKind::Grid,
         KeyKind::Features,
         KeyKind::Pose,
         KeyKind::Links,
         KeyKind::Alive,
         KeyKind::Snapshot,
+        KeyKind::Goal,
     ];
 
     /// The last key segment.
@@ -144,6 +147,7 @@ impl KeyKind {
             KeyKind::Links => "links",
             KeyKind::Alive => "alive",
             KeyKind::Snapshot => "snapshot",
+            KeyKind::Goal => "goal",
         }
     }
 

@@ -1,7 +1,7 @@
 //! The wire protocol of the swarm mesh: the only thing two agents must agree on.
 //!
 //! It defines the key expressions robots publish on, a versioned envelope, the message bodies
-//! (tiled grid keyframes and deltas, ORB features, poses, pairwise links, snapshots), their
+//! (tiled grid keyframes and deltas, ORB features, poses, pairwise links, snapshots, exploration goals), their
 //! encoding (serde + bincode 2, then zstd), and decoding that is bounded in memory and time and
 //! never panics on untrusted bytes.
 //!
@@ -16,7 +16,7 @@
 //!   [`decode_header`] / [`decode`].
 //! - [`grid`]: [`GridBody`], [`GridSnapshot`], and the two ends of a grid stream:
 //!   [`GridEncoder`] (sender) and [`GridAssembler`] (receiver).
-//! - [`features`], [`pose`], [`links`]: the other bodies.
+//! - [`features`], [`pose`], [`links`], [`goal`]: the other bodies.
 //! - [`codec`]: limits (`MAX_*`), bincode configuration, zstd, CRC-32.
 //! - [`error`]: typed errors.
 //!
@@ -51,6 +51,7 @@ pub mod codec;
 pub mod envelope;
 pub mod error;
 pub mod features;
+pub mod goal;
 pub mod grid;
 pub mod keys;
 pub mod links;
@@ -68,6 +69,7 @@ pub use error::{
     ApplyError, DecodeError, EncodeError, IdError, InvalidBody, KeyError, NeedKeyframe,
 };
 pub use features::{DESCRIPTOR_BYTES, Feature, FeaturesBody, Keypoint};
+pub use goal::GoalBody;
 pub use grid::{
     Applied, GridAssembler, GridBody, GridEncoder, GridEncoderConfig, GridGeometry, GridSnapshot,
     GridUpdate, TileEncoding, TileEntry, TileIndex, UNKNOWN,

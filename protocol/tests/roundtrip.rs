@@ -4,7 +4,7 @@
 
 use proptest::prelude::*;
 use protocol::{
-    ApplyError, Body, Feature, FeaturesBody, GridAssembler, GridBody, GridEncoder,
+    ApplyError, Body, Feature, FeaturesBody, GoalBody, GridAssembler, GridBody, GridEncoder,
     GridEncoderConfig, GridSnapshot, Keypoint, Link, LinksBody, Meta, NeedKeyframe, Pose2,
     PoseBody, RobotId, SnapshotBody, decode, decode_header, encode,
 };
@@ -233,6 +233,11 @@ proptest! {
     #[test]
     fn features_round_trip(meta in meta(), body in features_body()) {
         through_the_wire(&meta, Body::Features(body));
+    }
+
+    #[test]
+    fn goals_round_trip(meta in meta(), target in proptest::option::of((-1e6..1e6f64, -1e6..1e6f64))) {
+        through_the_wire(&meta, Body::Goal(GoalBody { target: target.map(|(x, y)| [x, y]) }));
     }
 
     #[test]

@@ -20,10 +20,11 @@ use engine::geometry::{Se2, xytheta};
 use engine::grid::OccupancyGrid;
 use engine::merge::{MergeOptions, PairHint};
 use merger::{EstimateJob, EstimateOutcome, MergeInput, Placed, Prepared};
-use peers::{GridOutcome, MapKey, PeerPose, PeerTable};
+use nalgebra::Point2;
+use peers::{GridOutcome, MapKey, PeerGoal, PeerPose, PeerTable};
 use protocol::{
-    Body, GridEncoder, GridEncoderConfig, KeyKind, Link, LinksBody, Meta, PoseBody, RobotId,
-    SnapshotBody, SwarmId, key, parse_key, swarm_wildcard,
+    Body, GoalBody, GridEncoder, GridEncoderConfig, KeyKind, Link, LinksBody, Meta, PoseBody,
+    RobotId, SnapshotBody, SwarmId, key, parse_key, swarm_wildcard,
 };
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -64,6 +65,8 @@ pub struct Timing {
     pub compose_interval: Duration,
     /// Least time between two snapshot requests to one peer.
     pub snapshot_retry: Duration,
+    /// A peer's exploration goal not heard again within this long counts as withdrawn.
+    pub goal_expiry: Duration,
 }
 
 impl Default for Timing {
@@ -75,6 +78,7 @@ impl Default for Timing {
             estimate_interval: Duration::from_secs(2),
             compose_interval: Duration::from_millis(50),
             snapshot_retry: Duration::from_secs(1),
+            goal_expiry: Duration::from_secs(3),
         }
     }
 }
@@ -155,6 +159,9 @@ pub struct PeerStatus {
     pub pose_sigma: Option<(f64, f64)>,
     /// Maps of earlier epochs still merged.
     pub older_maps: usize,
+    /// The frontier it is heading for, in my map frame (if its map is merged and its claim
+    /// was heard within [`Timing::goal_expiry`]).
+    pub goal: Option<Point2<f64>>,
 }
 
 struct Local {
@@ -162,6 +169,9 @@ struct Local {
     revision: u64,
     pose: Option<(Se2, [f64; 9], Duration)>,
     features: Option<(u64, Arc<FeatureSet>)>,
+    /// The exploration goal in my map frame; `Some(None)` once a goal was withdrawn, so that
+    /// the withdrawal goes out too.
+    goal: Option<Option<Point2<f64>>>,
 }
 
 struct Publisher {
@@ -169,6 +179,8 @@ struct Publisher {
     seq: BTreeMap<KeyKind, u64>,
     grid_sent_at: Option<Duration>,
     pose_sent_at: Option<Duration>,
+    goal_sent_at: Option<Duration>,
+    goal_changed: bool,
     links_sent_at: Option<Duration>,
     features_sent: Option<u64>,
     links_changed: bool,
@@ -225,6 +237,7 @@ const COMPOSE_SLACK_CELLS: u32 = 64;
 const STREAM_POSE: u8 = 0;
 const STREAM_LINKS: u8 = 1;
 const STREAM_FEATURES: u8 = 2;
+const STREAM_GOAL: u8 = 3;
 
 impl Node {
     /// A node that knows nothing yet.
@@ -244,12 +257,15 @@ impl Node {
                 revision: 0,
                 pose: None,
                 features: None,
+                goal: None,
             },
             publisher: Publisher {
                 encoder,
                 seq: BTreeMap::new(),
                 grid_sent_at: None,
                 pose_sent_at: None,
+                goal_sent_at: None,
+                goal_changed: false,
                 links_sent_at: None,
                 features_sent: None,
                 links_changed: false,
@@ -287,6 +303,21 @@ impl Node {
     /// The robot moved: `map_from_robot` in its own map frame, observed at `observed_at`.
     pub fn set_local_pose(&mut self, map_from_robot: Se2, covariance: [f64; 9], now: Now) {
         self.local.pose = Some((map_from_robot, covariance, now.mono));
+    }
+
+    /// The robot is heading for `goal` (a frontier, in my map frame), or for nothing. The claim
+    /// goes out at once when it changes and again at the pose rate.
+    pub fn set_goal(&mut self, goal: Option<Point2<f64>>) {
+        let finite = goal.is_none_or(|p| p.x.is_finite() && p.y.is_finite());
+        if !finite || self.local.goal == Some(goal) {
+            return;
+        }
+        // Nothing to withdraw if no goal was ever set.
+        if goal.is_none() && self.local.goal.is_none() {
+            return;
+        }
+        self.local.goal = Some(goal);
+        self.publisher.goal_changed = true;
     }
 
     /// The local grid, if any.
@@ -403,6 +434,7 @@ impl Node {
             Body::Pose(_) => KeyKind::Pose,
             Body::Links(_) => KeyKind::Links,
             Body::Snapshot(_) => KeyKind::Snapshot,
+            Body::Goal(_) => KeyKind::Goal,
             _ => return self.reject(key_expr, "unknown body"),
         };
         if expected != parsed.kind || (expected == KeyKind::Snapshot) != is_reply {
@@ -457,6 +489,13 @@ impl Node {
                     map_from_robot: convert::se2_of(&body.map_from_robot),
                     covariance: body.covariance,
                     observed_at: now.mono.saturating_sub(age),
+                });
+            }
+            Body::Goal(body) if peer.fresh(epoch, STREAM_GOAL, seq) => {
+                peer.goal = Some(PeerGoal {
+                    epoch,
+                    target: body.target.map(|[x, y]| Point2::new(x, y)),
+                    heard_at: now.mono,
                 });
             }
             Body::Links(body) if peer.fresh(epoch, STREAM_LINKS, seq) => {
@@ -563,6 +602,18 @@ impl Node {
                     age_nanos: u64::try_from(age.as_nanos()).unwrap_or(u64::MAX),
                 });
                 self.put(KeyKind::Pose, &body, now, &mut out);
+            }
+        }
+        // Goal: when it changes, and at the pose rate.
+        if let Some(goal) = self.local.goal {
+            if self.publisher.goal_changed || due(self.publisher.goal_sent_at, timing.pose_interval)
+            {
+                self.publisher.goal_changed = false;
+                self.publisher.goal_sent_at = Some(now.mono);
+                let body = Body::Goal(GoalBody {
+                    target: goal.map(|p| [p.x, p.y]),
+                });
+                self.put(KeyKind::Goal, &body, now, &mut out);
             }
         }
         // Links: when they change, and now and then for late joiners.
@@ -899,6 +950,16 @@ impl Node {
                     let p = self.merge.placed.get(&key)?;
                     Some((p.my_from_map * pose.map_from_robot, pose_sigma(p, pose)))
                 });
+                let goal = peer.goal.as_ref().and_then(|goal| {
+                    let fresh =
+                        now.mono.saturating_sub(goal.heard_at) <= self.config.timing.goal_expiry;
+                    let key = MapKey {
+                        robot: robot.clone(),
+                        epoch: goal.epoch,
+                    };
+                    let p = self.merge.placed.get(&key)?;
+                    Some(p.my_from_map * goal.target.filter(|_| fresh)?)
+                });
                 PeerStatus {
                     robot: robot.clone(),
                     alive: peer.alive,
@@ -912,6 +973,7 @@ impl Node {
                     pose: pose_in_mine.map(|(p, _)| p),
                     pose_sigma: pose_in_mine.map(|(_, s)| s),
                     older_maps,
+                    goal,
                 }
             })
             .collect()

@@ -9,6 +9,7 @@ use crate::convert;
 use engine::features::FeatureSet;
 use engine::geometry::Se2;
 use engine::grid::OccupancyGrid;
+use nalgebra::Point2;
 use protocol::{ApplyError, FeaturesBody, GridAssembler, GridBody, Link, RobotId};
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -144,6 +145,17 @@ pub struct PeerPose {
     pub observed_at: Duration,
 }
 
+/// A peer's last exploration goal, as it sent it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PeerGoal {
+    /// The map epoch the goal is in.
+    pub epoch: u64,
+    /// The goal in the peer's map frame; `None`: the peer withdrew its claim.
+    pub target: Option<Point2<f64>>,
+    /// When it arrived (our monotonic clock).
+    pub heard_at: Duration,
+}
+
 /// One robot of the swarm.
 #[derive(Debug)]
 pub struct Peer {
@@ -155,6 +167,8 @@ pub struct Peer {
     pub epoch: Option<u64>,
     /// Its last pose.
     pub pose: Option<PeerPose>,
+    /// Its last exploration goal.
+    pub goal: Option<PeerGoal>,
     /// Its last published links, with the epoch of the map they start from.
     pub links: Option<(u64, Vec<Link>)>,
     /// When we last asked for its snapshot.
@@ -169,6 +183,7 @@ impl Peer {
             last_seen: None,
             epoch: None,
             pose: None,
+            goal: None,
             links: None,
             snapshot_asked_at: None,
             last_seq: BTreeMap::new(),
