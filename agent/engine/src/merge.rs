@@ -144,6 +144,10 @@ pub struct Priors<'a> {
     pub previous: &'a [Option<Se2>],
     /// Pairs verified elsewhere (re-verified instead of searched, like `previous`).
     pub pair_hints: &'a [PairHint],
+    /// Pairs `(i, j)`, `i < j`, whose search failed lately on nearly the same maps: they are
+    /// not searched again (a prior for them is still re-verified). The caller decides when a
+    /// map has grown enough to be worth another search.
+    pub skip_search: &'a [(usize, usize)],
 }
 
 /// Aligns every pair and solves for every map's pose in map 0's frame, from `priors`.
@@ -156,6 +160,7 @@ pub fn estimate(
         known,
         previous,
         pair_hints,
+        skip_search,
     } = *priors;
     let n = maps.len();
     if n == 0 {
@@ -196,8 +201,15 @@ pub fn estimate(
             .map(|alignment| PairReport { i, j, alignment })
             .map_err(MergeError::from)
     };
+    // A pair left out: no prior to re-verify, and its search failed lately.
+    let skipped =
+        |i: usize, j: usize| skip_search.contains(&ordered(i, j)) && pair_prior(i, j).is_none();
     // Stage 1: every map against map 0, searched (or re-verified from last round).
-    let first: Vec<(usize, usize)> = all_pairs.iter().copied().filter(|p| p.0 == 0).collect();
+    let first: Vec<(usize, usize)> = all_pairs
+        .iter()
+        .copied()
+        .filter(|p| p.0 == 0 && !skipped(p.0, p.1))
+        .collect();
     let first_reports = in_parallel(&first, options.threads, |&(i, j), threads| {
         align_with(i, j, pair_prior(i, j), threads)
     })?;
@@ -222,7 +234,12 @@ pub fn estimate(
         let mut batch: Vec<(usize, usize)> = Vec::new();
         for u in (1..n).filter(|&u| placed[u].is_none()) {
             let partners: Vec<usize> = (0..n)
-                .filter(|&p| p != u && placed[p].is_some() && !tried.contains(&ordered(p, u)))
+                .filter(|&p| {
+                    p != u
+                        && placed[p].is_some()
+                        && !tried.contains(&ordered(p, u))
+                        && !skipped(p, u)
+                })
                 .collect();
             let best = partners.into_iter().max_by_key(|&p| {
                 let count = *match_counts.entry(ordered(p, u)).or_insert_with(|| {

@@ -44,6 +44,7 @@ pub struct EstimateJob {
     cached: Vec<Option<Prepared>>,
     previous: Vec<Option<Se2>>,
     hints: Vec<PairHint>,
+    skip: Vec<(usize, usize)>,
     options: MergeOptions,
 }
 
@@ -78,17 +79,23 @@ pub struct EstimateOutcome {
     /// Pairs settled by re-verifying a prior (previous round or a peer's link), without a
     /// search.
     pub reverified_pairs: usize,
+    /// Pairs tried that did not align.
+    pub failed_pairs: Vec<(MapKey, MapKey)>,
+    /// Pairs that aligned.
+    pub aligned_pairs: Vec<(MapKey, MapKey)>,
     /// Wall time it took.
     pub elapsed: Duration,
 }
 
 impl EstimateJob {
-    /// A job over `inputs` (own map first), reusing `cache` where revisions match.
+    /// A job over `inputs` (own map first), reusing `cache` where revisions match; the pairs
+    /// of input indices in `skip` are not searched without a prior.
     pub fn new(
         inputs: Vec<MergeInput>,
         cache: &BTreeMap<MapKey, Prepared>,
         previous_of: impl Fn(&MapKey) -> Option<Se2>,
         hints: Vec<PairHint>,
+        skip: Vec<(usize, usize)>,
         options: MergeOptions,
     ) -> Self {
         let res = inputs
@@ -114,6 +121,7 @@ impl EstimateJob {
             cached,
             previous,
             hints,
+            skip,
             options,
         }
     }
@@ -160,6 +168,7 @@ impl EstimateJob {
             .filter(|&k| prepared.get(k).is_some_and(Option::is_some))
             .collect();
         let (mut pairs, mut reverified_pairs) = (0, 0);
+        let (mut failed_pairs, mut aligned_pairs) = (Vec::new(), Vec::new());
         let placed = if slots.first() != Some(&0) {
             Err("this agent's own map could not be prepared".to_owned())
         } else {
@@ -183,14 +192,38 @@ impl EstimateJob {
                     })
                 })
                 .collect();
+            let skip: Vec<(usize, usize)> = self
+                .skip
+                .iter()
+                .filter_map(|&(i, j)| {
+                    let (a, b) = (index_of(i)?, index_of(j)?);
+                    Some((a.min(b), a.max(b)))
+                })
+                .collect();
             let priors = Priors {
                 previous: &previous,
                 pair_hints: &hints,
+                skip_search: &skip,
                 ..Priors::default()
+            };
+            let key_of = |k: usize| {
+                slots
+                    .get(k)
+                    .and_then(|&input| keys.get(input))
+                    .map(|(key, _)| key.clone())
             };
             merge::estimate(&maps, &priors, &self.options)
                 .map(|estimate| {
                     pairs = estimate.pairs.len();
+                    for p in &estimate.pairs {
+                        if let (Some(a), Some(b)) = (key_of(p.i), key_of(p.j)) {
+                            if p.alignment.accepted() {
+                                aligned_pairs.push((a, b));
+                            } else {
+                                failed_pairs.push((a, b));
+                            }
+                        }
+                    }
                     reverified_pairs = estimate
                         .pairs
                         .iter()
@@ -213,6 +246,8 @@ impl EstimateJob {
             placed,
             pairs,
             reverified_pairs,
+            failed_pairs,
+            aligned_pairs,
             elapsed: clock.elapsed(),
         }
     }

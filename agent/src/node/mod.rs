@@ -215,6 +215,38 @@ struct MergeState {
     composed_at: Option<Duration>,
     compositor: Option<Compositor>,
     compose_ids: BTreeMap<MapKey, u64>,
+    /// Known cells per map revision (counted once per revision).
+    known: BTreeMap<MapKey, (u64, usize)>,
+    /// Known cells of each input of the estimate in flight.
+    started_known: BTreeMap<MapKey, usize>,
+    /// Pairs whose last try failed: (known cells of both maps, when); see [`search_again`].
+    failed: BTreeMap<(MapKey, MapKey), (usize, usize, Duration)>,
+}
+
+/// An input that grew by this factor of known cells since the last estimate is worth a new
+/// one...
+const ESTIMATE_GROWTH: f64 = 1.1;
+/// ...and every map that changed at all gets one at least this often.
+const ESTIMATE_REFRESH: Duration = Duration::from_secs(20);
+
+/// A failed pair is searched again once either map knows this many times more cells...
+const SEARCH_AGAIN_GROWTH: f64 = 1.2;
+/// ...or this long after the failure, whichever comes first. Searches are the expensive part
+/// of an estimate; maps that did not overlap a moment ago rarely do until one has grown.
+const SEARCH_AGAIN_AFTER: Duration = Duration::from_secs(30);
+
+/// Whether a pair that failed with `(known_a, known_b)` cells at `failed_at` is worth
+/// searching again now that the maps know `(now_a, now_b)`.
+fn search_again(
+    failed: (usize, usize, Duration),
+    now_a: usize,
+    now_b: usize,
+    now: Duration,
+) -> bool {
+    let grown = |now: usize, then: usize| now as f64 >= then as f64 * SEARCH_AGAIN_GROWTH;
+    grown(now_a, failed.0)
+        || grown(now_b, failed.1)
+        || now.saturating_sub(failed.2) >= SEARCH_AGAIN_AFTER
 }
 
 /// The agent's core; see the [module docs](self).
@@ -755,23 +787,128 @@ impl Node {
         if revisions == self.merge.estimated && !new_hints {
             return None;
         }
+        // Maps that changed only a little keep their placements (the merged map still shows
+        // their new cells): an estimate is worth it for a new map, new links, a map that grew
+        // by a tenth, or now and then.
+        let refresh = self
+            .merge
+            .started_at
+            .is_none_or(|t| now.mono.saturating_sub(t) >= ESTIMATE_REFRESH);
+        if !(new_map || new_hints || refresh || self.grew_since_estimate(&inputs)) {
+            return None;
+        }
         self.merge.in_flight = true;
         self.merge.started_at = Some(now.mono);
         self.merge.hints_seen = self.merge.hints_version;
         let hints = self.hints(&inputs);
+        let skip = self.skipped_pairs(&inputs, now);
         let placed = &self.merge.placed;
         Some(EstimateJob::new(
             inputs,
             &self.merge.cache,
             |k| placed.get(k).map(|p| p.my_from_map),
             hints,
+            skip,
             self.config.merge,
         ))
+    }
+
+    /// Known cells of an input (counted once per revision).
+    fn known_cells(&mut self, input: &MergeInput) -> usize {
+        let cached = self
+            .merge
+            .known
+            .get(&input.key)
+            .filter(|(revision, _)| *revision == input.revision)
+            .map(|(_, n)| *n);
+        let n = cached.unwrap_or_else(|| input.grid.census().known_cells());
+        self.merge
+            .known
+            .insert(input.key.clone(), (input.revision, n));
+        n
+    }
+
+    /// Whether some input knows [`ESTIMATE_GROWTH`] times the cells it knew at the last
+    /// estimate's start.
+    fn grew_since_estimate(&mut self, inputs: &[MergeInput]) -> bool {
+        inputs.iter().any(|input| {
+            let then = self
+                .merge
+                .started_known
+                .get(&input.key)
+                .copied()
+                .unwrap_or(0);
+            self.known_cells(input) as f64 >= then as f64 * ESTIMATE_GROWTH
+        })
+    }
+
+    /// Pairs of input indices not worth searching again yet; records the inputs' known cells.
+    fn skipped_pairs(&mut self, inputs: &[MergeInput], now: Now) -> Vec<(usize, usize)> {
+        let mut known = Vec::with_capacity(inputs.len());
+        for input in inputs {
+            let cached = self
+                .merge
+                .known
+                .get(&input.key)
+                .filter(|(revision, _)| *revision == input.revision)
+                .map(|(_, n)| *n);
+            let n = cached.unwrap_or_else(|| input.grid.census().known_cells());
+            self.merge
+                .known
+                .insert(input.key.clone(), (input.revision, n));
+            known.push(n);
+        }
+        self.merge
+            .known
+            .retain(|k, _| inputs.iter().any(|i| i.key == *k));
+        self.merge.started_known = inputs
+            .iter()
+            .map(|i| i.key.clone())
+            .zip(known.iter().copied())
+            .collect();
+        let alive = |k: &MapKey| {
+            self.peers
+                .peer(&k.robot)
+                .is_some_and(|p| p.alive && p.epoch == Some(k.epoch))
+        };
+        let mut skip = Vec::new();
+        for i in 0..inputs.len() {
+            for j in i + 1..inputs.len() {
+                // Two live peers align their own maps and publish the link, which comes back
+                // here as a hint to re-verify: searching their pair too would make the swarm's
+                // work grow with the cube of its size.
+                if i > 0 && alive(&inputs[i].key) && alive(&inputs[j].key) {
+                    skip.push((i, j));
+                    continue;
+                }
+                let pair = (inputs[i].key.clone(), inputs[j].key.clone());
+                let failed = self.merge.failed.get(&pair).copied();
+                if failed.is_some_and(|f| !search_again(f, known[i], known[j], now.mono)) {
+                    skip.push((i, j));
+                }
+            }
+        }
+        skip
     }
 
     /// Takes an estimate's outcome.
     pub fn finish_estimate(&mut self, outcome: EstimateOutcome) {
         self.merge.in_flight = false;
+        let started = self.merge.started_at.unwrap_or_default();
+        for (a, b) in &outcome.failed_pairs {
+            let known = |k: &MapKey| self.merge.started_known.get(k).copied().unwrap_or(0);
+            let entry = (known(a), known(b), started);
+            let pair = if a <= b {
+                (a.clone(), b.clone())
+            } else {
+                (b.clone(), a.clone())
+            };
+            self.merge.failed.insert(pair, entry);
+        }
+        for (a, b) in &outcome.aligned_pairs {
+            self.merge.failed.remove(&(a.clone(), b.clone()));
+            self.merge.failed.remove(&(b.clone(), a.clone()));
+        }
         self.stats.estimates += 1;
         self.stats.last_estimate = outcome.elapsed;
         self.stats.last_pairs = (outcome.pairs, outcome.reverified_pairs);
@@ -783,6 +920,9 @@ impl Node {
         }
         let present: Vec<MapKey> = outcome.inputs.iter().map(|(k, _)| k.clone()).collect();
         self.merge.cache.retain(|k, _| present.contains(k));
+        self.merge
+            .failed
+            .retain(|(a, b), _| present.contains(a) && present.contains(b));
         self.merge.estimated = outcome.inputs;
         match outcome.placed {
             Ok(placed) => {
