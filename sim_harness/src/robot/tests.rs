@@ -73,7 +73,7 @@ fn a_blocked_move_stops_the_robot_clear_of_the_wall() {
     assert!(blocked_at.is_some_and(|k| k >= 45), "{blocked_at:?}: 2.35 m at 0.5 m/s");
     // Stopped within a sub-step of the wall's face (x = 0.5) plus radius and margin.
     let x = pose.translation.x;
-    assert!(x >= 0.5 + 0.15 && x < 0.5 + 0.15 + 0.0065 + 0.0125 + 1e-9, "{x}");
+    assert!((0.5 + 0.15..0.5 + 0.15 + 0.0065 + 0.0125 + 1e-9).contains(&x), "{x}");
     // Turning on the spot is always allowed; driving away works.
     let m = robot.step(&world, &pose, 0.0, 1.0, 1.0);
     assert!(!m.blocked && close(&m.world_from_robot, x, 3.0, PI + 1.0, 1e-12));

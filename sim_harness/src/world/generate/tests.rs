@@ -47,7 +47,8 @@ fn assert_walls_thick(world: &World, t: usize, what: &str) {
     for y in 0..h - 1 {
         for x in 0..w - 1 {
             let (a, b, cc, d) = (wall(x, y), wall(x + 1, y), wall(x, y + 1), wall(x + 1, y + 1));
-            assert!(!(a && d && !b && !cc) && !(b && cc && !a && !d), "{what}: corner leak at ({x}, {y})");
+            let touch_only_at_a_corner = (a && d && !b && !cc) || (b && cc && !a && !d);
+            assert!(!touch_only_at_a_corner, "{what}: corner leak at ({x}, {y})");
         }
     }
 }
@@ -170,7 +171,8 @@ fn thin_walls_still_hold() {
 
 #[test]
 fn bad_specs_are_refused() {
-    let cases: [(&str, fn(&mut WorldSpec)); 5] = [
+    type Tweak = fn(&mut WorldSpec);
+    let cases: [(&str, Tweak); 5] = [
         ("too small", |s| s.width_m = 2.0),
         ("zero resolution", |s| s.res_m_per_cell = 0.0),
         ("huge", |s| s.height_m = 1000.0),
