@@ -1,0 +1,500 @@
+//! Where the robot can drive, and the cost of getting anywhere from where it is.
+//!
+//! [`Traversability`] inflates occupied cells by the robot's radius plus a margin: a cell is
+//! *passable* when it is free and no occupied cell's centre lies within
+//! [`PlanOptions::inflation_m`] of its centre (an exact Euclidean distance transform,
+//! Felzenszwalb & Huttenlocher 2012, gives every cell its clearance in two linear passes).
+//! Unknown cells are not passable, except within [`PlanOptions::unknown_near_robot_m`] of the
+//! robot, so that a robot whose own footprint is not mapped yet can still set off. Passable
+//! cells within [`PlanOptions::soft_band_m`] of the inflation cost more to cross (up to
+//! `1 + soft_weight` times), which keeps paths off walls where there is room.
+//!
+//! [`Plan`] runs one Dijkstra from the robot's cell over 8-connected passable cells (no
+//! diagonal step past an impassable corner), so one pass gives the cost to every frontier.
+//! Costs are integers, 100 per cell length (141 diagonally), times the soft factor; reported
+//! in metres. Hand-written rather than taken from a crate because the search is over a flat
+//! grid with flat arrays and wants the whole cost field, not one path.
+//!
+//! A robot standing in an inflated cell (it happens near walls, with a map that moved) must
+//! still get out: from an impassable cell the search may step to any non-occupied neighbour
+//! whose clearance is strictly larger, so it climbs out of the inflation by the way that
+//! gains clearance, at the highest soft cost, and then goes on normally.
+//!
+//! Paths come back as map-frame waypoints: the cell chain shortcut by line of sight wherever the straight segment is as far from walls as the cells it replaces,
+//! or in the open (beyond the soft band).
+
+use super::frontier::NEIGHBOURS_8;
+use super::{CellClass, Thresholds};
+use crate::raycast::CellWalk;
+use engine::grid::{GridGeometry, OccupancyGrid};
+use nalgebra::{Point2, Vector2};
+use std::cmp::Reverse;
+use std::collections::BinaryHeap;
+
+/// Cost of one straight cell step.
+const STEP_STRAIGHT: u32 = 100;
+/// Cost of one diagonal cell step (100·√2).
+const STEP_DIAGONAL: u32 = 141;
+/// Marks an unreached cell, or no parent.
+const NONE: u32 = u32::MAX;
+
+/// How the planner reads the map.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PlanOptions {
+    /// How cell values are read.
+    pub thresholds: Thresholds,
+    /// Radius of the robot's footprint (default 0.15 m).
+    pub robot_radius_m: f64,
+    /// Clearance kept beyond the radius (default 0.1 m): map error and path-following slack.
+    pub margin_m: f64,
+    /// Width of the band beyond the inflation where steps cost more (default 0.3 m).
+    pub soft_band_m: f64,
+    /// A step at the inflation's edge costs `1 + soft_weight` times a step in the open, falling
+    /// linearly to 1 across the band (default 2).
+    pub soft_weight: f64,
+    /// Unknown cells within this distance of the robot are passable (default 0.3 m).
+    pub unknown_near_robot_m: f64,
+}
+
+impl Default for PlanOptions {
+    fn default() -> Self {
+        Self {
+            thresholds: Thresholds::default(),
+            robot_radius_m: 0.15,
+            margin_m: 0.1,
+            soft_band_m: 0.3,
+            soft_weight: 2.0,
+            unknown_near_robot_m: 0.3,
+        }
+    }
+}
+
+impl PlanOptions {
+    /// How far occupied cells are grown: radius plus margin.
+    pub fn inflation_m(&self) -> f64 {
+        self.robot_radius_m + self.margin_m
+    }
+}
+
+/// Why there is no plan.
+#[derive(Debug, thiserror::Error, PartialEq)]
+#[non_exhaustive]
+pub enum PlanError {
+    /// The robot is not on the grid.
+    #[error("the robot at ({x:.2}, {y:.2}) is off the map")]
+    StartOffGrid {
+        /// Map-frame x.
+        x: f64,
+        /// Map-frame y.
+        y: f64,
+    },
+}
+
+/// The inflated grid: each cell's class, clearance and step cost factor.
+#[derive(Clone, Debug)]
+pub struct Traversability {
+    geometry: GridGeometry,
+    classes: Vec<CellClass>,
+    /// Squared distance in cells from the cell's centre to the nearest occupied cell's
+    /// (`f32::INFINITY` on a map without any).
+    clearance_sq: Vec<f32>,
+    /// Free and clear of the inflation.
+    passable: Vec<bool>,
+    /// Step cost factor in percent (100 in the open).
+    factor_pct: Vec<u16>,
+    inflation_sq_cells: f32,
+    /// Squared clearance beyond which a cell is in the open (inflation plus soft band).
+    open_sq_cells: f32,
+    max_factor_pct: u16,
+}
+
+impl Traversability {
+    /// Inflates `grid`'s occupied cells as `options` say.
+    pub fn new(grid: &OccupancyGrid, options: &PlanOptions) -> Self {
+        let geometry = *grid.geometry();
+        let th = &options.thresholds;
+        let classes: Vec<CellClass> = grid.cells().iter().map(|&v| th.classify(v)).collect();
+        let clearance_sq = distance_transform_sq(
+            &classes,
+            geometry.width() as usize,
+            geometry.height() as usize,
+        );
+        let res = geometry.res_m_per_cell();
+        let infl = (options.inflation_m() / res).max(0.0);
+        let band = (options.soft_band_m / res).max(0.0);
+        let weight = options.soft_weight.clamp(0.0, 100.0);
+        let max_factor_pct = (100.0 * (1.0 + weight)).round() as u16;
+        let inflation_sq_cells = (infl * infl) as f32;
+        let mut passable = Vec::with_capacity(classes.len());
+        let mut factor_pct = Vec::with_capacity(classes.len());
+        for (class, &d2) in classes.iter().zip(&clearance_sq) {
+            passable.push(*class == CellClass::Free && d2 > inflation_sq_cells);
+            let beyond = f64::from(d2).sqrt() - infl;
+            let soft = if band > 0.0 && beyond < band {
+                weight * (1.0 - beyond.max(0.0) / band)
+            } else {
+                0.0
+            };
+            factor_pct.push((100.0 * (1.0 + soft)).round() as u16);
+        }
+        Self {
+            geometry,
+            classes,
+            clearance_sq,
+            passable,
+            factor_pct,
+            inflation_sq_cells,
+            open_sq_cells: ((infl + band) * (infl + band)) as f32,
+            max_factor_pct,
+        }
+    }
+
+    /// The grid's geometry.
+    pub fn geometry(&self) -> &GridGeometry {
+        &self.geometry
+    }
+
+    /// True when the cell is free and clear of the inflation (false off the grid).
+    pub fn is_passable(&self, col: u32, row: u32) -> bool {
+        self.geometry
+            .index(col, row)
+            .is_some_and(|i| self.passable[i])
+    }
+
+    /// Distance from the cell's centre to the nearest occupied cell's centre (infinite on a
+    /// map with none).
+    pub fn clearance_m(&self, col: u32, row: u32) -> Option<f64> {
+        let i = self.geometry.index(col, row)?;
+        Some(f64::from(self.clearance_sq[i]).sqrt() * self.geometry.res_m_per_cell())
+    }
+}
+
+/// The cost to go from the robot to every cell it can reach.
+#[derive(Clone, Debug)]
+pub struct Plan {
+    trav: Traversability,
+    cost: Vec<u32>,
+    parent: Vec<u32>,
+    start: (u32, u32),
+    start_m: Point2<f64>,
+}
+
+impl Plan {
+    /// Inflates `grid` and searches from `start_m` (map frame).
+    pub fn new(
+        grid: &OccupancyGrid,
+        start_m: Point2<f64>,
+        options: &PlanOptions,
+    ) -> Result<Self, PlanError> {
+        Self::from_traversability(Traversability::new(grid, options), start_m, options)
+    }
+
+    /// Searches from `start_m` over an inflated grid.
+    pub fn from_traversability(
+        trav: Traversability,
+        start_m: Point2<f64>,
+        options: &PlanOptions,
+    ) -> Result<Self, PlanError> {
+        let geo = trav.geometry;
+        let (sc, sr) = geo.cell_of(start_m).ok_or(PlanError::StartOffGrid {
+            x: start_m.x,
+            y: start_m.y,
+        })?;
+        let (w, h) = (geo.width() as usize, geo.height() as usize);
+        let n = w * h;
+        let start = sr as usize * w + sc as usize;
+        let unknown_r = options.unknown_near_robot_m / geo.res_m_per_cell();
+        let unknown_r2 = (unknown_r * unknown_r).max(0.0);
+        let passable = |j: usize| {
+            if trav.passable[j] {
+                return true;
+            }
+            if trav.classes[j] != CellClass::Unknown
+                || trav.clearance_sq[j] <= trav.inflation_sq_cells
+            {
+                return false;
+            }
+            let (dc, dr) = (
+                (j % w) as f64 - f64::from(sc),
+                (j / w) as f64 - f64::from(sr),
+            );
+            dc * dc + dr * dr <= unknown_r2
+        };
+        let mut cost = vec![NONE; n];
+        let mut parent = vec![NONE; n];
+        let mut heap = BinaryHeap::new();
+        cost[start] = 0;
+        heap.push(Reverse((0u32, start as u32)));
+        while let Some(Reverse((d, u))) = heap.pop() {
+            let u = u as usize;
+            if d > cost[u] {
+                continue;
+            }
+            let (c, r) = ((u % w) as i64, (u / w) as i64);
+            let escaping = !passable(u);
+            for (dc, dr) in NEIGHBOURS_8 {
+                let (nc, nr) = (c + dc, r + dr);
+                if nc < 0 || nr < 0 || nc >= w as i64 || nr >= h as i64 {
+                    continue;
+                }
+                let v = nr as usize * w + nc as usize;
+                let diagonal = dc != 0 && dr != 0;
+                let factor = if escaping {
+                    // Only uphill in clearance, never into a wall.
+                    let ok = passable(v)
+                        || (trav.classes[v] != CellClass::Occupied
+                            && trav.clearance_sq[v] > trav.clearance_sq[u]);
+                    if !ok {
+                        continue;
+                    }
+                    trav.max_factor_pct
+                } else {
+                    if !passable(v) {
+                        continue;
+                    }
+                    // No diagonal step past an impassable corner.
+                    if diagonal
+                        && !(passable(r as usize * w + nc as usize)
+                            && passable(nr as usize * w + c as usize))
+                    {
+                        continue;
+                    }
+                    trav.factor_pct[v]
+                };
+                let base = if diagonal {
+                    STEP_DIAGONAL
+                } else {
+                    STEP_STRAIGHT
+                };
+                let step = base * u32::from(factor) / 100;
+                let nd = d.saturating_add(step);
+                if nd < cost[v] {
+                    cost[v] = nd;
+                    parent[v] = u as u32;
+                    heap.push(Reverse((nd, v as u32)));
+                }
+            }
+        }
+        Ok(Self {
+            trav,
+            cost,
+            parent,
+            start: (sc, sr),
+            start_m,
+        })
+    }
+
+    /// The grid's geometry.
+    pub fn geometry(&self) -> &GridGeometry {
+        &self.trav.geometry
+    }
+
+    /// The inflated grid the plan was made on.
+    pub fn traversability(&self) -> &Traversability {
+        &self.trav
+    }
+
+    /// The robot's cell.
+    pub fn start_cell(&self) -> (u32, u32) {
+        self.start
+    }
+
+    /// Cost to go to a cell in metres (path length weighted by the soft band), or `None` if
+    /// it cannot be reached.
+    pub fn cost_m(&self, col: u32, row: u32) -> Option<f64> {
+        let i = self.trav.geometry.index(col, row)?;
+        let c = self.cost[i];
+        (c != NONE)
+            .then(|| f64::from(c) / f64::from(STEP_STRAIGHT) * self.trav.geometry.res_m_per_cell())
+    }
+
+    /// True when a cell is a place to stop: reached, and passable (not merely escaped through).
+    pub fn is_goal_cell(&self, col: u32, row: u32) -> bool {
+        self.trav.is_passable(col, row) && self.cost_m(col, row).is_some()
+    }
+
+    /// Simplified map-frame waypoints from the robot to the centre of the cell holding
+    /// `goal_m`: the robot's position first, the goal's cell centre last. `None` if the goal
+    /// is off the grid or unreachable.
+    pub fn path_to(&self, goal_m: Point2<f64>) -> Option<Vec<Point2<f64>>> {
+        let (c, r) = self.trav.geometry.cell_of(goal_m)?;
+        self.path_to_cell(c, r)
+    }
+
+    /// Like [`path_to`](Self::path_to), to a cell.
+    pub fn path_to_cell(&self, col: u32, row: u32) -> Option<Vec<Point2<f64>>> {
+        let geo = &self.trav.geometry;
+        let goal = geo.index(col, row)?;
+        if self.cost[goal] == NONE {
+            return None;
+        }
+        let mut chain = vec![goal];
+        let mut i = goal;
+        while self.parent[i] != NONE {
+            i = self.parent[i] as usize;
+            chain.push(i);
+            if chain.len() > self.cost.len() {
+                return None; // A cycle cannot happen; refuse rather than loop.
+            }
+        }
+        chain.reverse();
+        let kept = self.simplify(&chain);
+        let w = geo.width() as usize;
+        let mut out: Vec<Point2<f64>> = kept
+            .iter()
+            .map(|&i| geo.cell_centre_m((i % w) as i64, (i / w) as i64))
+            .collect();
+        if let Some(first) = out.first_mut() {
+            *first = self.start_m;
+        }
+        if out.len() == 1 {
+            out.push(geo.cell_centre_m(i64::from(col), i64::from(row)));
+        }
+        Some(out)
+    }
+
+    /// The cells of `chain` kept as waypoints: from each kept cell, the farthest cell of the
+    /// chain in line of sight (galloping, then bisecting, so a few checks per waypoint).
+    fn simplify(&self, chain: &[usize]) -> Vec<usize> {
+        let n = chain.len();
+        if n <= 2 {
+            return chain.to_vec();
+        }
+        let visible = |a: usize, b: usize| {
+            let min_clear = chain[a..=b]
+                .iter()
+                .map(|&i| self.trav.clearance_sq[i])
+                .fold(f32::INFINITY, f32::min);
+            // One cell of slack: a walk along a diagonal crosses the cells beside it.
+            let needed = (min_clear.min(self.trav.open_sq_cells).sqrt() - 1.0).max(0.0);
+            self.line_of_sight(chain[a], chain[b], needed * needed)
+        };
+        let mut kept = vec![chain[0]];
+        let mut a = 0;
+        while a + 1 < n {
+            let (mut good, mut bad) = (a + 1, n);
+            let mut step = 2;
+            while good + 1 < n {
+                let b = (a + step).min(n - 1);
+                if visible(a, b) {
+                    good = b;
+                    step *= 2;
+                } else {
+                    bad = b;
+                    break;
+                }
+            }
+            while bad - good > 1 {
+                let mid = good + (bad - good) / 2;
+                if visible(a, mid) {
+                    good = mid;
+                } else {
+                    bad = mid;
+                }
+            }
+            kept.push(chain[good]);
+            a = good;
+        }
+        kept
+    }
+
+    /// True when every cell the segment between two cell centres crosses was reached and is
+    /// at least `min_clearance_sq` from walls.
+    fn line_of_sight(&self, from: usize, to: usize, min_clearance_sq: f32) -> bool {
+        let w = self.trav.geometry.width() as usize;
+        let h = self.trav.geometry.height() as usize;
+        let p = |i: usize| Point2::new((i % w) as f64 + 0.5, (i / w) as f64 + 0.5);
+        let (a, b) = (p(from), p(to));
+        let d: Vector2<f64> = b - a;
+        let len = d.norm();
+        if len == 0.0 {
+            return true;
+        }
+        CellWalk::new(a, d / len, len).all(|cell| {
+            let inside = cell.col >= 0
+                && cell.row >= 0
+                && (cell.col as usize) < w
+                && (cell.row as usize) < h;
+            inside && {
+                let i = cell.row as usize * w + cell.col as usize;
+                self.cost[i] != NONE && self.trav.clearance_sq[i] >= min_clearance_sq
+            }
+        })
+    }
+}
+
+/// Squared Euclidean distance in cells from each cell's centre to the nearest occupied cell's
+/// centre (0 on occupied cells, infinite when there are none).
+fn distance_transform_sq(classes: &[CellClass], w: usize, h: usize) -> Vec<f32> {
+    let mut cols = vec![f64::INFINITY; w * h];
+    let mut f = vec![0.0; h.max(w)];
+    let mut out = vec![0.0; h.max(w)];
+    let (mut v, mut z) = (Vec::new(), Vec::new());
+    for c in 0..w {
+        for r in 0..h {
+            f[r] = if classes[r * w + c] == CellClass::Occupied {
+                0.0
+            } else {
+                f64::INFINITY
+            };
+        }
+        edt_1d(&f[..h], &mut out[..h], &mut v, &mut z);
+        for r in 0..h {
+            cols[r * w + c] = out[r];
+        }
+    }
+    let mut result = vec![0.0f32; w * h];
+    for r in 0..h {
+        edt_1d(&cols[r * w..(r + 1) * w], &mut out[..w], &mut v, &mut z);
+        for c in 0..w {
+            result[r * w + c] = out[c] as f32;
+        }
+    }
+    result
+}
+
+/// One-dimensional squared distance transform of the sampled function `f` (lower envelope of
+/// parabolas rooted at the finite samples); infinite everywhere when no sample is finite.
+fn edt_1d(f: &[f64], out: &mut [f64], v: &mut Vec<usize>, z: &mut Vec<f64>) {
+    v.clear();
+    z.clear();
+    for (q, &fq) in f.iter().enumerate() {
+        if !fq.is_finite() {
+            continue;
+        }
+        let qf = q as f64;
+        loop {
+            let Some(&p) = v.last() else {
+                v.push(q);
+                z.push(f64::NEG_INFINITY);
+                break;
+            };
+            let pf = p as f64;
+            let s = ((fq + qf * qf) - (f[p] + pf * pf)) / (2.0 * (qf - pf));
+            if z.last().is_some_and(|&zl| s <= zl) {
+                v.pop();
+                z.pop();
+            } else {
+                v.push(q);
+                z.push(s);
+                break;
+            }
+        }
+    }
+    if v.is_empty() {
+        out.fill(f64::INFINITY);
+        return;
+    }
+    let mut k = 0;
+    for (x, o) in out.iter_mut().enumerate() {
+        let xf = x as f64;
+        while k + 1 < v.len() && z[k + 1] < xf {
+            k += 1;
+        }
+        let d = xf - v[k] as f64;
+        *o = d * d + f[v[k]];
+    }
+}
+
+#[cfg(test)]
+mod tests;
