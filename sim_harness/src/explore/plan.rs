@@ -10,7 +10,8 @@
 //! `1 + soft_weight` times), which keeps paths off walls where there is room.
 //!
 //! [`Plan`] runs one Dijkstra from the robot's cell over 8-connected passable cells (no
-//! diagonal step past an impassable corner), so one pass gives the cost to every frontier.
+//! diagonal step past an impassable corner), so one pass gives the cost to every frontier;
+//! with integer step costs it uses a bucket queue (Dial's algorithm), constant time per cell.
 //! Costs are integers, 100 per cell length (141 diagonally), times the soft factor; reported
 //! in metres. Hand-written rather than taken from a crate because the search is over a flat
 //! grid with flat arrays and wants the whole cost field, not one path.
@@ -28,8 +29,6 @@ use super::{CellClass, Thresholds};
 use crate::raycast::CellWalk;
 use engine::grid::{GridGeometry, OccupancyGrid};
 use nalgebra::{Point2, Vector2};
-use std::cmp::Reverse;
-use std::collections::BinaryHeap;
 
 /// Cost of one straight cell step.
 const STEP_STRAIGHT: u32 = 100;
@@ -114,21 +113,24 @@ impl Traversability {
         let geometry = *grid.geometry();
         let th = &options.thresholds;
         let classes: Vec<CellClass> = grid.cells().iter().map(|&v| th.classify(v)).collect();
-        let clearance_sq = distance_transform_sq(
-            &classes,
-            geometry.width() as usize,
-            geometry.height() as usize,
-        );
         let res = geometry.res_m_per_cell();
         let infl = (options.inflation_m() / res).max(0.0);
         let band = (options.soft_band_m / res).max(0.0);
+        let (w, h) = (geometry.width() as usize, geometry.height() as usize);
+        let clearance_sq = clearance_sq_cells(&classes, w, h, (infl + band).ceil() as usize + 1);
         let weight = options.soft_weight.clamp(0.0, 100.0);
         let max_factor_pct = (100.0 * (1.0 + weight)).round() as u16;
         let inflation_sq_cells = (infl * infl) as f32;
         let mut passable = Vec::with_capacity(classes.len());
         let mut factor_pct = Vec::with_capacity(classes.len());
+        let open_sq_cells = ((infl + band) * (infl + band)) as f32;
         for (class, &d2) in classes.iter().zip(&clearance_sq) {
             passable.push(*class == CellClass::Free && d2 > inflation_sq_cells);
+            if d2 >= open_sq_cells {
+                // In the open (most cells): no square root needed.
+                factor_pct.push(100);
+                continue;
+            }
             let beyond = f64::from(d2).sqrt() - infl;
             let soft = if band > 0.0 && beyond < band {
                 weight * (1.0 - beyond.max(0.0) / band)
@@ -144,7 +146,7 @@ impl Traversability {
             passable,
             factor_pct,
             inflation_sq_cells,
-            open_sq_cells: ((infl + band) * (infl + band)) as f32,
+            open_sq_cells,
             max_factor_pct,
         }
     }
@@ -203,77 +205,86 @@ impl Plan {
         let (w, h) = (geo.width() as usize, geo.height() as usize);
         let n = w * h;
         let start = sr as usize * w + sc as usize;
-        let unknown_r = options.unknown_near_robot_m / geo.res_m_per_cell();
-        let unknown_r2 = (unknown_r * unknown_r).max(0.0);
-        let passable = |j: usize| {
-            if trav.passable[j] {
-                return true;
-            }
-            if trav.classes[j] != CellClass::Unknown
-                || trav.clearance_sq[j] <= trav.inflation_sq_cells
-            {
-                return false;
-            }
-            let (dc, dr) = (
-                (j % w) as f64 - f64::from(sc),
-                (j / w) as f64 - f64::from(sr),
-            );
-            dc * dc + dr * dr <= unknown_r2
-        };
-        let mut cost = vec![NONE; n];
-        let mut parent = vec![NONE; n];
-        let mut heap = BinaryHeap::new();
-        cost[start] = 0;
-        heap.push(Reverse((0u32, start as u32)));
-        while let Some(Reverse((d, u))) = heap.pop() {
-            let u = u as usize;
-            if d > cost[u] {
-                continue;
-            }
-            let (c, r) = ((u % w) as i64, (u / w) as i64);
-            let escaping = !passable(u);
-            for (dc, dr) in NEIGHBOURS_8 {
-                let (nc, nr) = (c + dc, r + dr);
-                if nc < 0 || nr < 0 || nc >= w as i64 || nr >= h as i64 {
+        // This search's passable cells: the map's, plus unknown ones near the robot.
+        let mut pass = trav.passable.clone();
+        let unknown_r = (options.unknown_near_robot_m / geo.res_m_per_cell()).max(0.0);
+        let k = unknown_r.floor() as i64;
+        for dr in -k..=k {
+            for dc in -k..=k {
+                let (c, r) = (i64::from(sc) + dc, i64::from(sr) + dr);
+                let inside = c >= 0 && r >= 0 && c < w as i64 && r < h as i64;
+                if !inside || ((dc * dc + dr * dr) as f64) > unknown_r * unknown_r {
                     continue;
                 }
-                let v = nr as usize * w + nc as usize;
-                let diagonal = dc != 0 && dr != 0;
-                let factor = if escaping {
-                    // Only uphill in clearance, never into a wall.
-                    let ok = passable(v)
-                        || (trav.classes[v] != CellClass::Occupied
-                            && trav.clearance_sq[v] > trav.clearance_sq[u]);
-                    if !ok {
-                        continue;
-                    }
-                    trav.max_factor_pct
-                } else {
-                    if !passable(v) {
-                        continue;
-                    }
-                    // No diagonal step past an impassable corner.
-                    if diagonal
-                        && !(passable(r as usize * w + nc as usize)
-                            && passable(nr as usize * w + c as usize))
-                    {
-                        continue;
-                    }
-                    trav.factor_pct[v]
-                };
-                let base = if diagonal {
-                    STEP_DIAGONAL
-                } else {
-                    STEP_STRAIGHT
-                };
-                let step = base * u32::from(factor) / 100;
-                let nd = d.saturating_add(step);
-                if nd < cost[v] {
-                    cost[v] = nd;
-                    parent[v] = u as u32;
-                    heap.push(Reverse((nd, v as u32)));
+                let j = r as usize * w + c as usize;
+                if trav.classes[j] == CellClass::Unknown
+                    && trav.clearance_sq[j] > trav.inflation_sq_cells
+                {
+                    pass[j] = true;
                 }
             }
+        }
+        let mut cost = vec![NONE; n];
+        let mut parent = vec![NONE; n];
+        // Dial's algorithm: integer costs, every step at most `max_step`, so a ring of
+        // `max_step + 1` buckets holds everything queued.
+        let max_step = STEP_DIAGONAL * u32::from(trav.max_factor_pct) / 100;
+        let ring = max_step as usize + 1;
+        let mut buckets: Vec<Vec<u32>> = vec![Vec::new(); ring];
+        let mut pending = 1usize;
+        cost[start] = 0;
+        buckets[0].push(start as u32);
+        let mut d = 0u32;
+        while pending > 0 && d != NONE {
+            let slot = d as usize % ring;
+            while let Some(u) = buckets[slot].pop() {
+                pending -= 1;
+                let u = u as usize;
+                if cost[u] != d {
+                    continue; // Superseded by a cheaper way in.
+                }
+                let (c, r) = ((u % w) as i64, (u / w) as i64);
+                let escaping = !pass[u];
+                for (dc, dr) in NEIGHBOURS_8 {
+                    let (nc, nr) = (c + dc, r + dr);
+                    if nc < 0 || nr < 0 || nc >= w as i64 || nr >= h as i64 {
+                        continue;
+                    }
+                    let v = nr as usize * w + nc as usize;
+                    let diagonal = dc != 0 && dr != 0;
+                    let factor = if escaping {
+                        // Only uphill in clearance, never into a wall.
+                        let uphill = trav.classes[v] != CellClass::Occupied
+                            && trav.clearance_sq[v] > trav.clearance_sq[u];
+                        if !(pass[v] || uphill) {
+                            continue;
+                        }
+                        trav.max_factor_pct
+                    } else {
+                        // No diagonal step past an impassable corner.
+                        let corner_clear = !diagonal
+                            || (pass[r as usize * w + nc as usize]
+                                && pass[nr as usize * w + c as usize]);
+                        if !(pass[v] && corner_clear) {
+                            continue;
+                        }
+                        trav.factor_pct[v]
+                    };
+                    let base = if diagonal {
+                        STEP_DIAGONAL
+                    } else {
+                        STEP_STRAIGHT
+                    };
+                    let nd = d.saturating_add(base * u32::from(factor) / 100);
+                    if nd < cost[v] {
+                        cost[v] = nd;
+                        parent[v] = u as u32;
+                        buckets[nd as usize % ring].push(v as u32);
+                        pending += 1;
+                    }
+                }
+            }
+            d += 1;
         }
         Ok(Self {
             trav,
@@ -421,6 +432,42 @@ impl Plan {
             }
         })
     }
+}
+
+/// Like [`distance_transform_sq`], but computed only over the occupied cells' bounding box
+/// grown by `margin` cells: beyond it every cell is at least `margin` from any wall and gets
+/// infinity, which no threshold of the planner tells apart from the true value (the margin
+/// covers the inflation and the soft band). On a map that is mostly unexplored, this is most
+/// of the saving.
+fn clearance_sq_cells(classes: &[CellClass], w: usize, h: usize, margin: usize) -> Vec<f32> {
+    let mut bounds: Option<(usize, usize, usize, usize)> = None;
+    for (i, _) in classes
+        .iter()
+        .enumerate()
+        .filter(|(_, c)| **c == CellClass::Occupied)
+    {
+        let (c, r) = (i % w, i / w);
+        bounds = Some(match bounds {
+            None => (c, r, c, r),
+            Some((c0, r0, c1, r1)) => (c0.min(c), r0.min(r), c1.max(c), r1.max(r)),
+        });
+    }
+    let mut out = vec![f32::INFINITY; w * h];
+    let Some((c0, r0, c1, r1)) = bounds else {
+        return out;
+    };
+    let (c0, r0) = (c0.saturating_sub(margin), r0.saturating_sub(margin));
+    let (c1, r1) = ((c1 + margin).min(w - 1), (r1 + margin).min(h - 1));
+    let (bw, bh) = (c1 - c0 + 1, r1 - r0 + 1);
+    let mut sub = Vec::with_capacity(bw * bh);
+    for r in r0..=r1 {
+        sub.extend_from_slice(&classes[r * w + c0..=r * w + c1]);
+    }
+    let d = distance_transform_sq(&sub, bw, bh);
+    for r in 0..bh {
+        out[(r + r0) * w + c0..=(r + r0) * w + c1].copy_from_slice(&d[r * bw..(r + 1) * bw]);
+    }
+    out
 }
 
 /// Squared Euclidean distance in cells from each cell's centre to the nearest occupied cell's

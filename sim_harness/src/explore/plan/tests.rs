@@ -188,3 +188,27 @@ proptest! {
         }
     }
 }
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(48))]
+
+    /// Computing only around the walls changes nothing the planner can see: a cell is either
+    /// exact or at least the margin away from every wall.
+    #[test]
+    fn clearance_around_the_walls_only_is_exact_where_it_matters(
+        occupied in proptest::collection::vec(prop::bool::weighted(0.02), 40 * 30),
+    ) {
+        let (w, h, margin) = (40usize, 30usize, 4usize);
+        let classes: Vec<CellClass> = occupied
+            .iter()
+            .enumerate()
+            // Walls only in the lower-left part, so the box is smaller than the grid.
+            .map(|(i, &o)| if o && i % w < 15 && i / w < 12 { CellClass::Occupied } else { CellClass::Free })
+            .collect();
+        let full = distance_transform_sq(&classes, w, h);
+        let boxed = clearance_sq_cells(&classes, w, h, margin);
+        for (i, (f, b)) in full.iter().zip(&boxed).enumerate() {
+            prop_assert!(f == b || (b.is_infinite() && *f >= (margin * margin) as f32), "cell {}: {} {}", i, f, b);
+        }
+    }
+}
