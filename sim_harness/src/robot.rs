@@ -79,7 +79,14 @@ impl DiffDrive {
 
     /// Moves the robot for `dt_s` at the (limited) command, stopping short of walls. A robot
     /// that does not [`fit`](Self::fits) where it is can only turn on the spot.
-    pub fn step(&self, world: &World, world_from_robot: &Se2, v_mps: f64, w_rps: f64, dt_s: f64) -> Motion {
+    pub fn step(
+        &self,
+        world: &World,
+        world_from_robot: &Se2,
+        v_mps: f64,
+        w_rps: f64,
+        dt_s: f64,
+    ) -> Motion {
         let (v, w) = self.limit(v_mps, w_rps);
         let dt = if dt_s.is_finite() { dt_s.max(0.0) } else { 0.0 };
         let max_sub_m = 2.0 * margin_m(world);
@@ -208,14 +215,18 @@ impl Odometry {
             (-length, (-dy).atan2(-dx))
         };
         let n = &self.noise;
-        let ds_noisy = ds * (1.0 + n.trans_scale_bias) + gaussian(rng, n.trans_sigma_m_per_sqrt_m * ds.abs().sqrt());
+        let ds_noisy = ds * (1.0 + n.trans_scale_bias)
+            + gaussian(rng, n.trans_sigma_m_per_sqrt_m * ds.abs().sqrt());
         let rot_sigma = (n.rot_sigma_rad_per_sqrt_rad.powi(2) * dth.abs()
             + n.rot_sigma_rad_per_sqrt_m.powi(2) * ds.abs())
         .sqrt();
         let dth_noisy = dth + n.yaw_bias_rad_per_m * ds.abs() + gaussian(rng, rot_sigma);
         // Travel leaves at half the (noisy) turn, as along an arc.
         let a = alpha + 0.5 * (dth_noisy - dth);
-        let step = Se2::new(Vector2::new(ds_noisy * a.cos(), ds_noisy * a.sin()), dth_noisy);
+        let step = Se2::new(
+            Vector2::new(ds_noisy * a.cos(), ds_noisy * a.sin()),
+            dth_noisy,
+        );
         self.odom_from_robot *= step;
         self.odom_from_robot
     }

@@ -10,7 +10,13 @@ const RES: f64 = 0.05;
 
 /// A world of `w` x `h` cells of 5 cm, free inside, with `wall` cells of wall at the border,
 /// after `edit` has had its say; placed by `map_from_grid`.
-fn world(w: u32, h: u32, wall: u32, map_from_grid: Se2, edit: impl Fn(&mut OccupancyGrid)) -> World {
+fn world(
+    w: u32,
+    h: u32,
+    wall: u32,
+    map_from_grid: Se2,
+    edit: impl Fn(&mut OccupancyGrid),
+) -> World {
     let g = GridGeometry::new(w, h, RES, map_from_grid).unwrap();
     let mut grid = OccupancyGrid::filled(g, FREE);
     for r in 0..h {
@@ -40,15 +46,32 @@ fn rng(seed: u64) -> ChaCha8Rng {
 /// Distance from `(x, y)` inside the square `[lo, hi]²` to its boundary along angle `phi`.
 fn to_square(x: f64, y: f64, phi: f64, lo: f64, hi: f64) -> f64 {
     let (c, s) = (phi.cos(), phi.sin());
-    let tx = if c > 1e-12 { (hi - x) / c } else if c < -1e-12 { (lo - x) / c } else { f64::INFINITY };
-    let ty = if s > 1e-12 { (hi - y) / s } else if s < -1e-12 { (lo - y) / s } else { f64::INFINITY };
+    let tx = if c > 1e-12 {
+        (hi - x) / c
+    } else if c < -1e-12 {
+        (lo - x) / c
+    } else {
+        f64::INFINITY
+    };
+    let ty = if s > 1e-12 {
+        (hi - y) / s
+    } else if s < -1e-12 {
+        (lo - y) / s
+    } else {
+        f64::INFINITY
+    };
     tx.min(ty)
 }
 
 #[test]
 fn square_room_ranges_are_exact_for_every_beam() {
     let room = square_room();
-    for (x, y, yaw) in [(3.5, 3.5, 0.0), (3.5, 3.5, 0.3), (2.0, 4.7, -2.0), (0.9, 6.1, 1.0)] {
+    for (x, y, yaw) in [
+        (3.5, 3.5, 0.0),
+        (3.5, 3.5, 0.3),
+        (2.0, 4.7, -2.0),
+        (0.9, 6.1, 1.0),
+    ] {
         let scan = scan(&room, &se2(x, y, yaw), &exact(), &mut rng(0));
         assert_eq!(scan.ranges_m.len(), 360);
         for (i, r) in scan.ranges_m.iter().enumerate() {
@@ -56,13 +79,25 @@ fn square_room_ranges_are_exact_for_every_beam() {
             let want = to_square(x, y, phi, 0.5, 6.5);
             let got = f64::from(r.unwrap());
             // f32 ranges: a few micrometres of rounding; the model itself is exact.
-            assert!((got - want).abs() < 1e-5, "({x}, {y}, {yaw}) beam {i}: {got} vs {want}");
+            assert!(
+                (got - want).abs() < 1e-5,
+                "({x}, {y}, {yaw}) beam {i}: {got} vs {want}"
+            );
         }
     }
     // From the centre the four axis beams see 3 m and the diagonals 3·√2.
     let s = scan(&room, &se2(3.5, 3.5, 0.0), &exact(), &mut rng(0));
-    for (i, want) in [(0, 3.0), (90, 3.0), (180, 3.0), (45, 3.0 * 2f64.sqrt()), (315, 3.0 * 2f64.sqrt())] {
-        assert!((f64::from(s.ranges_m[i].unwrap()) - want).abs() < 1e-5, "beam {i}");
+    for (i, want) in [
+        (0, 3.0),
+        (90, 3.0),
+        (180, 3.0),
+        (45, 3.0 * 2f64.sqrt()),
+        (315, 3.0 * 2f64.sqrt()),
+    ] {
+        assert!(
+            (f64::from(s.ranges_m[i].unwrap()) - want).abs() < 1e-5,
+            "beam {i}"
+        );
     }
 }
 
@@ -96,13 +131,21 @@ fn a_beam_through_a_doorway_reaches_the_far_wall() {
     });
     let s = scan(&rooms, &se2(2.0, 3.0, 0.0), &exact(), &mut rng(0));
     let range = |deg: usize| f64::from(s.ranges_m[(180 + deg) % 360].unwrap());
-    assert!((range(0) - 8.5).abs() < 1e-5, "through the door: {}", range(0));
+    assert!(
+        (range(0) - 8.5).abs() < 1e-5,
+        "through the door: {}",
+        range(0)
+    );
     // 5° up meets x = 5 at y = 3.26, inside the door, and goes on to the far wall.
     let five = 5f64.to_radians();
     assert!((range(5) - 8.5 / five.cos()).abs() < 1e-4, "{}", range(5));
     // 15° up meets x = 5 at y = 3.80: the dividing wall.
     let fifteen = 15f64.to_radians();
-    assert!((range(15) - 3.0 / fifteen.cos()).abs() < 1e-5, "{}", range(15));
+    assert!(
+        (range(15) - 3.0 / fifteen.cos()).abs() < 1e-5,
+        "{}",
+        range(15)
+    );
 }
 
 #[test]
@@ -112,7 +155,10 @@ fn limits_give_no_hit() {
     let spec = exact();
     let s = scan(&corridor, &se2(1.0, 1.5, 0.0), &spec, &mut rng(0));
     assert_eq!(s.ranges_m[180], None, "28.5 m away, beyond 10 m");
-    assert!((f64::from(s.ranges_m[0].unwrap()) - 0.5).abs() < 1e-5, "behind");
+    assert!(
+        (f64::from(s.ranges_m[0].unwrap()) - 0.5).abs() < 1e-5,
+        "behind"
+    );
     // Too close: 0.08 m from the wall is under the 0.12 m minimum, but the truth is there.
     let s = scan(&corridor, &se2(0.58, 1.5, 0.0), &spec, &mut rng(0));
     assert_eq!(s.ranges_m[0], None);
@@ -178,8 +224,14 @@ fn range_noise_has_the_configured_spread() {
         dropout_prob: 0.0,
         ..LidarSpec::ydlidar_x4()
     };
-    assert!((spec.range_sigma_m(1.0) - 0.02).abs() < 1e-12, "the floor below 2 m");
-    assert!((spec.range_sigma_m(4.0) - 0.04).abs() < 1e-12, "1% above it");
+    assert!(
+        (spec.range_sigma_m(1.0) - 0.02).abs() < 1e-12,
+        "the floor below 2 m"
+    );
+    assert!(
+        (spec.range_sigma_m(4.0) - 0.04).abs() < 1e-12,
+        "1% above it"
+    );
     let mut rng = rng(3);
     let mut z = Vec::new();
     for k in 0..200 {
@@ -208,5 +260,7 @@ fn partial_fields_of_view_span_their_ends() {
     };
     assert!((spec.beam_angle_rad(0) + FRAC_PI_2).abs() < 1e-12);
     assert!((spec.beam_angle_rad(180) - FRAC_PI_2).abs() < 1e-12);
-    assert!((exact().beam_angle_rad(359) - (std::f64::consts::PI - 1f64.to_radians())).abs() < 1e-12);
+    assert!(
+        (exact().beam_angle_rad(359) - (std::f64::consts::PI - 1f64.to_radians())).abs() < 1e-12
+    );
 }

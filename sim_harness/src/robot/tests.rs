@@ -46,7 +46,9 @@ fn motion_follows_the_arc() {
     let mut pose = se2(2.0, 1.5, 0.0);
     let steps = 100;
     for _ in 0..steps {
-        pose = robot.step(&world, &pose, 0.3, 0.3, FRAC_PI_2 / 0.3 / f64::from(steps)).world_from_robot;
+        pose = robot
+            .step(&world, &pose, 0.3, 0.3, FRAC_PI_2 / 0.3 / f64::from(steps))
+            .world_from_robot;
     }
     assert!(close(&pose, 3.0, 2.5, FRAC_PI_2, 1e-9), "{pose}");
     // Backwards works too.
@@ -70,10 +72,16 @@ fn a_blocked_move_stops_the_robot_clear_of_the_wall() {
         }
         pose = m.world_from_robot;
     }
-    assert!(blocked_at.is_some_and(|k| k >= 45), "{blocked_at:?}: 2.35 m at 0.5 m/s");
+    assert!(
+        blocked_at.is_some_and(|k| k >= 45),
+        "{blocked_at:?}: 2.35 m at 0.5 m/s"
+    );
     // Stopped within a sub-step of the wall's face (x = 0.5) plus radius and margin.
     let x = pose.translation.x;
-    assert!(x >= 0.5 + 0.15 && x < 0.5 + 0.15 + 0.0065 + 0.0125 + 1e-9, "{x}");
+    assert!(
+        (0.5 + 0.15..0.5 + 0.15 + 0.0065 + 0.0125 + 1e-9).contains(&x),
+        "{x}"
+    );
     // Turning on the spot is always allowed; driving away works.
     let m = robot.step(&world, &pose, 0.0, 1.0, 1.0);
     assert!(!m.blocked && close(&m.world_from_robot, x, 3.0, PI + 1.0, 1e-12));
@@ -107,7 +115,10 @@ fn random_driving_never_enters_a_wall() {
         travelled += (m.world_from_robot.translation.vector - pose.translation.vector).norm();
         pose = m.world_from_robot;
     }
-    assert!(blocked > 20 && travelled > 100.0, "{blocked} blocked, {travelled} m");
+    assert!(
+        blocked > 20 && travelled > 100.0,
+        "{blocked} blocked, {travelled} m"
+    );
 }
 
 #[test]
@@ -130,7 +141,14 @@ fn odometry_without_noise_is_exact() {
 
 /// Runs `trials` odometries along the same true path of `steps` equal increments
 /// `se2(dx, 0, dth)`, and returns the final odometry poses.
-fn drive(noise: &OdometryNoise, dx: f64, dth: f64, steps: usize, trials: usize, seed: u64) -> Vec<(f64, f64, f64)> {
+fn drive(
+    noise: &OdometryNoise,
+    dx: f64,
+    dth: f64,
+    steps: usize,
+    trials: usize,
+    seed: u64,
+) -> Vec<(f64, f64, f64)> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     (0..trials)
         .map(|_| {
@@ -168,7 +186,10 @@ fn translation_noise_and_bias_match_the_model() {
         let se = (0.005 / n).sqrt();
         assert!((mean - 0.04).abs() < 4.0 * se, "{steps}: mean {mean}");
         assert!((var / 0.005 - 1.0).abs() < 0.12, "{steps}: var {var}");
-        assert!(end.iter().all(|p| p.1 == 0.0 && p.2 == 0.0), "no rotation noise configured");
+        assert!(
+            end.iter().all(|p| p.1 == 0.0 && p.2 == 0.0),
+            "no rotation noise configured"
+        );
     }
 }
 
@@ -198,7 +219,10 @@ fn heading_drift_per_metre_matches_the_model() {
     // 3 m straight: heading error mean 0.03 rad, variance 0.02² · 3 = 0.0012.
     let end = drive(&noise, 0.05, 0.0, 60, 3000, 13);
     let (mean, var, n) = mean_var(end.iter().map(|p| p.2));
-    assert!((mean - 0.03).abs() < 4.0 * (0.0012 / n).sqrt(), "mean {mean}");
+    assert!(
+        (mean - 0.03).abs() < 4.0 * (0.0012 / n).sqrt(),
+        "mean {mean}"
+    );
     assert!((var / 0.0012 - 1.0).abs() < 0.12, "var {var}");
     // The bias bends the path to the left: lateral error about bias · D² / 2 = 0.045 m.
     let (lateral, _, _) = mean_var(end.iter().map(|p| p.1));
@@ -215,5 +239,8 @@ fn typical_odometry_drifts_more_the_farther_it_goes() {
         end.iter().map(|p| (p.0 - tx).hypot(p.1 - ty)).sum::<f64>() / end.len() as f64
     };
     let (short, long) = (error_after(40), error_after(400));
-    assert!(short > 0.01 && long > 3.0 * short, "{short} m after 2 m, {long} m after 20 m");
+    assert!(
+        short > 0.01 && long > 3.0 * short,
+        "{short} m after 2 m, {long} m after 20 m"
+    );
 }

@@ -112,7 +112,11 @@ pub fn generate(spec: &WorldSpec) -> Result<World, WorldError> {
     let start = match layout.start {
         Some(s) => s,
         None => {
-            let biggest = layout.rooms.iter().max_by_key(|r| r.area()).unwrap_or(&inner);
+            let biggest = layout
+                .rooms
+                .iter()
+                .max_by_key(|r| r.area())
+                .unwrap_or(&inner);
             biggest.centre()
         }
     };
@@ -125,9 +129,12 @@ pub fn generate(spec: &WorldSpec) -> Result<World, WorldError> {
     }
     let geometry = GridGeometry::new(w as u32, h as u32, spec.res_m_per_cell, se2(0.0, 0.0, 0.0))
         .map_err(|e| WorldError::BadSpec(e.to_string()))?;
-    let grid =
-        OccupancyGrid::new(geometry, layout.cells).map_err(|e| WorldError::BadSpec(e.to_string()))?;
-    Ok(World::with_start_cell(grid, (start.0 as u32, start.1 as u32)))
+    let grid = OccupancyGrid::new(geometry, layout.cells)
+        .map_err(|e| WorldError::BadSpec(e.to_string()))?;
+    Ok(World::with_start_cell(
+        grid,
+        (start.0 as u32, start.1 as u32),
+    ))
 }
 
 /// The spec in cells, checked.
@@ -272,7 +279,11 @@ impl Layout {
     }
 
     fn all(&self, r: Rect, v: i8) -> bool {
-        (r.y0..r.y1).all(|y| self.cells[y * self.w + r.x0..y * self.w + r.x1].iter().all(|c| *c == v))
+        (r.y0..r.y1).all(|y| {
+            self.cells[y * self.w + r.x0..y * self.w + r.x1]
+                .iter()
+                .all(|c| *c == v)
+        })
     }
 
     fn metres(&self, cells: usize) -> f64 {
@@ -326,7 +337,12 @@ impl Layout {
             self.doors(w2, 1);
             self.corridor_walls.extend([w1, w2]);
             // Open the corridor's ends into what lies beyond the walls they meet.
-            self.open_end(vertical, s + p.wt, from.checked_sub(p.wt + 1), from.checked_sub(p.wt));
+            self.open_end(
+                vertical,
+                s + p.wt,
+                from.checked_sub(p.wt + 1),
+                from.checked_sub(p.wt),
+            );
             self.open_end(vertical, s + p.wt, Some(to + p.wt), Some(to));
             if self.start.is_none() {
                 self.start = Some(strip.centre());
@@ -343,7 +359,14 @@ impl Layout {
 
     /// Where a wall block `k` cells thick may cut `[lo, hi)`: both sides at least a room wide,
     /// away from the doors in the walls it would meet; near the middle when possible.
-    fn split_position(&mut self, r: Rect, vertical: bool, lo: usize, hi: usize, k: usize) -> Option<usize> {
+    fn split_position(
+        &mut self,
+        r: Rect,
+        vertical: bool,
+        lo: usize,
+        hi: usize,
+        k: usize,
+    ) -> Option<usize> {
         let p = self.p;
         let (first, last) = (lo + p.room_min, hi.checked_sub(p.room_min + k)?);
         if first > last {
@@ -358,7 +381,11 @@ impl Layout {
             };
             let across = (s.saturating_sub(p.margin), s + k + p.margin);
             // The rows (or columns) just outside the region, where the new walls end.
-            let (b_lo, b_hi) = if vertical { (r.y0 - 1, r.y1) } else { (r.x0 - 1, r.x1) };
+            let (b_lo, b_hi) = if vertical {
+                (r.y0 - 1, r.y1)
+            } else {
+                (r.x0 - 1, r.x1)
+            };
             if self.all(span_rect(vertical, (b_lo, b_lo + 1), across), WALL)
                 && self.all(span_rect(vertical, (b_hi, b_hi + 1), across), WALL)
             {
@@ -371,7 +398,8 @@ impl Layout {
     /// Cuts up to `n` doors into a wall, away from its ends and at least 2 m apart.
     fn doors(&mut self, wall: Wall, n: usize) {
         let p = self.p;
-        let (first, Some(last)) = (wall.from + p.margin, wall.to.checked_sub(p.margin + p.dw)) else {
+        let (first, Some(last)) = (wall.from + p.margin, wall.to.checked_sub(p.margin + p.dw))
+        else {
             return;
         };
         if first > last {
@@ -383,7 +411,10 @@ impl Layout {
                 let d = self.rng.random_range(first..=last);
                 if placed.iter().all(|&q| d.abs_diff(q) >= p.dw + p.door_sep) {
                     placed.push(d);
-                    self.fill(span_rect(wall.vertical, (d, d + p.dw), (wall.at, wall.at + p.wt)), FREE);
+                    self.fill(
+                        span_rect(wall.vertical, (d, d + p.dw), (wall.at, wall.at + p.wt)),
+                        FREE,
+                    );
                     break;
                 }
             }
@@ -395,11 +426,16 @@ impl Layout {
     fn room_doors(&mut self, wall: Wall) {
         let p = self.p;
         let cell = |s: &Self, along: usize, across: usize| {
-            let (x, y) = if wall.vertical { (across, along) } else { (along, across) };
+            let (x, y) = if wall.vertical {
+                (across, along)
+            } else {
+                (along, across)
+            };
             s.cells[y * s.w + x]
         };
-        let sides_free =
-            |s: &Self, q: usize| cell(s, q, wall.at - 1) == FREE && cell(s, q, wall.at + p.wt) == FREE;
+        let sides_free = |s: &Self, q: usize| {
+            cell(s, q, wall.at - 1) == FREE && cell(s, q, wall.at + p.wt) == FREE
+        };
         let mut q = wall.from;
         while q < wall.to {
             if !sides_free(self, q) {
@@ -414,7 +450,10 @@ impl Layout {
             let (first, last) = (r0 + p.margin, q.saturating_sub(p.margin + p.dw));
             if !has_door && first <= last && self.rng.random_bool(p.room_door_prob) {
                 let d = self.rng.random_range(first..=last);
-                self.fill(span_rect(wall.vertical, (d, d + p.dw), (wall.at, wall.at + p.wt)), FREE);
+                self.fill(
+                    span_rect(wall.vertical, (d, d + p.dw), (wall.at, wall.at + p.wt)),
+                    FREE,
+                );
             }
         }
     }
@@ -422,19 +461,31 @@ impl Layout {
     /// Opens a corridor's end (its free strip starts at `strip_at` across) through the wall
     /// it meets, which starts at `wall_at` along, if the cells just `beyond` that wall are free
     /// all along the opening (and are not past the outer wall).
-    fn open_end(&mut self, vertical: bool, strip_at: usize, beyond: Option<usize>, wall_at: Option<usize>) {
+    fn open_end(
+        &mut self,
+        vertical: bool,
+        strip_at: usize,
+        beyond: Option<usize>,
+        wall_at: Option<usize>,
+    ) {
         let p = self.p;
         let (Some(beyond), Some(wall_at)) = (beyond, wall_at) else {
             return;
         };
         let limit = if vertical { self.h } else { self.w };
-        let opening = (strip_at + p.margin, strip_at + p.cw.saturating_sub(p.margin));
+        let opening = (
+            strip_at + p.margin,
+            strip_at + p.cw.saturating_sub(p.margin),
+        );
         if beyond >= limit - p.wt || opening.1 <= opening.0 + p.margin {
             return;
         }
         let probe = (strip_at, strip_at + p.cw);
         if self.all(span_rect(vertical, (beyond, beyond + 1), probe), FREE) {
-            self.fill(span_rect(vertical, (wall_at, wall_at + p.wt), opening), FREE);
+            self.fill(
+                span_rect(vertical, (wall_at, wall_at + p.wt), opening),
+                FREE,
+            );
         }
     }
 
@@ -442,7 +493,8 @@ impl Layout {
     fn clutter(&mut self, room: Rect) {
         let p = self.p;
         let area_m2 = self.metres(1).powi(2) * room.area() as f64;
-        let n = (area_m2 * p.clutter_per_100_m2 / 100.0 + self.rng.random::<f64>()).floor() as usize;
+        let n =
+            (area_m2 * p.clutter_per_100_m2 / 100.0 + self.rng.random::<f64>()).floor() as usize;
         let c = p.clearance;
         for _ in 0..n {
             let round = self.rng.random_bool(0.4);
@@ -451,7 +503,10 @@ impl Layout {
                 let d = cells(self.rng.random_range(0.2..0.45));
                 (d, d)
             } else {
-                (cells(self.rng.random_range(0.3..1.2)), cells(self.rng.random_range(0.3..0.8)))
+                (
+                    cells(self.rng.random_range(0.3..1.2)),
+                    cells(self.rng.random_range(0.3..0.8)),
+                )
             };
             let (Some(x_last), Some(y_last)) =
                 (room.x1.checked_sub(bw + c), room.y1.checked_sub(bh + c))

@@ -246,7 +246,16 @@ fn clearance_cells(grid: &OccupancyGrid) -> Vec<u32> {
     }
     while let Some(i) = queue.pop_front() {
         let (c, r) = ((i % w) as i64, (i / w) as i64);
-        for (dc, dr) in [(-1, -1), (0, -1), (1, -1), (-1, 0), (1, 0), (-1, 1), (0, 1), (1, 1)] {
+        for (dc, dr) in [
+            (-1, -1),
+            (0, -1),
+            (1, -1),
+            (-1, 0),
+            (1, 0),
+            (-1, 1),
+            (0, 1),
+            (1, 1),
+        ] {
             let (nc, nr) = (c + dc, r + dr);
             if nc < 0 || nr < 0 || nc >= w as i64 || nr >= h as i64 {
                 continue;

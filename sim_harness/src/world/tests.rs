@@ -47,7 +47,10 @@ fn from_map_keeps_three_values_and_starts_in_the_largest_region() {
     assert!((world.reachable_area_m2() - 23.0).abs() < 1e-9);
     // The start is the room's most open cell, the centre of the middle row.
     let s = world.start_m();
-    assert!(world.is_free(s) && (2.0..9.0).contains(&s.x) && (1.0..5.0).contains(&s.y), "{s}");
+    assert!(
+        world.is_free(s) && (2.0..9.0).contains(&s.x) && (1.0..5.0).contains(&s.y),
+        "{s}"
+    );
     assert!(!world.is_free(Point2::new(-1.0, 0.0)));
     assert!(!world.is_free(Point2::new(12.5, 5.5)) && !world.is_wall(Point2::new(12.5, 5.5)));
     assert!(world.is_free(Point2::new(12.5, 4.5)));
@@ -93,7 +96,8 @@ fn disc_fits_only_clear_of_walls() {
 
 #[test]
 fn a_real_map_becomes_a_world() {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../fixtures/maps/freiburg_079_corrected.yaml");
+    let path =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../fixtures/maps/freiburg_079_corrected.yaml");
     let map = agent::mapfile::load_map(&path, &Default::default()).unwrap();
     let world = World::from_map(map.grid).unwrap();
     assert!(world.is_free(world.start_m()));

@@ -10,9 +10,17 @@ fn free_cells(w: &World) -> usize {
 /// world values appears.
 fn assert_connected(world: &World, what: &str) {
     assert!(world.is_free(world.start_m()), "{what}: start not free");
-    assert_eq!(world.reachable_cells(), free_cells(world), "{what}: unreachable free cells");
+    assert_eq!(
+        world.reachable_cells(),
+        free_cells(world),
+        "{what}: unreachable free cells"
+    );
     assert!(
-        world.grid().cells().iter().all(|v| [FREE, WALL, OUTSIDE].contains(v)),
+        world
+            .grid()
+            .cells()
+            .iter()
+            .all(|v| [FREE, WALL, OUTSIDE].contains(v)),
         "{what}"
     );
 }
@@ -27,7 +35,12 @@ fn assert_walls_thick(world: &World, t: usize, what: &str) {
     let run = |x: usize, y: usize, dx: i64, dy: i64| {
         let mut n = 0;
         let (mut i, mut j) = (x as i64 + dx, y as i64 + dy);
-        while i >= 0 && j >= 0 && (i as usize) < w && (j as usize) < h && wall(i as usize, j as usize) {
+        while i >= 0
+            && j >= 0
+            && (i as usize) < w
+            && (j as usize) < h
+            && wall(i as usize, j as usize)
+        {
             n += 1;
             i += dx;
             j += dy;
@@ -41,13 +54,22 @@ fn assert_walls_thick(world: &World, t: usize, what: &str) {
             }
             let across_x = 1 + run(x, y, 1, 0) + run(x, y, -1, 0);
             let across_y = 1 + run(x, y, 0, 1) + run(x, y, 0, -1);
-            assert!(across_x >= t || across_y >= t, "{what}: thin wall at ({x}, {y})");
+            assert!(
+                across_x >= t || across_y >= t,
+                "{what}: thin wall at ({x}, {y})"
+            );
         }
     }
     for y in 0..h - 1 {
         for x in 0..w - 1 {
-            let (a, b, cc, d) = (wall(x, y), wall(x + 1, y), wall(x, y + 1), wall(x + 1, y + 1));
-            assert!(!(a && d && !b && !cc) && !(b && cc && !a && !d), "{what}: corner leak at ({x}, {y})");
+            let (a, b, cc, d) = (
+                wall(x, y),
+                wall(x + 1, y),
+                wall(x, y + 1),
+                wall(x + 1, y + 1),
+            );
+            let diagonal_only = (a && d && !b && !cc) || (b && cc && !a && !d);
+            assert!(!diagonal_only, "{what}: corner leak at ({x}, {y})");
         }
     }
 }
@@ -109,7 +131,10 @@ fn worlds_of_every_size_are_connected_with_thick_walls_and_loops() {
             assert_walls_thick(&world, 3, &what);
             // Larger than clutter (at most 1.2 m) and at least the 2 m between two doors.
             assert!(largest_island_m(&world) >= 2.0, "{what}: no loop");
-            assert!(world.disc_is_free(world.start_m(), 0.5), "{what}: start is cramped");
+            assert!(
+                world.disc_is_free(world.start_m(), 0.5),
+                "{what}: start is cramped"
+            );
         }
     }
 }
@@ -170,7 +195,8 @@ fn thin_walls_still_hold() {
 
 #[test]
 fn bad_specs_are_refused() {
-    let cases: [(&str, fn(&mut WorldSpec)); 5] = [
+    type Edit = fn(&mut WorldSpec);
+    let cases: [(&str, Edit); 5] = [
         ("too small", |s| s.width_m = 2.0),
         ("zero resolution", |s| s.res_m_per_cell = 0.0),
         ("huge", |s| s.height_m = 1000.0),
@@ -180,6 +206,9 @@ fn bad_specs_are_refused() {
     for (what, break_it) in cases {
         let mut spec = WorldSpec::office(0);
         break_it(&mut spec);
-        assert!(matches!(generate(&spec), Err(WorldError::BadSpec(_))), "{what}");
+        assert!(
+            matches!(generate(&spec), Err(WorldError::BadSpec(_))),
+            "{what}"
+        );
     }
 }
