@@ -1,0 +1,505 @@
+//! Scan-to-map matching: the pose near the odometry's prediction that best explains a scan.
+//!
+//! Odometry drifts without bound; matching each scan against the robot's own map before
+//! inserting it keeps the drift to what builds up while exploring new ground (there is no loop
+//! closure here: that is the merge engine's job across robots).
+//!
+//! **Field.** Only the part of the map the scan can reach under the search window is read:
+//! the bounding box of the predicted hit points, grown by the window's translation, by the
+//! farthest point's swing under the window's rotation, and by the field's reach. Every cell
+//! there more likely occupied than free splats a Gaussian `exp(-d²/2σ²)` (exact Euclidean
+//! distance between cell centres, kept by maximum) out to `3σ`: a likelihood field, 1 on walls,
+//! 0 far from them and on unknown cells.
+//!
+//! **Search.** The score of a pose is the mean field value under the scan's hit points (a
+//! subsample, at most one point per cell and at most [`MatchOptions::max_points`]). Coarse: every
+//! rotation on a grid of [`MatchOptions::coarse_step_rad`] across the angular window, and for
+//! each every whole-cell translation across the linear window, the points read at their nearest
+//! cell (a rotation costs one transform of the points; a translation only integer offsets).
+//! Fine: the best few coarse poses are refined by pattern search on the bilinearly interpolated
+//! field, halving the steps down to 1/16 cell and a matching angle, inside the window. The best
+//! refined pose wins; ties keep the earlier candidate, so the result is deterministic.
+//!
+//! **Refusal.** The prediction is kept (and the reason given) when the scan has fewer than
+//! [`MatchOptions::min_hits`] usable hits, when the window holds fewer than
+//! [`MatchOptions::min_map_walls`] wall cells (a young map, or one that has not seen this place),
+//! or when the best score is below [`MatchOptions::min_score`].
+
+use super::LocalMap;
+use super::MappingError;
+use crate::lidar::Scan;
+use engine::geometry::{Se2, wrap_angle};
+use nalgebra::{Point2, Vector2};
+
+/// Search window, field shape and acceptance thresholds.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MatchOptions {
+    /// Translations searched: `±window_m` along x and y around the prediction.
+    pub window_m: f64,
+    /// Rotations searched: `±window_rad` around the predicted heading.
+    pub window_rad: f64,
+    /// Angular step of the coarse search.
+    pub coarse_step_rad: f64,
+    /// Fall-off of the likelihood field away from a wall (Gaussian sigma).
+    pub sigma_m: f64,
+    /// Hit points scored at most (an even subsample of the one-per-cell points).
+    pub max_points: usize,
+    /// Fewer usable hits than this: keep the prediction.
+    pub min_hits: usize,
+    /// Fewer wall cells than this in the searched part of the map: keep the prediction.
+    pub min_map_walls: usize,
+    /// A best mean field value below this (0..=1): keep the prediction.
+    pub min_score: f64,
+    /// Coarse poses refined.
+    pub candidates: usize,
+    /// Cost of moving away from the prediction, per square metre, subtracted from the score.
+    pub translation_weight_per_m2: f64,
+    /// Cost of turning away from the prediction, per square radian.
+    pub rotation_weight_per_rad2: f64,
+}
+
+impl Default for MatchOptions {
+    /// ±0.25 m and ±5° in 1° coarse steps; σ = 7.5 cm (1.5 cells of 5 cm); up to 200 points;
+    /// at least 30 hits, 50 wall cells and a mean score of 0.35; three candidates refined; a
+    /// prior of 0.5 per m² and per rad²: a tie-breaker towards odometry along a corridor with
+    /// no cue, too weak to pull a well-constrained match (about 1 mm at 20 cm off).
+    fn default() -> Self {
+        Self {
+            window_m: 0.25,
+            window_rad: 5f64.to_radians(),
+            coarse_step_rad: 1f64.to_radians(),
+            sigma_m: 0.075,
+            max_points: 200,
+            min_hits: 30,
+            min_map_walls: 50,
+            min_score: 0.35,
+            candidates: 3,
+            translation_weight_per_m2: 0.5,
+            rotation_weight_per_rad2: 0.5,
+        }
+    }
+}
+
+/// Whether a match was used.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MatchVerdict {
+    /// The matched pose replaces the prediction.
+    Accepted,
+    /// Too few usable hits in the scan.
+    TooFewHits,
+    /// Too few walls in the searched part of the map.
+    MapTooYoung,
+    /// Nothing in the window explains the scan well enough.
+    ScoreTooLow,
+    /// The prediction itself is not finite.
+    BadPrediction,
+}
+
+/// What a match found.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MatchResult {
+    /// The pose to use: the match when accepted, else the prediction.
+    pub map_from_sensor: Se2,
+    /// Mean field value of the best pose found (0 when not searched).
+    pub score: f64,
+    /// Mean field value at the prediction (0 when not searched).
+    pub predicted_score: f64,
+    /// Whether the match was used, and if not why.
+    pub verdict: MatchVerdict,
+}
+
+/// Matches scans against a [`LocalMap`]; holds only its options (no state between scans).
+#[derive(Clone, Debug)]
+pub struct ScanMatcher {
+    options: MatchOptions,
+}
+
+/// The likelihood field over a window of the map, in cells relative to the window's corner.
+struct Field {
+    col0: i64,
+    row0: i64,
+    width: usize,
+    height: usize,
+    values: Vec<f32>,
+}
+
+impl Field {
+    #[inline]
+    fn nearest(&self, x: f64, y: f64) -> f32 {
+        let (c, r) = (x.floor(), y.floor());
+        if c < 0.0 || r < 0.0 || c >= self.width as f64 || r >= self.height as f64 {
+            return 0.0;
+        }
+        self.values
+            .get(r as usize * self.width + c as usize)
+            .copied()
+            .unwrap_or(0.0)
+    }
+
+    #[inline]
+    fn at(&self, c: i64, r: i64) -> f64 {
+        if c < 0 || r < 0 || c >= self.width as i64 || r >= self.height as i64 {
+            return 0.0;
+        }
+        self.values
+            .get(r as usize * self.width + c as usize)
+            .map_or(0.0, |v| f64::from(*v))
+    }
+
+    /// Bilinear between cell centres.
+    fn interpolate(&self, x: f64, y: f64) -> f64 {
+        let (x, y) = (x - 0.5, y - 0.5);
+        let (x0, y0) = (x.floor(), y.floor());
+        let (fx, fy) = (x - x0, y - y0);
+        let (c, r) = (x0 as i64, y0 as i64);
+        (1.0 - fy) * ((1.0 - fx) * self.at(c, r) + fx * self.at(c + 1, r))
+            + fy * ((1.0 - fx) * self.at(c, r + 1) + fx * self.at(c + 1, r + 1))
+    }
+}
+
+/// A pose in the search: sensor position in field cells and heading.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Pose {
+    x: f64,
+    y: f64,
+    yaw: f64,
+}
+
+impl ScanMatcher {
+    /// A matcher; fails on options that make no sense.
+    pub fn new(options: MatchOptions) -> Result<Self, MappingError> {
+        let o = &options;
+        let ok = o.window_m.is_finite()
+            && o.window_m >= 0.0
+            && o.window_m <= 5.0
+            && o.window_rad.is_finite()
+            && (0.0..=std::f64::consts::PI).contains(&o.window_rad)
+            && o.coarse_step_rad.is_finite()
+            && o.coarse_step_rad >= 1e-3
+            && o.sigma_m.is_finite()
+            && o.sigma_m > 0.0
+            && o.sigma_m <= 1.0
+            && o.max_points > 0
+            && o.min_score.is_finite()
+            && o.candidates > 0
+            && o.translation_weight_per_m2.is_finite()
+            && o.translation_weight_per_m2 >= 0.0
+            && o.rotation_weight_per_rad2.is_finite()
+            && o.rotation_weight_per_rad2 >= 0.0;
+        if !ok {
+            return Err(MappingError::BadOption(format!("bad match options: {o:?}")));
+        }
+        Ok(Self { options })
+    }
+
+    /// The options it was built with.
+    pub fn options(&self) -> &MatchOptions {
+        &self.options
+    }
+
+    /// The pose of the sensor that best explains `scan` on `map`, searched around
+    /// `predicted_map_from_sensor`; the prediction itself when the match is refused.
+    pub fn match_scan(
+        &self,
+        map: &LocalMap,
+        predicted_map_from_sensor: &Se2,
+        scan: &Scan,
+    ) -> MatchResult {
+        let o = &self.options;
+        let keep = |verdict, score, predicted_score| MatchResult {
+            map_from_sensor: *predicted_map_from_sensor,
+            score,
+            predicted_score,
+            verdict,
+        };
+        let res = map.res_m_per_cell();
+        let t = predicted_map_from_sensor.translation.vector;
+        let yaw0 = predicted_map_from_sensor.rotation.angle();
+        let limit = super::local_map::MAX_ABS_SENSOR_CELLS;
+        let sane = |v: f64| v.is_finite() && (v / res).abs() <= limit;
+        if !(sane(t.x) && sane(t.y) && yaw0.is_finite()) {
+            return keep(MatchVerdict::BadPrediction, 0.0, 0.0);
+        }
+        let points = scan_points(scan, res, map.options().max_range_m, o.max_points);
+        if points.len() < o.min_hits.max(1) {
+            return keep(MatchVerdict::TooFewHits, 0.0, 0.0);
+        }
+        let (field, walls) = self.field(map, &points, t, yaw0);
+        if walls < o.min_map_walls.max(1) {
+            return keep(MatchVerdict::MapTooYoung, 0.0, 0.0);
+        }
+        let start = Pose {
+            x: t.x / res - field.col0 as f64,
+            y: t.y / res - field.row0 as f64,
+            yaw: yaw0,
+        };
+        let predicted_score = score(&field, &points, start);
+        let window_cells = o.window_m / res;
+        let prior = Prior {
+            start,
+            res,
+            per_m2: o.translation_weight_per_m2,
+            per_rad2: o.rotation_weight_per_rad2,
+        };
+        let mut best = (start, predicted_score);
+        for candidate in self.coarse(&field, &points, &prior, window_cells) {
+            let refined = self.refine(&field, &points, candidate, &prior, window_cells);
+            if refined.1 > best.1 {
+                best = refined;
+            }
+        }
+        let pose = best.0;
+        let best_score = score(&field, &points, pose);
+        if best_score < o.min_score {
+            return keep(MatchVerdict::ScoreTooLow, best_score, predicted_score);
+        }
+        let map_from_sensor = Se2::new(
+            Vector2::new(
+                (pose.x + field.col0 as f64) * res,
+                (pose.y + field.row0 as f64) * res,
+            ),
+            wrap_angle(pose.yaw),
+        );
+        MatchResult {
+            map_from_sensor,
+            score: best_score,
+            predicted_score,
+            verdict: MatchVerdict::Accepted,
+        }
+    }
+
+    /// The likelihood field over the part of `map` the search can reach, and how many wall
+    /// cells it holds.
+    fn field(
+        &self,
+        map: &LocalMap,
+        points: &[Vector2<f64>],
+        t: Vector2<f64>,
+        yaw: f64,
+    ) -> (Field, usize) {
+        let o = &self.options;
+        let res = map.res_m_per_cell();
+        let sigma = o.sigma_m / res;
+        let reach = (3.0 * sigma).ceil() as i64;
+        let centre = Vector2::new(t.x / res, t.y / res);
+        let rot = nalgebra::Rotation2::new(yaw);
+        let (mut lo, mut hi) = (centre, centre);
+        let mut far: f64 = 0.0;
+        for p in points {
+            let q = centre + rot * p;
+            lo = lo.inf(&q);
+            hi = hi.sup(&q);
+            far = far.max(p.norm());
+        }
+        let margin = o.window_m / res
+            + far * o.window_rad.min(std::f64::consts::FRAC_PI_2).sin()
+            + reach as f64
+            + 2.0;
+        let col0 = (lo.x - margin).floor() as i64;
+        let row0 = (lo.y - margin).floor() as i64;
+        // Points lie within max_range of the sensor, so the window is bounded by the options.
+        let width = ((hi.x + margin).ceil() as i64 - col0).max(1) as usize;
+        let height = ((hi.y + margin).ceil() as i64 - row0).max(1) as usize;
+        let walls_mask = map.read_window(col0, row0, width, height, false, |l| l > 0);
+        let mut values = vec![0f32; width * height];
+        let kernel: Vec<(i64, i64, f32)> = (-reach..=reach)
+            .flat_map(|dr| (-reach..=reach).map(move |dc| (dc, dr)))
+            .filter_map(|(dc, dr)| {
+                let d2 = (dc * dc + dr * dr) as f64;
+                (d2 <= (reach * reach) as f64)
+                    .then(|| (dc, dr, (-d2 / (2.0 * sigma * sigma)).exp() as f32))
+            })
+            .collect();
+        let mut walls = 0;
+        for (i, _) in walls_mask.iter().enumerate().filter(|(_, w)| **w) {
+            walls += 1;
+            let (c, r) = ((i % width) as i64, (i / width) as i64);
+            for &(dc, dr, k) in &kernel {
+                let (cc, rr) = (c + dc, r + dr);
+                if cc < 0 || rr < 0 || cc >= width as i64 || rr >= height as i64 {
+                    continue;
+                }
+                if let Some(v) = values.get_mut(rr as usize * width + cc as usize) {
+                    *v = v.max(k);
+                }
+            }
+        }
+        let field = Field {
+            col0,
+            row0,
+            width,
+            height,
+            values,
+        };
+        (field, walls)
+    }
+
+    /// The best whole-cell pose per coarse rotation, best `candidates` of them first.
+    fn coarse(
+        &self,
+        field: &Field,
+        points: &[Vector2<f64>],
+        prior: &Prior,
+        window_cells: f64,
+    ) -> Vec<Pose> {
+        let o = &self.options;
+        let start = prior.start;
+        let steps = (o.window_rad / o.coarse_step_rad).ceil() as i64;
+        let span = window_cells.floor() as i64;
+        let mut per_angle: Vec<(Pose, f64)> = Vec::new();
+        let mut rotated = Vec::with_capacity(points.len());
+        for k in -steps..=steps {
+            let yaw = start.yaw + (k as f64 * o.coarse_step_rad).clamp(-o.window_rad, o.window_rad);
+            let rot = nalgebra::Rotation2::new(yaw);
+            rotated.clear();
+            rotated.extend(
+                points
+                    .iter()
+                    .map(|p| rot * p + Vector2::new(start.x, start.y)),
+            );
+            let mut best: Option<(Pose, f64)> = None;
+            for dy in -span..=span {
+                for dx in -span..=span {
+                    let (ox, oy) = (dx as f64, dy as f64);
+                    let sum: f32 = rotated
+                        .iter()
+                        .map(|q| field.nearest(q.x + ox, q.y + oy))
+                        .sum();
+                    let pose = Pose {
+                        x: start.x + ox,
+                        y: start.y + oy,
+                        yaw,
+                    };
+                    let s = f64::from(sum) / points.len() as f64 - prior.cost(pose);
+                    if best.is_none_or(|(_, b)| s > b) {
+                        best = Some((pose, s));
+                    }
+                }
+            }
+            per_angle.extend(best);
+        }
+        // Stable: equal scores keep the lower angle first.
+        per_angle.sort_by(|a, b| b.1.total_cmp(&a.1));
+        per_angle
+            .into_iter()
+            .take(o.candidates)
+            .map(|(p, _)| p)
+            .collect()
+    }
+
+    /// Pattern search from `from` on the interpolated field, kept inside the window.
+    fn refine(
+        &self,
+        field: &Field,
+        points: &[Vector2<f64>],
+        from: Pose,
+        prior: &Prior,
+        window_cells: f64,
+    ) -> (Pose, f64) {
+        let o = &self.options;
+        let start = prior.start;
+        let inside = |p: &Pose| {
+            (p.x - start.x).abs() <= window_cells
+                && (p.y - start.y).abs() <= window_cells
+                && wrap_angle(p.yaw - start.yaw).abs() <= o.window_rad
+        };
+        let mut pose = from;
+        let mut best = score(field, points, pose) - prior.cost(pose);
+        // Half a cell, and the rotation that moves a point at 5 m (100 cells) by half a cell.
+        let (mut step_xy, mut step_yaw) = (0.5, 0.5 / 100.0);
+        for _ in 0..200 {
+            if step_xy < 1.0 / 16.0 {
+                break;
+            }
+            let tries = [
+                Pose {
+                    x: pose.x + step_xy,
+                    ..pose
+                },
+                Pose {
+                    x: pose.x - step_xy,
+                    ..pose
+                },
+                Pose {
+                    y: pose.y + step_xy,
+                    ..pose
+                },
+                Pose {
+                    y: pose.y - step_xy,
+                    ..pose
+                },
+                Pose {
+                    yaw: pose.yaw + step_yaw,
+                    ..pose
+                },
+                Pose {
+                    yaw: pose.yaw - step_yaw,
+                    ..pose
+                },
+            ];
+            let mut moved = false;
+            for p in tries.iter().filter(|p| inside(p)) {
+                let s = score(field, points, *p) - prior.cost(*p);
+                if s > best {
+                    (pose, best, moved) = (*p, s, true);
+                }
+            }
+            if !moved {
+                step_xy *= 0.5;
+                step_yaw *= 0.5;
+            }
+        }
+        (pose, best)
+    }
+}
+
+/// The cost of a pose's distance from the prediction.
+struct Prior {
+    start: Pose,
+    res: f64,
+    per_m2: f64,
+    per_rad2: f64,
+}
+
+impl Prior {
+    fn cost(&self, p: Pose) -> f64 {
+        let d2 =
+            ((p.x - self.start.x).powi(2) + (p.y - self.start.y).powi(2)) * self.res * self.res;
+        self.per_m2 * d2 + self.per_rad2 * wrap_angle(p.yaw - self.start.yaw).powi(2)
+    }
+}
+
+/// Mean interpolated field value under the points at `pose`.
+fn score(field: &Field, points: &[Vector2<f64>], pose: Pose) -> f64 {
+    let rot = nalgebra::Rotation2::new(pose.yaw);
+    let sum: f64 = points
+        .iter()
+        .map(|p| {
+            let q = Point2::new(pose.x, pose.y) + rot * p;
+            field.interpolate(q.x, q.y)
+        })
+        .sum();
+    sum / points.len().max(1) as f64
+}
+
+/// The scan's usable hits in the sensor frame, in cells: finite, within range, at most one per
+/// cell (consecutive duplicates dropped), then evenly thinned to `max_points`.
+fn scan_points(scan: &Scan, res: f64, max_range_m: f64, max_points: usize) -> Vec<Vector2<f64>> {
+    let mut points: Vec<Vector2<f64>> = Vec::new();
+    for (a, r) in scan.hits() {
+        if !(a.is_finite() && r.is_finite() && r >= 0.0 && r <= max_range_m) {
+            continue;
+        }
+        let p = Vector2::new(r * a.cos(), r * a.sin()) / res;
+        if points.last().is_none_or(|q| (q - p).norm() >= 1.0) {
+            points.push(p);
+        }
+    }
+    if points.len() > max_points {
+        let n = points.len();
+        points = (0..max_points)
+            .filter_map(|i| points.get(i * n / max_points).copied())
+            .collect();
+    }
+    points
+}
