@@ -1,16 +1,22 @@
 //! `swarm-sim`: simulated swarms and real-log replay on one machine.
 
-use anyhow::Result;
-use clap::{Parser, Subcommand};
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+use sim_harness::report::{Report, write_outputs};
+use sim_harness::scenario::{MeshKind, Partition, Scenario, StartMode};
+use sim_harness::sweep;
+use sim_harness::world::{World, WorldSpec, generate};
 use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
+use std::time::Duration;
 
 #[derive(Parser)]
 #[command(
     name = "swarm-sim",
     version,
-    about = "Run a simulated swarm of agents in one process."
+    about = "Run a simulated swarm of agents in one process and measure it against ground truth."
 )]
 struct Cli {
     #[command(subcommand)]
@@ -19,6 +25,47 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Run a swarm: robots explore a world, their agents merge each other's maps.
+    Run(RunArgs),
+    /// The README's scenario: 4 robots explore a generated office for 240 s.
+    Demo {
+        /// Where the report, maps and charts go.
+        #[arg(long, default_value = "sim-out/demo")]
+        out: PathBuf,
+        /// Seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
+    /// The paper's time analysis: a 10 m x 10 m room mapped by 1 to 4 robots, several seeds.
+    Sweep {
+        /// Where the table, the plot and each run's report go.
+        #[arg(long, default_value = "sim-out/sweep")]
+        out: PathBuf,
+        /// Seeds per robot count.
+        #[arg(long, default_value_t = 5)]
+        seeds: u64,
+        /// Largest robot count.
+        #[arg(long, default_value_t = 4)]
+        max_robots: usize,
+        /// Longest a run may take (simulated seconds).
+        #[arg(long, default_value_t = 600.0)]
+        seconds: f64,
+    },
+    /// The speed target: 8 robots on a 50 m x 50 m world; prints the real-time factor.
+    Bench {
+        /// Robots.
+        #[arg(long, default_value_t = 8)]
+        robots: usize,
+        /// World side, metres.
+        #[arg(long, default_value_t = 50.0)]
+        side: f64,
+        /// Simulated seconds.
+        #[arg(long, default_value_t = 60.0)]
+        seconds: f64,
+        /// Seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
     /// Summarise a CARMEN laser log (plain or .gz): scans, beams, duration, path.
     LogInfo {
         /// The log file.
@@ -26,9 +73,63 @@ enum Command {
     },
 }
 
+#[derive(Clone, Copy, ValueEnum)]
+enum MeshArg {
+    /// In-memory mesh in simulated time.
+    Memory,
+    /// Real Zenoh sessions on loopback.
+    Zenoh,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum StartArg {
+    /// Side by side near the world's start.
+    Together,
+    /// At random free places.
+    Scattered,
+}
+
+#[derive(Args)]
+struct RunArgs {
+    /// Robots (each with its own agent).
+    #[arg(long, default_value_t = 4)]
+    robots: usize,
+    /// `office` (generated 30 m x 20 m), `room` (10 m x 10 m), `floor` (50 m x 50 m), or a
+    /// map_server `.yaml` used as the world.
+    #[arg(long, default_value = "office")]
+    world: String,
+    /// Simulated seconds.
+    #[arg(long, default_value_t = 240.0)]
+    seconds: f64,
+    /// Seed of the world and of everything random.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// The mesh between the agents.
+    #[arg(long, value_enum, default_value = "memory")]
+    mesh: MeshArg,
+    /// How the robots start.
+    #[arg(long, value_enum, default_value = "together")]
+    start: StartArg,
+    /// One-way latency of the memory mesh, milliseconds.
+    #[arg(long, default_value_t = 5)]
+    latency_ms: u64,
+    /// Share of messages the memory mesh loses (0..1).
+    #[arg(long, default_value_t = 0.0)]
+    loss: f64,
+    /// Partition the swarm in two halves from A to B seconds (memory mesh), e.g. `30:60`.
+    #[arg(long, value_name = "A:B")]
+    partition: Option<String>,
+    /// Trust odometry: no scan matching.
+    #[arg(long)]
+    no_scan_matching: bool,
+    /// Where the report, maps and charts go.
+    #[arg(long, default_value = "sim-out/run")]
+    out: PathBuf,
+}
+
 fn main() -> ExitCode {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
     tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
@@ -44,28 +145,221 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
-        Command::LogInfo { log } => {
-            let scans = sim_harness::carmen::read_log(&log)?;
-            let mut out = std::io::stdout().lock();
-            writeln!(out, "log:      {}", log.display())?;
-            writeln!(out, "scans:    {}", scans.len())?;
-            let (Some(first), Some(last)) = (scans.first(), scans.last()) else {
-                return Ok(());
-            };
-            let beams: std::collections::BTreeSet<usize> =
-                scans.iter().map(|s| s.ranges_m.len()).collect();
-            writeln!(out, "beams:    {beams:?}")?;
-            writeln!(out, "duration: {:.1} s", last.stamp_s - first.stamp_s)?;
-            let path_m: f64 = scans
-                .windows(2)
-                .map(|w| {
-                    (w[1].world_from_laser.translation.vector
-                        - w[0].world_from_laser.translation.vector)
-                        .norm()
-                })
-                .sum();
-            writeln!(out, "path:     {path_m:.1} m")?;
+        Command::Run(args) => {
+            let (world, name) = load_world(&args.world, args.seed)?;
+            let scenario = scenario_of(&args)?;
+            simulate(&world, &name, &scenario, &args.out)?;
         }
+        Command::Demo { out, seed } => {
+            let world = generate(&WorldSpec::office(seed)).context("generating the office")?;
+            simulate(&world, "office", &Scenario::demo(seed), &out)?;
+        }
+        Command::Sweep {
+            out,
+            seeds,
+            max_robots,
+            seconds,
+        } => {
+            if seeds == 0 || max_robots == 0 {
+                bail!("--seeds and --max-robots must be at least 1");
+            }
+            let bar = bar(seeds * max_robots as u64, "runs");
+            let table = sweep::run(&out, 1..=max_robots, seeds, seconds, &mut |done| {
+                bar.set_position(done as u64);
+            })?;
+            bar.finish_and_clear();
+            let mut stdout = std::io::stdout().lock();
+            write!(stdout, "{}", table.markdown())?;
+            writeln!(stdout, "table, plot and reports in {}", out.display())?;
+        }
+        Command::Bench {
+            robots,
+            side,
+            seconds,
+            seed,
+        } => {
+            let world =
+                generate(&WorldSpec::new(side, side, seed)).context("generating the world")?;
+            let scenario = Scenario {
+                start: StartMode::Scattered,
+                ..Scenario::new(robots, seconds, seed)
+            };
+            let bar = bar(seconds.ceil() as u64, "simulated s");
+            let outcome = sim_harness::swarm::run(&world, &scenario, &mut |t| {
+                bar.set_position(t as u64);
+            })?;
+            bar.finish_and_clear();
+            let loops = outcome.steps as f64 / outcome.sim_s;
+            let mut stdout = std::io::stdout().lock();
+            writeln!(
+                stdout,
+                "world:            {side} m x {side} m, {robots} robots, seed {seed}"
+            )?;
+            writeln!(stdout, "simulated:        {:.1} s", outcome.sim_s)?;
+            writeln!(stdout, "wall clock:       {:.1} s", outcome.wall_s)?;
+            writeln!(
+                stdout,
+                "real-time factor: {:.2}x (target at least 5x)",
+                outcome.real_time_factor()
+            )?;
+            writeln!(
+                stdout,
+                "merge loop:       {loops:.1} Hz per agent (simulated time)"
+            )?;
+            for a in &outcome.agents {
+                writeln!(
+                    stdout,
+                    "  {}: {} estimates, last {:.0} ms; {} compositions, last {:.1} ms",
+                    a.robot,
+                    a.stats.estimates,
+                    a.stats.last_estimate.as_secs_f64() * 1e3,
+                    a.stats.compositions,
+                    a.stats.last_compose.as_secs_f64() * 1e3,
+                )?;
+            }
+        }
+        Command::LogInfo { log } => log_info(&log)?,
     }
+    Ok(())
+}
+
+fn bar(len: u64, unit: &str) -> ProgressBar {
+    let bar = ProgressBar::new(len);
+    let template =
+        format!("{{elapsed_precise}} [{{bar:40}}] {{pos}}/{{len}} {unit} ({{eta}} left)");
+    if let Ok(style) = ProgressStyle::with_template(&template) {
+        bar.set_style(style.progress_chars("=> "));
+    }
+    bar.enable_steady_tick(Duration::from_millis(250));
+    bar
+}
+
+fn load_world(spec: &str, seed: u64) -> Result<(World, String)> {
+    let generated = |s: WorldSpec| generate(&s).with_context(|| format!("generating `{spec}`"));
+    Ok(match spec {
+        "office" => (generated(WorldSpec::office(seed))?, "office".into()),
+        "room" => (
+            generated(WorldSpec::single_room(10.0, seed))?,
+            "room".into(),
+        ),
+        "floor" => (generated(WorldSpec::new(50.0, 50.0, seed))?, "floor".into()),
+        path => {
+            let loaded = agent::mapfile::load_map(path.as_ref(), &Default::default())
+                .with_context(|| format!("loading the world `{path}`"))?;
+            let world =
+                World::from_map(loaded.grid).with_context(|| format!("`{path}` as a world"))?;
+            (world, path.to_owned())
+        }
+    })
+}
+
+fn scenario_of(args: &RunArgs) -> Result<Scenario> {
+    if !(0.0..1.0).contains(&args.loss) {
+        bail!("--loss {} (give a share in [0, 1))", args.loss);
+    }
+    let mesh = match args.mesh {
+        MeshArg::Memory => MeshKind::Memory(agent::mesh::memory::Faults {
+            latency: Duration::from_millis(args.latency_ms),
+            drop_probability: args.loss,
+            ..Default::default()
+        }),
+        MeshArg::Zenoh => MeshKind::Zenoh,
+    };
+    let partition = args
+        .partition
+        .as_deref()
+        .map(|p| -> Result<Partition> {
+            let (a, b) = p
+                .split_once(':')
+                .context("--partition wants A:B, e.g. 30:60")?;
+            Ok(Partition {
+                from_s: a.trim().parse().context("--partition start")?,
+                until_s: b.trim().parse().context("--partition end")?,
+                split: args.robots / 2,
+            })
+        })
+        .transpose()?;
+    if partition.is_some() && matches!(mesh, MeshKind::Zenoh) {
+        bail!("--partition needs the memory mesh");
+    }
+    let scenario = Scenario {
+        start: match args.start {
+            StartArg::Together => StartMode::Together,
+            StartArg::Scattered => StartMode::Scattered,
+        },
+        mesh,
+        partition,
+        scan_matching: !args.no_scan_matching,
+        ..Scenario::new(args.robots, args.seconds, args.seed)
+    };
+    scenario.validate().map_err(anyhow::Error::msg)?;
+    Ok(scenario)
+}
+
+fn simulate(
+    world: &World,
+    name: &str,
+    scenario: &Scenario,
+    out: &std::path::Path,
+) -> Result<Report> {
+    let bar = bar(scenario.seconds.ceil() as u64, "simulated s");
+    let outcome = sim_harness::swarm::run(world, scenario, &mut |t| bar.set_position(t as u64))?;
+    bar.finish_and_clear();
+    let report = write_outputs(out, world, name, scenario, &outcome)?;
+    let mut stdout = std::io::stdout().lock();
+    writeln!(
+        stdout,
+        "{} robots, {name}, {:.0} s simulated in {:.1} s ({:.1}x real time)",
+        scenario.robots, report.sim_seconds, report.wall_seconds, report.real_time_factor
+    )?;
+    writeln!(
+        stdout,
+        "coverage {:.1}% (team {:.1}%), pairs merged {}/{}, false merges {}",
+        100.0 * report.coverage_final,
+        100.0 * report.team_coverage_final,
+        report.pairs_merged.0,
+        report.pairs_merged.1,
+        report.false_merges
+    )?;
+    for a in &report.agents {
+        let worst = a
+            .peers
+            .iter()
+            .filter_map(|p| Some((p.transform_error_m?, p.rotation_error_deg?)))
+            .fold((0.0f64, 0.0f64), |w, e| (w.0.max(e.0), w.1.max(e.1)));
+        writeln!(
+            stdout,
+            "  {}: coverage {:.1}%, accuracy {:.1}%, worst peer error {:.3} m / {:.2} deg, {:.0} B/s",
+            a.id,
+            100.0 * a.coverage_final,
+            100.0 * a.map_accuracy,
+            worst.0,
+            worst.1,
+            a.bytes_sent_per_s
+        )?;
+    }
+    writeln!(stdout, "report, maps and charts in {}", out.display())?;
+    Ok(report)
+}
+
+fn log_info(log: &std::path::Path) -> Result<()> {
+    let scans = sim_harness::carmen::read_log(log)?;
+    let mut out = std::io::stdout().lock();
+    writeln!(out, "log:      {}", log.display())?;
+    writeln!(out, "scans:    {}", scans.len())?;
+    let (Some(first), Some(last)) = (scans.first(), scans.last()) else {
+        return Ok(());
+    };
+    let beams: std::collections::BTreeSet<usize> = scans.iter().map(|s| s.ranges_m.len()).collect();
+    writeln!(out, "beams:    {beams:?}")?;
+    writeln!(out, "duration: {:.1} s", last.stamp_s - first.stamp_s)?;
+    let path_m: f64 = scans
+        .windows(2)
+        .map(|w| {
+            (w[1].world_from_laser.translation.vector - w[0].world_from_laser.translation.vector)
+                .norm()
+        })
+        .sum();
+    writeln!(out, "path:     {path_m:.1} m")?;
     Ok(())
 }

@@ -44,6 +44,9 @@ pub struct MatchOptions {
     pub sigma_m: f64,
     /// Hit points scored at most (an even subsample of the one-per-cell points).
     pub max_points: usize,
+    /// Hits farther than this are not scored: a lidar's range noise grows with the range
+    /// (1% for the X4), and far points pull the match more than they inform it.
+    pub max_range_m: f64,
     /// Fewer usable hits than this: keep the prediction.
     pub min_hits: usize,
     /// Fewer wall cells than this in the searched part of the map: keep the prediction.
@@ -59,8 +62,9 @@ pub struct MatchOptions {
 }
 
 impl Default for MatchOptions {
-    /// ±0.25 m and ±5° in 1° coarse steps; σ = 7.5 cm (1.5 cells of 5 cm); up to 200 points;
-    /// at least 30 hits, 50 wall cells and a mean score of 0.35; three candidates refined; a
+    /// ±0.25 m and ±5° in 1° coarse steps; σ = 7.5 cm (1.5 cells of 5 cm); up to 360 points
+    /// (a whole X4 scan: 200 left the demo's robots a few centimetres worse) within 12 m; at
+    /// least 30 hits, 50 wall cells and a mean score of 0.35; three candidates refined; a
     /// prior of 0.5 per m² and per rad²: a tie-breaker towards odometry along a corridor with
     /// no cue, too weak to pull a well-constrained match (about 1 mm at 20 cm off).
     fn default() -> Self {
@@ -69,7 +73,8 @@ impl Default for MatchOptions {
             window_rad: 5f64.to_radians(),
             coarse_step_rad: 1f64.to_radians(),
             sigma_m: 0.075,
-            max_points: 200,
+            max_points: 360,
+            max_range_m: 12.0,
             min_hits: 30,
             min_map_walls: 50,
             min_score: 0.35,
@@ -220,7 +225,12 @@ impl ScanMatcher {
         if !(sane(t.x) && sane(t.y) && yaw0.is_finite()) {
             return keep(MatchVerdict::BadPrediction, 0.0, 0.0);
         }
-        let points = scan_points(scan, res, map.options().max_range_m, o.max_points);
+        let points = scan_points(
+            scan,
+            res,
+            map.options().max_range_m.min(o.max_range_m),
+            o.max_points,
+        );
         if points.len() < o.min_hits.max(1) {
             return keep(MatchVerdict::TooFewHits, 0.0, 0.0);
         }

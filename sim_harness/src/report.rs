@@ -1,0 +1,469 @@
+//! What a run leaves behind: `report.json`, each agent's merged map (map_server PGM + YAML and
+//! a PNG with the robots it knows of), a picture of the world with the true trajectories, and
+//! charts of coverage and transform error over time.
+
+use crate::metrics;
+use crate::picture;
+use crate::plot::{self, Chart, Series};
+use crate::scenario::{MeshKind, Scenario, StartMode};
+use crate::swarm::Outcome;
+use crate::world::World;
+use agent::mapfile::{SaveOptions, save_map};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// Writing the outputs failed.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ReportError {
+    /// A file could not be written.
+    #[error("writing `{path}`: {message}")]
+    Write {
+        /// The file.
+        path: PathBuf,
+        /// What went wrong.
+        message: String,
+    },
+}
+
+fn write_err(path: &Path, e: impl std::fmt::Display) -> ReportError {
+    ReportError::Write {
+        path: path.to_owned(),
+        message: e.to_string(),
+    }
+}
+
+/// `report.json`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Report {
+    /// What ran.
+    pub scenario: ScenarioJson,
+    /// The world.
+    pub world: WorldJson,
+    /// Simulated seconds run (less than asked when a coverage target stopped the run).
+    pub sim_seconds: f64,
+    /// Wall-clock seconds taken.
+    pub wall_seconds: f64,
+    /// Simulated seconds per wall-clock second.
+    pub real_time_factor: f64,
+    /// Steps per simulated second: the rate of every agent's merge loop.
+    pub loop_hz: f64,
+    /// The smallest share (0..=1) of the world's reachable free space that an agent's merged
+    /// map covers at the end: every agent knows at least this much.
+    pub coverage_final: f64,
+    /// The share covered by all robots' own maps together, each in its true place.
+    pub team_coverage_final: f64,
+    /// Pairs (agent, peer) that at some sample placed the peer's map wrongly (beyond
+    /// `tolerance.false_m` or `tolerance.false_deg`), over all agents.
+    pub false_merges: usize,
+    /// Pairs (agent, peer) placed correctly at the end, and how many pairs there are.
+    pub pairs_merged: (usize, usize),
+    /// First sampled times at which coverage thresholds were reached, seconds.
+    pub time_to_coverage_s: TimesJson,
+    /// How placements were judged.
+    pub tolerance: ToleranceJson,
+    /// Per agent.
+    pub agents: Vec<AgentJson>,
+    /// The sampled metrics over time.
+    pub series: SeriesJson,
+}
+
+/// Metrics over time, one entry per sample.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SeriesJson {
+    /// Simulated time of each sample, seconds.
+    pub t_s: Vec<f64>,
+    /// Per sample, per agent: coverage by its merged map.
+    pub merged_coverage: Vec<Vec<f64>>,
+    /// Per sample: coverage by all robots' maps together.
+    pub team_coverage: Vec<f64>,
+    /// Per sample, per robot: its own pose error, metres.
+    pub pose_error_m: Vec<Vec<f64>>,
+}
+
+/// The scenario, as run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ScenarioJson {
+    /// Robots.
+    pub robots: usize,
+    /// The world's name (`office`, `room`, or a map file).
+    pub world: String,
+    /// Simulated seconds asked for.
+    pub seconds: f64,
+    /// Seed.
+    pub seed: u64,
+    /// `memory` or `zenoh`.
+    pub mesh: String,
+    /// `together` or `scattered`.
+    pub start: String,
+    /// Scan matching on.
+    pub scan_matching: bool,
+}
+
+/// The world.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct WorldJson {
+    /// Width, metres.
+    pub width_m: f64,
+    /// Height, metres.
+    pub height_m: f64,
+    /// Metres per cell.
+    pub resolution_m: f64,
+    /// Reachable free area, square metres.
+    pub free_area_m2: f64,
+}
+
+/// Times to coverage thresholds (`null`: not reached).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TimesJson {
+    /// The team's maps together cover 90%.
+    pub team_90: Option<f64>,
+    /// The team's maps together cover 95%.
+    pub team_95: Option<f64>,
+    /// Some agent's merged map covers 90%.
+    pub merged_90: Option<f64>,
+    /// Some agent's merged map covers 95%.
+    pub merged_95: Option<f64>,
+}
+
+/// The placement tolerance.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ToleranceJson {
+    /// Correct within this translation error, metres.
+    pub correct_m: f64,
+    /// Correct within this rotation error, degrees.
+    pub correct_deg: f64,
+    /// False beyond this translation error, metres.
+    pub false_m: f64,
+    /// False beyond this rotation error, degrees.
+    pub false_deg: f64,
+}
+
+/// One agent.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AgentJson {
+    /// Robot id.
+    pub id: String,
+    /// Share of the free space its merged map covers at the end.
+    pub coverage_final: f64,
+    /// Share its own robot's map covers.
+    pub local_coverage_final: f64,
+    /// Occupied/free agreement of its merged map with the world (0..=1).
+    pub map_accuracy: f64,
+    /// Share of its merged map's occupied cells that lie on a wall.
+    pub occupied_accuracy: f64,
+    /// Bytes it published per simulated second.
+    pub bytes_sent_per_s: f64,
+    /// Compositions of its merged map per simulated second (it recomposes only on change).
+    pub compose_hz: f64,
+    /// Estimates (merge-engine runs) it made.
+    pub estimates: u64,
+    /// Its robot drove this far.
+    pub distance_m: f64,
+    /// Its robot's own pose estimate against the truth at the end: metres.
+    pub pose_error_m: f64,
+    /// The same: degrees.
+    pub pose_error_deg: f64,
+    /// Its explorer found nothing left to explore.
+    pub explored: bool,
+    /// Its view of each peer.
+    pub peers: Vec<PeerJson>,
+}
+
+/// One agent's view of one peer.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PeerJson {
+    /// The peer's robot id.
+    pub id: String,
+    /// Placed at the end.
+    pub merged: bool,
+    /// Translation error of the final placement (where it puts the peer's start), metres.
+    pub transform_error_m: Option<f64>,
+    /// Rotation error of the final placement, degrees.
+    pub rotation_error_deg: Option<f64>,
+    /// Simulated time of the first correct placement, seconds.
+    pub first_merge_s: Option<f64>,
+    /// Whether a wrong placement was ever held.
+    pub false_merge: bool,
+}
+
+/// Summarises a run.
+pub fn report(world: &World, world_name: &str, scenario: &Scenario, outcome: &Outcome) -> Report {
+    let stride = 1;
+    let last = outcome.samples.last();
+    let sim_s = outcome.sim_s.max(f64::MIN_POSITIVE);
+    let tol = &outcome.tolerance;
+    let mut pairs_merged = (0, 0);
+    let agents: Vec<AgentJson> = outcome
+        .agents
+        .iter()
+        .enumerate()
+        .map(|(k, a)| {
+            let acc = a
+                .merged
+                .as_deref()
+                .map(|g| metrics::accuracy(world, g, &a.world_from_map, stride))
+                .unwrap_or_default();
+            let peers = a
+                .pairs
+                .iter()
+                .enumerate()
+                .filter(|(j, _)| *j != k)
+                .map(|(j, p)| {
+                    let err = p.last_error;
+                    pairs_merged.1 += 1;
+                    if err.is_some_and(|(m, d)| m <= tol.correct_m && d <= tol.correct_deg) {
+                        pairs_merged.0 += 1;
+                    }
+                    PeerJson {
+                        id: outcome.agents[j].robot.to_string(),
+                        merged: err.is_some(),
+                        transform_error_m: err.map(|e| e.0),
+                        rotation_error_deg: err.map(|e| e.1),
+                        first_merge_s: p.first_merge_s,
+                        false_merge: p.ever_false(),
+                    }
+                })
+                .collect();
+            AgentJson {
+                id: a.robot.to_string(),
+                coverage_final: last.map_or(0.0, |s| s.merged_coverage[k]),
+                local_coverage_final: last.map_or(0.0, |s| s.local_coverage[k]),
+                map_accuracy: acc.agreement(),
+                occupied_accuracy: acc.occupied_agreement(),
+                bytes_sent_per_s: a.bytes_sent as f64 / sim_s,
+                compose_hz: a.stats.compositions as f64 / sim_s,
+                estimates: a.stats.estimates,
+                distance_m: a.distance_m,
+                pose_error_m: a.pose_error.0,
+                pose_error_deg: a.pose_error.1,
+                explored: a.explored,
+                peers,
+            }
+        })
+        .collect();
+    let geo = world.geometry();
+    Report {
+        scenario: ScenarioJson {
+            robots: scenario.robots,
+            world: world_name.to_owned(),
+            seconds: scenario.seconds,
+            seed: scenario.seed,
+            mesh: match scenario.mesh {
+                MeshKind::Memory(_) => "memory".into(),
+                MeshKind::Zenoh => "zenoh".into(),
+            },
+            start: match scenario.start {
+                StartMode::Together => "together".into(),
+                StartMode::Scattered => "scattered".into(),
+            },
+            scan_matching: scenario.scan_matching,
+        },
+        world: WorldJson {
+            width_m: f64::from(geo.width()) * geo.res_m_per_cell(),
+            height_m: f64::from(geo.height()) * geo.res_m_per_cell(),
+            resolution_m: geo.res_m_per_cell(),
+            free_area_m2: world.reachable_area_m2(),
+        },
+        sim_seconds: outcome.sim_s,
+        wall_seconds: outcome.wall_s,
+        real_time_factor: outcome.real_time_factor(),
+        loop_hz: outcome.steps as f64 / sim_s,
+        coverage_final: last.map_or(0.0, |s| {
+            s.merged_coverage.iter().copied().fold(1.0, f64::min)
+        }),
+        team_coverage_final: last.map_or(0.0, |s| s.team_coverage),
+        false_merges: outcome.false_merges(),
+        pairs_merged,
+        time_to_coverage_s: TimesJson {
+            team_90: outcome.team_time_to(0.90),
+            team_95: outcome.team_time_to(0.95),
+            merged_90: outcome.merged_time_to(0.90),
+            merged_95: outcome.merged_time_to(0.95),
+        },
+        tolerance: ToleranceJson {
+            correct_m: tol.correct_m,
+            correct_deg: tol.correct_deg,
+            false_m: tol.false_m,
+            false_deg: tol.false_deg,
+        },
+        agents,
+        series: SeriesJson {
+            t_s: outcome.samples.iter().map(|s| s.t_s).collect(),
+            merged_coverage: outcome
+                .samples
+                .iter()
+                .map(|s| s.merged_coverage.clone())
+                .collect(),
+            team_coverage: outcome.samples.iter().map(|s| s.team_coverage).collect(),
+            pose_error_m: outcome
+                .samples
+                .iter()
+                .map(|s| s.pose_error_m.clone())
+                .collect(),
+        },
+    }
+}
+
+/// Writes the report and every picture and chart into `dir` (created if needed); returns the
+/// report.
+pub fn write_outputs(
+    dir: &Path,
+    world: &World,
+    world_name: &str,
+    scenario: &Scenario,
+    outcome: &Outcome,
+) -> Result<Report, ReportError> {
+    std::fs::create_dir_all(dir).map_err(|e| write_err(dir, e))?;
+    let report = report(world, world_name, scenario, outcome);
+    let json = serde_json::to_vec_pretty(&report).map_err(|e| write_err(dir, e))?;
+    agent::fsutil::atomic_write(&dir.join("report.json"), &json)
+        .map_err(|e| write_err(&dir.join("report.json"), e))?;
+    for a in &outcome.agents {
+        let Some(grid) = a.merged.as_deref() else {
+            continue;
+        };
+        let yaml = dir.join(format!("merged_{}.yaml", a.robot));
+        save_map(grid, &yaml, &SaveOptions::default()).map_err(|e| write_err(&yaml, e))?;
+        let png = dir.join(format!("merged_{}.png", a.robot));
+        picture::map_with_robots(grid, &a.believed_positions)
+            .save(&png)
+            .map_err(|e| write_err(&png, e))?;
+    }
+    let trajectories: Vec<_> = outcome
+        .agents
+        .iter()
+        .map(|a| a.trajectory.clone())
+        .collect();
+    let world_png = dir.join("world.png");
+    picture::world_with_trajectories(world, &trajectories)
+        .save(&world_png)
+        .map_err(|e| write_err(&world_png, e))?;
+    charts(dir, outcome)?;
+    Ok(report)
+}
+
+fn charts(dir: &Path, outcome: &Outcome) -> Result<(), ReportError> {
+    let size = (900, 500);
+    let mut coverage: Vec<Series> = outcome
+        .agents
+        .iter()
+        .enumerate()
+        .map(|(k, a)| Series {
+            name: format!("{} merged", a.robot),
+            points: outcome
+                .samples
+                .iter()
+                .map(|s| (s.t_s, s.merged_coverage[k]))
+                .collect(),
+        })
+        .collect();
+    coverage.push(Series {
+        name: "team (truth)".into(),
+        points: outcome
+            .samples
+            .iter()
+            .map(|s| (s.t_s, s.team_coverage))
+            .collect(),
+    });
+    let path = dir.join("coverage.png");
+    plot::line_chart(
+        &path,
+        &Chart {
+            title: "Coverage of the free space",
+            x_label: "simulated time (s)",
+            y_label: "share covered",
+            y_range: Some((0.0, 1.0)),
+            log_y: false,
+        },
+        &coverage,
+        size,
+    )
+    .map_err(|e| write_err(&path, e))?;
+    let pose: Vec<Series> = outcome
+        .agents
+        .iter()
+        .enumerate()
+        .map(|(k, a)| Series {
+            name: a.robot.to_string(),
+            points: outcome
+                .samples
+                .iter()
+                .map(|s| (s.t_s, s.pose_error_m[k]))
+                .collect(),
+        })
+        .collect();
+    let path = dir.join("pose_error.png");
+    plot::line_chart(
+        &path,
+        &Chart {
+            title: "Each robot's own pose error (odometry + scan matching)",
+            x_label: "simulated time (s)",
+            y_label: "error (m)",
+            y_range: None,
+            log_y: false,
+        },
+        &pose,
+        size,
+    )
+    .map_err(|e| write_err(&path, e))?;
+    // Per agent, the worst error over the peers it has placed at each sample.
+    let worst = |pick: fn((f64, f64)) -> f64| -> Vec<Series> {
+        outcome
+            .agents
+            .iter()
+            .map(|a| {
+                let samples = a.pairs.iter().map(|p| p.samples.len()).max().unwrap_or(0);
+                let points = (0..samples)
+                    .filter_map(|i| {
+                        let mut t = None;
+                        let mut worst: Option<f64> = None;
+                        for p in &a.pairs {
+                            if let Some((ts, e)) = p.samples.get(i) {
+                                t = Some(*ts);
+                                if let Some(e) = e {
+                                    worst = Some(worst.map_or(pick(*e), |w| w.max(pick(*e))));
+                                }
+                            }
+                        }
+                        Some((t?, worst?))
+                    })
+                    .collect();
+                Series {
+                    name: a.robot.to_string(),
+                    points,
+                }
+            })
+            .collect()
+    };
+    for (file, title, label, pick) in [
+        (
+            "transform_error.png",
+            "Worst transform error over placed peers",
+            "translation error (m)",
+            (|e: (f64, f64)| e.0) as fn((f64, f64)) -> f64,
+        ),
+        (
+            "rotation_error.png",
+            "Worst rotation error over placed peers",
+            "rotation error (deg)",
+            |e: (f64, f64)| e.1,
+        ),
+    ] {
+        let path = dir.join(file);
+        plot::line_chart(
+            &path,
+            &Chart {
+                title,
+                x_label: "simulated time (s)",
+                y_label: label,
+                y_range: None,
+                log_y: true,
+            },
+            &worst(pick),
+            size,
+        )
+        .map_err(|e| write_err(&path, e))?;
+    }
+    Ok(())
+}

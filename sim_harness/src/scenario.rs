@@ -1,0 +1,179 @@
+//! What a simulated run is made of: the robots, their sensors and noise, how they start, the
+//! mesh between their agents, and how long it lasts. [`Scenario::demo`] and
+//! [`Scenario::room`] are the presets the CLI and the tests use.
+
+use crate::lidar::LidarSpec;
+use crate::robot::{DiffDrive, OdometryNoise};
+use agent::mesh::memory::Faults;
+use agent::node::Timing;
+use std::time::Duration;
+
+/// Where the robots start.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum StartMode {
+    /// Side by side near the world's start point, like robots leaving one charging dock.
+    #[default]
+    Together,
+    /// Each at a random free place of the world.
+    Scattered,
+}
+
+/// The mesh between the agents.
+#[derive(Clone, Debug, PartialEq)]
+pub enum MeshKind {
+    /// The in-memory mesh, stepped in simulated time, with these faults.
+    Memory(Faults),
+    /// Real Zenoh peer sessions on loopback (messages travel in wall-clock time).
+    Zenoh,
+}
+
+/// A partition of the swarm for a while: robots `0..split` cannot hear robots `split..`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Partition {
+    /// Simulated time it begins.
+    pub from_s: f64,
+    /// Simulated time it heals.
+    pub until_s: f64,
+    /// First robot of the second group.
+    pub split: usize,
+}
+
+/// Everything about a run but the world.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Scenario {
+    /// Number of robots (each with its own agent).
+    pub robots: usize,
+    /// Simulated duration.
+    pub seconds: f64,
+    /// Seed of everything random: starts, noise, the mesh's faults.
+    pub seed: u64,
+    /// How the robots start.
+    pub start: StartMode,
+    /// The mesh.
+    pub mesh: MeshKind,
+    /// A partition, if any (memory mesh only).
+    pub partition: Option<Partition>,
+    /// The lidar.
+    pub lidar: LidarSpec,
+    /// The base.
+    pub drive: DiffDrive,
+    /// Odometry error.
+    pub odometry: OdometryNoise,
+    /// Match each scan against the robot's own map to bound odometry drift.
+    pub scan_matching: bool,
+    /// The agents' rates (the merge loop's 20 Hz among them).
+    pub timing: Timing,
+    /// Control and simulation step rate.
+    pub control_hz: f64,
+    /// How often a robot hands its local map to its agent (a SLAM node's map rate).
+    pub map_interval_s: f64,
+    /// How often metrics are sampled.
+    pub sample_interval_s: f64,
+    /// Stop early once every robot's merged map covers this share of the free space.
+    pub stop_at_coverage: Option<f64>,
+}
+
+impl Scenario {
+    /// Defaults for `robots` robots for `seconds`: YDLidar X4, typical wheel odometry with
+    /// scan matching, robots starting together, a memory mesh with 5 ms latency.
+    pub fn new(robots: usize, seconds: f64, seed: u64) -> Self {
+        Self {
+            robots,
+            seconds,
+            seed,
+            start: StartMode::Together,
+            mesh: MeshKind::Memory(Faults {
+                latency: Duration::from_millis(5),
+                jitter: Duration::from_millis(5),
+                ..Faults::default()
+            }),
+            partition: None,
+            lidar: LidarSpec::ydlidar_x4(),
+            drive: DiffDrive::default(),
+            odometry: OdometryNoise::typical(),
+            scan_matching: true,
+            timing: Timing::default(),
+            control_hz: 20.0,
+            map_interval_s: 1.0,
+            sample_interval_s: 1.0,
+            stop_at_coverage: None,
+        }
+    }
+
+    /// The demo: 4 robots for 240 s (the README's main command; the world is the generated
+    /// office).
+    pub fn demo(seed: u64) -> Self {
+        Self::new(4, 240.0, seed)
+    }
+
+    /// The time analysis: `robots` robots in a room until 95% of it is mapped (at most
+    /// `seconds`).
+    pub fn room(robots: usize, seconds: f64, seed: u64) -> Self {
+        Self {
+            stop_at_coverage: Some(0.95),
+            sample_interval_s: 0.5,
+            ..Self::new(robots, seconds, seed)
+        }
+    }
+
+    /// The simulation step.
+    pub fn dt_s(&self) -> f64 {
+        1.0 / self.control_hz
+    }
+
+    /// Checks that the numbers make sense.
+    pub fn validate(&self) -> Result<(), String> {
+        if !(1..=crate::swarm::MAX_ROBOTS).contains(&self.robots) {
+            return Err(format!(
+                "robots: {} (give 1 to {})",
+                self.robots,
+                crate::swarm::MAX_ROBOTS
+            ));
+        }
+        let positive = |name: &str, v: f64| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(format!("{name}: {v} (must be positive)"))
+            }
+        };
+        positive("seconds", self.seconds)?;
+        if self.seconds > 86_400.0 {
+            return Err(format!("seconds: {} (at most a day)", self.seconds));
+        }
+        positive("control_hz", self.control_hz)?;
+        positive("map_interval_s", self.map_interval_s)?;
+        positive("sample_interval_s", self.sample_interval_s)?;
+        positive("lidar rate", self.lidar.rate_hz)?;
+        if let Some(p) = &self.partition {
+            if !(p.split > 0 && p.split < self.robots && p.from_s < p.until_s) {
+                return Err(format!(
+                    "partition {p:?} does not split {} robots",
+                    self.robots
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_are_valid_and_nonsense_is_refused() {
+        assert_eq!(Scenario::demo(1).validate(), Ok(()));
+        assert_eq!(Scenario::room(3, 600.0, 1).validate(), Ok(()));
+        assert!(Scenario::new(0, 10.0, 1).validate().is_err());
+        assert!(Scenario::new(2, f64::NAN, 1).validate().is_err());
+        assert!(Scenario::new(2, 1e9, 1).validate().is_err());
+        let mut s = Scenario::new(2, 10.0, 1);
+        s.partition = Some(Partition {
+            from_s: 1.0,
+            until_s: 2.0,
+            split: 2,
+        });
+        assert!(s.validate().is_err());
+    }
+}

@@ -1,0 +1,679 @@
+//! A whole swarm in one process: simulated robots, each with the same agent [`Node`] a robot
+//! runs, stepped together in simulated time.
+//!
+//! Each step (1/[`Scenario::control_hz`] of simulated time) every robot drives its last
+//! command (with collisions), its odometry drifts, its lidar scans at the sensor's rate and its
+//! mapper updates its own map in its own frame (its start pose). The map goes to its agent at
+//! the map rate, the pose every step. Then every agent takes its mesh events, publishes,
+//! estimates (inline: simulated time stands still while the engine works, so results do not
+//! depend on the machine's speed) and recomposes its merged map at up to 20 Hz. Last, every
+//! robot's explorer plans on its agent's merged map with the teammates' poses and claims that
+//! agent knows, and its claim goes out through the agent.
+//!
+//! Nothing here knows the truth but the simulation itself and the metrics: robots and agents
+//! see only their sensors and the mesh.
+
+use crate::explore::{Explorer, ExplorerOptions, Thresholds};
+use crate::lidar;
+use crate::mapping::{Mapper, MapperOptions};
+use crate::metrics::{self, PairTrack, Tolerance};
+use crate::robot::Odometry;
+use crate::scenario::{MeshKind, Scenario, StartMode};
+use crate::world::World;
+use agent::clock::ManualClock;
+use agent::mesh::memory::MemoryMesh;
+use agent::mesh::{Mesh, MeshError};
+use agent::node::peers::MapKey;
+use agent::node::{Node, NodeConfig, NodeStats, Now, Outgoing};
+use engine::geometry::{Se2, se2};
+use engine::grid::OccupancyGrid;
+use engine::merge::MergeOptions;
+use nalgebra::Point2;
+use protocol::{RobotId, SwarmId};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// Most robots a run may have.
+pub const MAX_ROBOTS: usize = 32;
+
+/// Where the simulated clock starts (an arbitrary fixed date, so runs are reproducible).
+const CLOCK_START_NANOS: u64 = 1_800_000_000_000_000_000;
+
+/// A run could not be set up.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum SimError {
+    /// The scenario does not make sense.
+    #[error("bad scenario: {0}")]
+    Scenario(String),
+    /// No room to place the robots.
+    #[error("cannot place {robots} robots in the world: {why}")]
+    Placement {
+        /// How many were asked for.
+        robots: usize,
+        /// What went wrong.
+        why: String,
+    },
+    /// The mesh failed.
+    #[error("mesh: {0}")]
+    Mesh(#[from] MeshError),
+    /// The mapper refused its options.
+    #[error("mapping: {0}")]
+    Mapping(String),
+}
+
+/// One simulated robot: truth, sensors, its own map and its explorer.
+struct SimRobot {
+    world_from_start: Se2,
+    truth: Se2,
+    odometry: Odometry,
+    mapper: Mapper,
+    explorer: Explorer,
+    command: (f64, f64),
+    next_scan_s: f64,
+    next_map_s: f64,
+    rng: ChaCha8Rng,
+    trajectory: Vec<Point2<f64>>,
+    distance_m: f64,
+    blocked_steps: u64,
+}
+
+/// One agent and its endpoint (`None` once it left the mesh).
+struct SimAgent<M> {
+    node: Node,
+    mesh: Option<M>,
+    bytes_sent: u64,
+}
+
+/// One metrics sample.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Sample {
+    /// Simulated time.
+    pub t_s: f64,
+    /// Per agent: coverage of the world's free space by its merged map (its own map if it has
+    /// merged nothing yet).
+    pub merged_coverage: Vec<f64>,
+    /// Per robot: coverage by its own local map.
+    pub local_coverage: Vec<f64>,
+    /// Coverage by all local maps together, each in its true place: what the team has seen.
+    pub team_coverage: f64,
+    /// Per robot: its own pose estimate's error against the truth (its map frame is its start
+    /// pose), metres.
+    pub pose_error_m: Vec<f64>,
+}
+
+/// What one agent ended with.
+#[derive(Clone, Debug)]
+pub struct AgentOutcome {
+    /// Its robot id.
+    pub robot: RobotId,
+    /// Where its map frame lies in the world (its robot's start).
+    pub world_from_map: Se2,
+    /// Its merged map (its own map when nothing merged), in its map frame.
+    pub merged: Option<Arc<OccupancyGrid>>,
+    /// Where it believes each robot is, in its map frame (itself included; `None` if unknown).
+    pub believed_positions: Vec<Option<Point2<f64>>>,
+    /// Its view of each other robot, by robot index (its own entry is empty).
+    pub pairs: Vec<PairTrack>,
+    /// Node counters.
+    pub stats: NodeStats,
+    /// Bytes of the messages it published (envelopes, as handed to the mesh).
+    pub bytes_sent: u64,
+    /// The robot's true trajectory (world frame, one point per sample).
+    pub trajectory: Vec<Point2<f64>>,
+    /// Distance driven.
+    pub distance_m: f64,
+    /// Where its mapper thinks the robot is against where it is, at the end (metres, deg).
+    pub pose_error: (f64, f64),
+    /// Its explorer found nothing left to explore.
+    pub explored: bool,
+    /// Steps at which a wall stopped the robot.
+    pub blocked_steps: u64,
+}
+
+/// Everything a run produced.
+#[derive(Clone, Debug)]
+pub struct Outcome {
+    /// Simulated time reached.
+    pub sim_s: f64,
+    /// Wall-clock time taken.
+    pub wall_s: f64,
+    /// Steps run.
+    pub steps: u64,
+    /// Metrics over time.
+    pub samples: Vec<Sample>,
+    /// Per agent.
+    pub agents: Vec<AgentOutcome>,
+    /// The tolerance the pair tracks were judged by.
+    pub tolerance: Tolerance,
+}
+
+impl Outcome {
+    /// Simulated seconds per wall-clock second.
+    pub fn real_time_factor(&self) -> f64 {
+        if self.wall_s > 0.0 {
+            self.sim_s / self.wall_s
+        } else {
+            f64::INFINITY
+        }
+    }
+
+    /// First sampled time at which the team's maps together cover `share` of the free space.
+    pub fn team_time_to(&self, share: f64) -> Option<f64> {
+        self.samples
+            .iter()
+            .find(|s| s.team_coverage >= share)
+            .map(|s| s.t_s)
+    }
+
+    /// First sampled time at which some agent's merged map covers `share`.
+    pub fn merged_time_to(&self, share: f64) -> Option<f64> {
+        self.samples
+            .iter()
+            .find(|s| s.merged_coverage.iter().any(|&c| c >= share))
+            .map(|s| s.t_s)
+    }
+
+    /// Pairs (agent, peer) that ever held a false merge.
+    pub fn false_merges(&self) -> usize {
+        self.agents
+            .iter()
+            .map(|a| a.pairs.iter().filter(|p| p.ever_false()).count())
+            .sum()
+    }
+}
+
+/// The robot ids of a run: `r0`, `r1`, ...
+pub fn robot_id(i: usize) -> RobotId {
+    // `r` plus a number is always a valid id.
+    RobotId::new(&format!("r{i}")).unwrap_or_else(|_| unreachable!("valid robot id"))
+}
+
+/// Start poses for the robots, in the world frame.
+fn start_poses(
+    world: &World,
+    scenario: &Scenario,
+    rng: &mut ChaCha8Rng,
+) -> Result<Vec<Se2>, SimError> {
+    let fits = |p: Point2<f64>| scenario.drive.fits(world, &se2(p.x, p.y, 0.0));
+    let clearance = scenario.drive.radius_m + 0.15;
+    let min_apart = 2.0 * scenario.drive.radius_m + 0.2;
+    let mut poses: Vec<Se2> = Vec::new();
+    let far_enough = |poses: &[Se2], p: Point2<f64>| {
+        poses
+            .iter()
+            .all(|q| (q.translation.vector - p.coords).norm() >= min_apart)
+    };
+    match scenario.start {
+        StartMode::Together => {
+            // A spiral of spots around the start point, 0.5 m apart, nearest first.
+            let centre = world.start_m();
+            let mut spots = vec![centre];
+            for ring in 1..=12 {
+                let r = 0.5 * f64::from(ring);
+                let n = 6 * ring;
+                for k in 0..n {
+                    let a = std::f64::consts::TAU * f64::from(k) / f64::from(n);
+                    spots.push(centre + nalgebra::Vector2::new(r * a.cos(), r * a.sin()));
+                }
+            }
+            for p in spots {
+                if poses.len() == scenario.robots {
+                    break;
+                }
+                if world.disc_is_free(p, clearance) && fits(p) && far_enough(&poses, p) {
+                    poses.push(se2(
+                        p.x,
+                        p.y,
+                        rng.random_range(-std::f64::consts::PI..std::f64::consts::PI),
+                    ));
+                }
+            }
+        }
+        StartMode::Scattered => {
+            for _ in 0..scenario.robots * 200 {
+                if poses.len() == scenario.robots {
+                    break;
+                }
+                let Some(p) = world.sample_free_m(clearance, 1000, rng) else {
+                    break;
+                };
+                if fits(p) && far_enough(&poses, p) {
+                    poses.push(se2(
+                        p.x,
+                        p.y,
+                        rng.random_range(-std::f64::consts::PI..std::f64::consts::PI),
+                    ));
+                }
+            }
+        }
+    }
+    if poses.len() < scenario.robots {
+        return Err(SimError::Placement {
+            robots: scenario.robots,
+            why: format!("only {} free spots found", poses.len()),
+        });
+    }
+    Ok(poses)
+}
+
+/// The explorers' options: a robot's own map marks a cell free from its first observation
+/// (p = 0.4, value 40, until more scans agree), so anything observed as more likely free than
+/// not counts as free.
+fn explorer_options(scenario: &Scenario) -> ExplorerOptions {
+    let mut options = ExplorerOptions::for_robot(&scenario.drive);
+    let thresholds = Thresholds {
+        free_below: 50,
+        occupied_from: 65,
+    };
+    options.frontier.thresholds = thresholds;
+    options.plan.thresholds = thresholds;
+    options
+}
+
+/// Samples the coverage grids with at most about this many cells per map.
+const COVERAGE_SAMPLES: f64 = 40_000.0;
+
+fn coverage_stride(world: &World) -> usize {
+    let cells = world.geometry().len() as f64;
+    ((cells / COVERAGE_SAMPLES).sqrt().ceil() as usize).max(1)
+}
+
+/// Runs `scenario` in `world` on the in-memory mesh or real Zenoh sessions, calling
+/// `progress` with the simulated time now and then.
+pub fn run(
+    world: &World,
+    scenario: &Scenario,
+    progress: &mut dyn FnMut(f64),
+) -> Result<Outcome, SimError> {
+    scenario.validate().map_err(SimError::Scenario)?;
+    let clock = ManualClock::new(CLOCK_START_NANOS);
+    let swarm_id = SwarmId::new(&format!("sim{}", scenario.seed % 1_000_000))
+        .map_err(|e| SimError::Scenario(e.to_string()))?;
+    match &scenario.mesh {
+        MeshKind::Memory(faults) => {
+            let hub = MemoryMesh::new(clock.clone(), *faults, scenario.seed);
+            let mut meshes = Vec::new();
+            for i in 0..scenario.robots {
+                meshes.push(hub.join(&swarm_id, &robot_id(i))?);
+            }
+            let partition = scenario.partition;
+            let ids: Vec<RobotId> = (0..scenario.robots).map(robot_id).collect();
+            let mut partitioned = false;
+            let (outcome, _meshes) = Sim::new(world, scenario, clock.clone(), &swarm_id, meshes)?
+                .run(progress, &mut |t_s| {
+                let Some(p) = partition else {
+                    return;
+                };
+                let inside = t_s >= p.from_s && t_s < p.until_s;
+                if inside && !partitioned {
+                    tracing::info!(t_s, split = p.split, "partitioning the swarm");
+                    hub.partition(&[&ids[..p.split], &ids[p.split..]]);
+                    partitioned = true;
+                } else if !inside && partitioned {
+                    tracing::info!(t_s, "healing the partition");
+                    hub.heal();
+                    partitioned = false;
+                }
+            })?;
+            Ok(outcome)
+        }
+        MeshKind::Zenoh => crate::zenoh_sim::run(world, scenario, clock, &swarm_id, progress),
+    }
+}
+
+/// The simulation proper, over any mesh.
+pub(crate) struct Sim<'w, M> {
+    world: &'w World,
+    scenario: &'w Scenario,
+    clock: Arc<ManualClock>,
+    robots: Vec<SimRobot>,
+    agents: Vec<SimAgent<M>>,
+    tracks: Vec<Vec<PairTrack>>,
+    samples: Vec<Sample>,
+    tolerance: Tolerance,
+    stride: usize,
+}
+
+impl<'w, M: Mesh> Sim<'w, M> {
+    pub(crate) fn new(
+        world: &'w World,
+        scenario: &'w Scenario,
+        clock: Arc<ManualClock>,
+        swarm: &SwarmId,
+        meshes: Vec<M>,
+    ) -> Result<Self, SimError> {
+        let mut rng = ChaCha8Rng::seed_from_u64(scenario.seed);
+        let starts = start_poses(world, scenario, &mut rng)?;
+        let mut robots = Vec::new();
+        let mut agents = Vec::new();
+        for (i, (start, mesh)) in starts.iter().zip(meshes).enumerate() {
+            let mapper = Mapper::new(MapperOptions {
+                scan_matching: scenario.scan_matching,
+                ..MapperOptions::default()
+            })
+            .map_err(|e| SimError::Mapping(e.to_string()))?;
+            robots.push(SimRobot {
+                world_from_start: *start,
+                truth: *start,
+                odometry: Odometry::new(*start, scenario.odometry.clone()),
+                mapper,
+                explorer: Explorer::new(explorer_options(scenario)),
+                command: (0.0, 0.0),
+                next_scan_s: 0.0,
+                next_map_s: 0.0,
+                rng: ChaCha8Rng::seed_from_u64(
+                    scenario.seed.wrapping_mul(1000).wrapping_add(i as u64 + 1),
+                ),
+                trajectory: vec![start.translation.vector.into()],
+                distance_m: 0.0,
+                blocked_steps: 0,
+            });
+            let config = NodeConfig {
+                swarm: swarm.clone(),
+                robot: robot_id(i),
+                epoch: rng.random(),
+                timing: scenario.timing,
+                keyframe_interval: 50,
+                merge: MergeOptions {
+                    threads: 1,
+                    ..MergeOptions::default()
+                },
+            };
+            agents.push(SimAgent {
+                node: Node::new(config),
+                mesh: Some(mesh),
+                bytes_sent: 0,
+            });
+        }
+        let n = scenario.robots;
+        Ok(Self {
+            world,
+            scenario,
+            clock,
+            robots,
+            agents,
+            tracks: vec![vec![PairTrack::default(); n]; n],
+            samples: Vec::new(),
+            tolerance: Tolerance::default(),
+            stride: coverage_stride(world),
+        })
+    }
+
+    fn now(&self) -> Now {
+        Now::of(&*self.clock)
+    }
+
+    /// Runs to the end; `hook` is called with the simulated time before every step.
+    pub(crate) fn run(
+        mut self,
+        progress: &mut dyn FnMut(f64),
+        hook: &mut dyn FnMut(f64),
+    ) -> Result<(Outcome, Vec<M>), SimError> {
+        let started = Instant::now();
+        let dt = self.scenario.dt_s();
+        let steps_total = (self.scenario.seconds / dt).round() as u64;
+        let sample_every = ((self.scenario.sample_interval_s / dt).round() as u64).max(1);
+        let progress_every = ((1.0 / dt).round() as u64).max(1);
+        let mut steps = 0;
+        while steps < steps_total {
+            steps += 1;
+            let t_s = steps as f64 * dt;
+            hook(t_s);
+            self.clock.advance(Duration::from_secs_f64(dt));
+            self.step_robots(t_s, dt);
+            self.step_agents();
+            self.step_explorers(t_s);
+            if steps % sample_every == 0 {
+                self.sample(t_s);
+                let target = self.scenario.stop_at_coverage;
+                if let (Some(share), Some(last)) = (target, self.samples.last()) {
+                    if last.team_coverage >= share {
+                        tracing::info!(t_s, share, "coverage target reached");
+                        break;
+                    }
+                }
+            }
+            if steps % progress_every == 0 {
+                progress(t_s);
+            }
+        }
+        let sim_s = steps as f64 * dt;
+        if self.samples.last().is_none_or(|s| s.t_s < sim_s) {
+            self.sample(sim_s);
+        }
+        Ok(self.finish(sim_s, started.elapsed().as_secs_f64(), steps))
+    }
+
+    fn step_robots(&mut self, t_s: f64, dt: f64) {
+        let now = self.now();
+        let scan_period = 1.0 / self.scenario.lidar.rate_hz;
+        for (robot, agent) in self.robots.iter_mut().zip(&mut self.agents) {
+            let (v, w) = robot.command;
+            let motion = self.scenario.drive.step(self.world, &robot.truth, v, w, dt);
+            robot.distance_m += (motion.world_from_robot.translation.vector
+                - robot.truth.translation.vector)
+                .norm();
+            robot.blocked_steps += u64::from(motion.blocked);
+            robot.truth = motion.world_from_robot;
+            let odom = robot.odometry.update(&robot.truth, &mut robot.rng);
+            if t_s >= robot.next_scan_s {
+                robot.next_scan_s += scan_period;
+                let scan = lidar::scan(
+                    self.world,
+                    &robot.truth,
+                    &self.scenario.lidar,
+                    &mut robot.rng,
+                );
+                robot.mapper.update(&odom, &scan, &Se2::identity());
+            }
+            let estimate = robot
+                .mapper
+                .map_from_odom()
+                .map_or(odom, |map_from_odom| map_from_odom * odom);
+            if t_s >= robot.next_map_s {
+                robot.next_map_s += self.scenario.map_interval_s;
+                agent.node.set_local_grid(robot.mapper.map().to_grid());
+            }
+            // A scan matcher's pose is good to a few centimetres; say so.
+            agent.node.set_local_pose(
+                estimate,
+                [0.0025, 0.0, 0.0, 0.0, 0.0025, 0.0, 0.0, 0.0, 0.0003],
+                now,
+            );
+        }
+    }
+
+    fn step_agents(&mut self) {
+        let now = self.now();
+        for agent in &mut self.agents {
+            let Some(mesh) = agent.mesh.as_mut() else {
+                continue;
+            };
+            while let Some(event) = mesh.try_recv() {
+                agent.node.handle(event, now);
+            }
+            for out in agent.node.poll(now) {
+                let sent = match out {
+                    Outgoing::Put { key, payload } => {
+                        agent.bytes_sent += payload.len() as u64;
+                        mesh.put(&key, payload)
+                    }
+                    Outgoing::Request { selector } => mesh.request(&selector),
+                };
+                if let Err(e) = sent {
+                    tracing::warn!(robot = %agent.node.me().robot, error = %e, "mesh refused a message");
+                }
+            }
+            if let Some(job) = agent.node.start_estimate(now) {
+                agent.node.finish_estimate(job.run());
+            }
+            agent.node.compose(now);
+        }
+    }
+
+    fn step_explorers(&mut self, t_s: f64) {
+        let now = self.now();
+        for (robot, agent) in self.robots.iter_mut().zip(&mut self.agents) {
+            let node = &mut agent.node;
+            let Some(map) = node.merged().or(node.local_grid()).cloned() else {
+                continue;
+            };
+            let Some(pose) = node.local_pose() else {
+                continue;
+            };
+            let status = node.peer_status(now);
+            let teammates: Vec<Point2<f64>> = status
+                .iter()
+                .filter_map(|p| p.pose.map(|q| q.translation.vector.into()))
+                .collect();
+            let claims: Vec<Point2<f64>> = status.iter().filter_map(|p| p.goal).collect();
+            let command = robot.explorer.step(&map, &pose, &teammates, &claims, t_s);
+            robot.command = (command.v_mps, command.w_rps);
+            node.set_goal(command.goal);
+        }
+    }
+
+    fn sample(&mut self, t_s: f64) {
+        let n = self.robots.len();
+        let mut merged_coverage = Vec::with_capacity(n);
+        let mut local_coverage = Vec::with_capacity(n);
+        let mut pose_error_m = Vec::with_capacity(n);
+        let locals: Vec<Option<Arc<OccupancyGrid>>> = self
+            .agents
+            .iter()
+            .map(|a| a.node.local_grid().cloned())
+            .collect();
+        let starts: Vec<Se2> = self.robots.iter().map(|r| r.world_from_start).collect();
+        for (k, (robot, agent)) in self.robots.iter_mut().zip(&self.agents).enumerate() {
+            robot.trajectory.push(robot.truth.translation.vector.into());
+            let truth_in_map = robot.world_from_start.inverse() * robot.truth;
+            let estimate = agent.node.local_pose().unwrap_or_else(Se2::identity);
+            pose_error_m.push(metrics::transform_error(&estimate, &truth_in_map).0);
+            let local = locals[k].as_deref();
+            let merged = agent.node.merged().map(|m| &**m).or(local);
+            let cover = |g: Option<&OccupancyGrid>| {
+                g.map_or(0.0, |g| {
+                    metrics::coverage(self.world, g, &robot.world_from_start, self.stride)
+                })
+            };
+            merged_coverage.push(cover(merged));
+            local_coverage.push(cover(local));
+            for (j, track) in self.tracks[k].iter_mut().enumerate() {
+                if j == k {
+                    continue;
+                }
+                let truth = starts[k].inverse() * starts[j];
+                let estimate = placement(&agent.node, j);
+                track.sample(t_s, estimate.as_ref(), &truth, &self.tolerance);
+            }
+        }
+        let team_coverage = self.team_coverage(&locals);
+        self.samples.push(Sample {
+            t_s,
+            merged_coverage,
+            local_coverage,
+            team_coverage,
+            pose_error_m,
+        });
+    }
+
+    /// Coverage of the union of the local maps, each in its true frame.
+    fn team_coverage(&self, locals: &[Option<Arc<OccupancyGrid>>]) -> f64 {
+        let geo = self.world.geometry();
+        let (w, h) = (geo.width() as usize, geo.height() as usize);
+        let mask = self.world.reachable_mask();
+        let frames: Vec<(Se2, &OccupancyGrid)> = self
+            .robots
+            .iter()
+            .zip(locals)
+            .filter_map(|(r, g)| Some((r.world_from_start.inverse(), g.as_deref()?)))
+            .collect();
+        let (mut total, mut seen) = (0usize, 0usize);
+        for row in (0..h).step_by(self.stride) {
+            for col in (0..w).step_by(self.stride) {
+                if !mask[row * w + col] {
+                    continue;
+                }
+                total += 1;
+                let p = geo.cell_centre_m(col as i64, row as i64);
+                if frames.iter().any(|(map_from_world, g)| {
+                    g.value_at(map_from_world * p).is_some_and(|v| v >= 0)
+                }) {
+                    seen += 1;
+                }
+            }
+        }
+        if total == 0 {
+            0.0
+        } else {
+            seen as f64 / total as f64
+        }
+    }
+
+    fn finish(self, sim_s: f64, wall_s: f64, steps: u64) -> (Outcome, Vec<M>) {
+        let now = Now::of(&*self.clock);
+        let mut agents = Vec::new();
+        let mut meshes = Vec::new();
+        for (k, ((robot, agent), pairs)) in self
+            .robots
+            .into_iter()
+            .zip(self.agents)
+            .zip(self.tracks)
+            .enumerate()
+        {
+            let node = &agent.node;
+            let status = node.peer_status(now);
+            let believed_positions = (0..pairs.len())
+                .map(|j| {
+                    if j == k {
+                        node.local_pose().map(|p| p.translation.vector.into())
+                    } else {
+                        status
+                            .iter()
+                            .find(|p| p.robot == robot_id(j))
+                            .and_then(|p| p.pose)
+                            .map(|p| p.translation.vector.into())
+                    }
+                })
+                .collect();
+            let estimate = node.local_pose().unwrap_or_else(Se2::identity);
+            let truth_in_map = robot.world_from_start.inverse() * robot.truth;
+            let pose_error = metrics::transform_error(&estimate, &truth_in_map);
+            agents.push(AgentOutcome {
+                robot: robot_id(k),
+                world_from_map: robot.world_from_start,
+                merged: node.merged().or(node.local_grid()).cloned(),
+                believed_positions,
+                pairs,
+                stats: node.stats(),
+                bytes_sent: agent.bytes_sent,
+                trajectory: robot.trajectory,
+                distance_m: robot.distance_m,
+                pose_error,
+                explored: robot.explorer.done(),
+                blocked_steps: robot.blocked_steps,
+            });
+            meshes.extend(agent.mesh);
+        }
+        let outcome = Outcome {
+            sim_s,
+            wall_s,
+            steps,
+            samples: self.samples,
+            agents,
+            tolerance: self.tolerance,
+        };
+        (outcome, meshes)
+    }
+}
+
+/// Agent's current placement of robot `j`'s current map.
+fn placement(node: &Node, j: usize) -> Option<Se2> {
+    let robot = robot_id(j);
+    let epoch = node.peers().peer(&robot).and_then(|p| p.epoch)?;
+    node.placement(&MapKey { robot, epoch })
+        .map(|p| p.my_from_map)
+}
