@@ -230,10 +230,10 @@ const ESTIMATE_GROWTH: f64 = 1.1;
 const ESTIMATE_REFRESH: Duration = Duration::from_secs(20);
 
 /// A failed pair is searched again once either map knows this many times more cells...
-const SEARCH_AGAIN_GROWTH: f64 = 1.2;
+const SEARCH_AGAIN_GROWTH: f64 = 1.5;
 /// ...or this long after the failure, whichever comes first. Searches are the expensive part
 /// of an estimate; maps that did not overlap a moment ago rarely do until one has grown.
-const SEARCH_AGAIN_AFTER: Duration = Duration::from_secs(30);
+const SEARCH_AGAIN_AFTER: Duration = Duration::from_secs(60);
 
 /// Whether a pair that failed with `(known_a, known_b)` cells at `failed_at` is worth
 /// searching again now that the maps know `(now_a, now_b)`.
@@ -783,7 +783,22 @@ impl Node {
         }
         let revisions: Vec<(MapKey, u64)> =
             inputs.iter().map(|i| (i.key.clone(), i.revision)).collect();
-        let new_hints = self.merge.hints_version != self.merge.hints_seen;
+        // New links matter only where they could change something: a pair joining a placed
+        // map to an unplaced one, or two placed maps this agent puts elsewhere.
+        let new_hints = self.merge.hints_version != self.merge.hints_seen
+            && self.hints(&inputs).iter().any(|h| {
+                let placed = |k: usize| inputs.get(k).and_then(|i| self.merge.placed.get(&i.key));
+                match (placed(h.i), placed(h.j)) {
+                    (Some(a), Some(b)) => {
+                        let mine = a.my_from_map.inverse() * b.my_from_map;
+                        let (dx, dy, dt) = xytheta(&(mine.inverse() * h.i_from_j));
+                        dx.hypot(dy) >= LINK_NEWS_M
+                            || engine::geometry::wrap_angle(dt).abs() >= LINK_NEWS_RAD
+                    }
+                    (Some(_), None) | (None, Some(_)) => true,
+                    (None, None) => false,
+                }
+            });
         if revisions == self.merge.estimated && !new_hints {
             return None;
         }
@@ -794,9 +809,11 @@ impl Node {
             .merge
             .started_at
             .is_none_or(|t| now.mono.saturating_sub(t) >= ESTIMATE_REFRESH);
-        if !(new_map || new_hints || refresh || self.grew_since_estimate(&inputs)) {
+        let grew = self.grew_since_estimate(&inputs);
+        if !(new_map || new_hints || refresh || grew) {
             return None;
         }
+        tracing::debug!(new_map, new_hints, refresh, grew, "estimate due");
         self.merge.in_flight = true;
         self.merge.started_at = Some(now.mono);
         self.merge.hints_seen = self.merge.hints_version;
@@ -1143,14 +1160,22 @@ fn same_pose(a: &Se2, b: &Se2) -> bool {
         && engine::geometry::wrap_angle(at - bt).abs() < SAME_POSE_RAD
 }
 
+/// Links that moved less than this are no news (a prior within it is re-verified to the same
+/// place anyway); refinements of a few millimetres would otherwise start an estimate at every
+/// peer every round, and theirs would start mine again.
+const LINK_NEWS_M: f64 = 0.05;
+/// The same for headings (about 0.6 degree).
+const LINK_NEWS_RAD: f64 = 0.01;
+
 fn same_links(a: &[Link], b: &[Link]) -> bool {
+    let close = |x: &Link, y: &Link| {
+        let (ax, ay, at) = xytheta(&convert::se2_of(&x.sender_map_from_peer_map));
+        let (bx, by, bt) = xytheta(&convert::se2_of(&y.sender_map_from_peer_map));
+        (ax - bx).hypot(ay - by) < LINK_NEWS_M
+            && engine::geometry::wrap_angle(at - bt).abs() < LINK_NEWS_RAD
+    };
     a.len() == b.len()
-        && a.iter().zip(b).all(|(x, y)| {
-            x.peer == y.peer
-                && x.peer_map_epoch == y.peer_map_epoch
-                && same_pose(
-                    &convert::se2_of(&x.sender_map_from_peer_map),
-                    &convert::se2_of(&y.sender_map_from_peer_map),
-                )
-        })
+        && a.iter()
+            .zip(b)
+            .all(|(x, y)| x.peer == y.peer && x.peer_map_epoch == y.peer_map_epoch && close(x, y))
 }
