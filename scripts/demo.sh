@@ -1,21 +1,29 @@
 #!/usr/bin/env bash
-# The main job on built-in defaults, in two parts:
-#  1. merge the bundled robot submaps (cut from a real building's map, in unknown relative
+# The main job on built-in defaults, in three parts:
+#  1. a simulated swarm (`swarm-sim demo`): four robots explore a generated office, each with
+#     the same agent a robot runs; every agent ends with a merged map, measured against the
+#     truth in report.json;
+#  2. merge the bundled robot submaps (cut from a real building's map, in unknown relative
 #     poses) into one map, and report where each robot's map went;
-#  2. run a live swarm of three agents (`swarm-agent run`, one process per robot) on loopback
+#  3. run a live swarm of three agents (`swarm-agent run`, one process per robot) on loopback
 #     over Zenoh, each with one robot's map: they find each other, exchange maps and each
 #     writes its own merged map and status.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
 
-cargo build --release --locked -p agent --bin swarm-agent
-bin=./target/release/swarm-agent
+cargo build --release --locked -p agent --bin swarm-agent -p sim_harness --bin swarm-sim
+bins="${CARGO_TARGET_DIR:-target}/release"
+bin="$bins/swarm-agent"
 out=target/demo
 rm -rf "$out"
 mkdir -p "$out"
 
-echo "== 1. merging map files"
+echo "== 1. a simulated swarm: 4 robots explore a generated office"
+"$bins/swarm-sim" demo --out "$out/sim"
+echo "demo: report $out/sim/report.json; merged maps $out/sim/merged_r*.pgm/.png; world.png, coverage.png, transform_error.png"
+
+echo "== 2. merging map files"
 case=fixtures/cases/swarm_freiburg
 "$bin" merge --output "$out/merged.pgm" --report "$out/report.json" \
   "$case"/map_0.yaml "$case"/map_1.yaml "$case"/map_2.yaml
@@ -23,7 +31,7 @@ case=fixtures/cases/swarm_freiburg
 echo "demo: merged map in $out/merged.yaml + merged.pgm, report in $out/report.json"
 echo "demo: map 2 of this case does not overlap the others; refusing to place it is the right answer"
 
-echo "== 2. a live swarm of three agents on loopback"
+echo "== 3. a live swarm of three agents on loopback"
 trio=fixtures/cases/trio_freiburg
 swarm="demo$$"
 pids=()

@@ -228,10 +228,11 @@ mod tests {
         // The left half of the room, in a frame whose origin sits at (1, 0.5) in the world,
         // turned by 90 degrees.
         let world_from_map = se2(1.0, 0.5, std::f64::consts::FRAC_PI_2);
-        let geo = GridGeometry::new(20, 40, 0.1, se2(-1.0, -3.0, 0.0)).unwrap();
+        // Map x in [-1, 2] and y in [-3, 1]: world x in [0, 4], y in [-0.5, 2.5].
+        let geo = GridGeometry::new(30, 40, 0.1, se2(-1.0, -3.0, 0.0)).unwrap();
         let mut g = OccupancyGrid::filled(geo, UNKNOWN);
         for r in 0..40u32 {
-            for c in 0..20u32 {
+            for c in 0..30u32 {
                 let p = world_from_map * geo.cell_centre_m(i64::from(c), i64::from(r));
                 if p.x < 2.0 {
                     g.set(c, r, 0);
@@ -241,9 +242,9 @@ mod tests {
         let cov = coverage(&world, &g, &world_from_map, 1);
         // 19 of the 38 free columns.
         assert!((cov - 0.5).abs() < 0.03, "{cov}");
-        // The same map put in the wrong place no longer agrees with the world's walls.
-        let wrong = se2(1.0, 0.5, 0.0);
-        assert!(coverage(&world, &g, &wrong, 1) < cov);
+        // The same map put in the wrong place covers less (here: nothing).
+        let wrong = se2(1.0, 3.0, std::f64::consts::FRAC_PI_2);
+        assert_eq!(coverage(&world, &g, &wrong, 1), 0.0);
     }
 
     #[test]
