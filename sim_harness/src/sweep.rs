@@ -1,7 +1,11 @@
 //! The paper's time analysis: how long a team of 1, 2, 3, 4 robots takes to map a 10 m x 10 m
-//! room, over several seeds, with its spread; a table, a chart and each run's report.
+//! square, over several seeds, with its spread; a table, a chart and each run's report.
 //!
-//! Seed `s` fixes the room's layout (clutter) and the starts for every team size, so the sizes
+//! The square is divided by walls with doors (the generator's rooms, with clutter), as the
+//! paper's room had obstacles "represented as walls": an empty 10 m room is seen whole from its
+//! middle by a 10 m lidar in a few seconds, whatever the team.
+//!
+//! Seed `s` fixes the layout and the starts for every team size, so the sizes
 //! are compared on the same rooms. The time measured is when the team's maps together cover
 //! 95% of the room's free space (each robot's map in its true place), and separately when the
 //! first agent's *merged* map does, which adds the time to find and trust the alignments.
@@ -212,7 +216,7 @@ pub fn run(
 }
 
 fn one(out: &Path, robots: usize, seed: u64, seconds: f64) -> Result<SweepRun, SweepError> {
-    let world = generate(&WorldSpec::single_room(10.0, seed)).map_err(|e| SweepError::World {
+    let world = generate(&WorldSpec::new(10.0, 10.0, seed)).map_err(|e| SweepError::World {
         seed,
         message: e.to_string(),
     })?;
@@ -279,7 +283,7 @@ fn write_table(out: &Path, table: &SweepTable) -> Result<(), ReportError> {
     plot::line_chart(
         &png,
         &Chart {
-            title: "Time to map 95% of a 10 m x 10 m room",
+            title: "Time to map 95% of a 10 m x 10 m walled square",
             x_label: "robots",
             y_label: "simulated time (s)",
             y_range: None,

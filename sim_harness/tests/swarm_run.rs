@@ -24,7 +24,10 @@ fn assert_all_merged_within(report: &Report, max_m: f64, max_deg: f64) {
         assert_eq!(agent.peers.len(), report.agents.len() - 1);
         for peer in &agent.peers {
             assert!(peer.merged, "{} has not merged {}", agent.id, peer.id);
-            let (m, deg) = (peer.transform_error_m.unwrap(), peer.rotation_error_deg.unwrap());
+            let (m, deg) = (
+                peer.transform_error_m.unwrap(),
+                peer.rotation_error_deg.unwrap(),
+            );
             assert!(
                 m < max_m && deg < max_deg,
                 "{} places {} off by {m:.3} m, {deg:.2} deg",
@@ -44,12 +47,21 @@ fn a_short_seeded_run_meets_the_demo_targets_and_writes_its_outputs() {
     let outcome = run(&world, &scenario);
     let dir = tempfile::tempdir().unwrap();
     let report = write_outputs(dir.path(), &world, "small", &scenario, &outcome).unwrap();
-    assert!(report.coverage_final > 0.9, "coverage {}", report.coverage_final);
+    assert!(
+        report.coverage_final > 0.9,
+        "coverage {}",
+        report.coverage_final
+    );
     assert_all_merged_within(&report, 0.1, 1.0);
     assert_eq!(report.pairs_merged, (6, 6));
     assert!((report.loop_hz - 20.0).abs() < 1e-9);
     for agent in &report.agents {
-        assert!(agent.map_accuracy > 0.9, "{}: {}", agent.id, agent.map_accuracy);
+        assert!(
+            agent.map_accuracy > 0.9,
+            "{}: {}",
+            agent.id,
+            agent.map_accuracy
+        );
         assert!(agent.bytes_sent_per_s > 0.0);
         assert!(agent.estimates > 0 && agent.compose_hz > 0.0);
         assert!(agent.distance_m > 1.0, "{} did not move", agent.id);
@@ -116,12 +128,24 @@ fn a_partitioned_swarm_merges_across_only_after_the_partition_heals() {
     assert_eq!(report.false_merges, 0);
     for agent in &report.agents {
         for peer in &agent.peers {
-            let first = peer.first_merge_s.unwrap_or_else(|| panic!("{} never merged {}", agent.id, peer.id));
+            let first = peer
+                .first_merge_s
+                .unwrap_or_else(|| panic!("{} never merged {}", agent.id, peer.id));
             let across = (agent.id == "r0") != (peer.id == "r0");
             if across {
-                assert!(first > 20.0, "{} merged {} at {first} s, inside the partition", agent.id, peer.id);
+                assert!(
+                    first > 20.0,
+                    "{} merged {} at {first} s, inside the partition",
+                    agent.id,
+                    peer.id
+                );
             } else {
-                assert!(first < 20.0, "{} merged {} only at {first} s", agent.id, peer.id);
+                assert!(
+                    first < 20.0,
+                    "{} merged {} only at {first} s",
+                    agent.id,
+                    peer.id
+                );
             }
         }
     }
@@ -148,7 +172,9 @@ fn nonsense_scenarios_are_refused_with_a_reason() {
         (Scenario::new(2, -1.0, 1), "seconds"),
         (Scenario::new(200, 10.0, 1), "robots"),
     ] {
-        let err = swarm::run(&world, &scenario, &mut |_| {}).unwrap_err().to_string();
+        let err = swarm::run(&world, &scenario, &mut |_| {})
+            .unwrap_err()
+            .to_string();
         assert!(err.contains(what), "{err}");
     }
 }
