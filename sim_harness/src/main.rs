@@ -65,6 +65,9 @@ enum Command {
         /// Seed.
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// How the robots start.
+        #[arg(long, value_enum, default_value = "together")]
+        start: StartArg,
     },
     /// Summarise a CARMEN laser log (plain or .gz): scans, beams, duration, path.
     LogInfo {
@@ -177,11 +180,12 @@ fn run(cli: Cli) -> Result<()> {
             side,
             seconds,
             seed,
+            start,
         } => {
             let world =
                 generate(&WorldSpec::new(side, side, seed)).context("generating the world")?;
             let scenario = Scenario {
-                start: StartMode::Scattered,
+                start: start_mode(start),
                 ..Scenario::new(robots, seconds, seed)
             };
             let bar = bar(seconds.ceil() as u64, "simulated s");
@@ -205,6 +209,12 @@ fn run(cli: Cli) -> Result<()> {
             writeln!(
                 stdout,
                 "merge loop:       {loops:.1} Hz per agent (simulated time)"
+            )?;
+            let p = outcome.profile;
+            writeln!(
+                stdout,
+                "wall time in:     estimates {:.1} s, robots and mapping {:.1} s, agents (mesh, compose) {:.1} s, exploration {:.1} s, metrics {:.1} s",
+                p.estimates_s, p.robots_s, p.agents_s, p.explore_s, p.metrics_s
             )?;
             for a in &outcome.agents {
                 writeln!(
@@ -253,6 +263,13 @@ fn load_world(spec: &str, seed: u64) -> Result<(World, String)> {
     })
 }
 
+fn start_mode(start: StartArg) -> StartMode {
+    match start {
+        StartArg::Together => StartMode::Together,
+        StartArg::Scattered => StartMode::Scattered,
+    }
+}
+
 fn scenario_of(args: &RunArgs) -> Result<Scenario> {
     if !(0.0..1.0).contains(&args.loss) {
         bail!("--loss {} (give a share in [0, 1))", args.loss);
@@ -283,10 +300,7 @@ fn scenario_of(args: &RunArgs) -> Result<Scenario> {
         bail!("--partition needs the memory mesh");
     }
     let scenario = Scenario {
-        start: match args.start {
-            StartArg::Together => StartMode::Together,
-            StartArg::Scattered => StartMode::Scattered,
-        },
+        start: start_mode(args.start),
         mesh,
         partition,
         scan_matching: !args.no_scan_matching,

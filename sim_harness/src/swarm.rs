@@ -133,6 +133,21 @@ pub struct AgentOutcome {
     pub blocked_steps: u64,
 }
 
+/// Where the wall-clock time of a run went, seconds.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Profile {
+    /// Driving, odometry, lidar and each robot's own mapping.
+    pub robots_s: f64,
+    /// The agents' mesh traffic and bookkeeping (`handle`, `poll`), composition included.
+    pub agents_s: f64,
+    /// The merge engine's estimates.
+    pub estimates_s: f64,
+    /// Exploration planning.
+    pub explore_s: f64,
+    /// Metrics against the truth.
+    pub metrics_s: f64,
+}
+
 /// Everything a run produced.
 #[derive(Clone, Debug)]
 pub struct Outcome {
@@ -148,6 +163,8 @@ pub struct Outcome {
     pub agents: Vec<AgentOutcome>,
     /// The tolerance the pair tracks were judged by.
     pub tolerance: Tolerance,
+    /// Where the time went.
+    pub profile: Profile,
 }
 
 impl Outcome {
@@ -335,6 +352,7 @@ pub(crate) struct Sim<'w, M> {
     samples: Vec<Sample>,
     tolerance: Tolerance,
     stride: usize,
+    profile: Profile,
 }
 
 impl<'w, M: Mesh> Sim<'w, M> {
@@ -399,6 +417,7 @@ impl<'w, M: Mesh> Sim<'w, M> {
             samples: Vec::new(),
             tolerance: Tolerance::default(),
             stride: coverage_stride(world),
+            profile: Profile::default(),
         })
     }
 
@@ -423,11 +442,20 @@ impl<'w, M: Mesh> Sim<'w, M> {
             let t_s = steps as f64 * dt;
             hook(t_s);
             self.clock.advance(Duration::from_secs_f64(dt));
+            let t0 = Instant::now();
             self.step_robots(t_s, dt);
+            let t1 = Instant::now();
             self.step_agents();
+            let t2 = Instant::now();
             self.step_explorers(t_s);
+            let t3 = Instant::now();
+            self.profile.robots_s += (t1 - t0).as_secs_f64();
+            // Estimates are timed inside `step_agents`.
+            self.profile.agents_s += (t2 - t1).as_secs_f64();
+            self.profile.explore_s += (t3 - t2).as_secs_f64();
             if steps % sample_every == 0 {
                 self.sample(t_s);
+                self.profile.metrics_s += t3.elapsed().as_secs_f64();
                 let target = self.scenario.stop_at_coverage;
                 if let (Some(share), Some(last)) = (target, self.samples.last()) {
                     if last.team_coverage >= share {
@@ -508,7 +536,11 @@ impl<'w, M: Mesh> Sim<'w, M> {
                 }
             }
             if let Some(job) = agent.node.start_estimate(now) {
+                let started = Instant::now();
                 agent.node.finish_estimate(job.run());
+                let took = started.elapsed().as_secs_f64();
+                self.profile.estimates_s += took;
+                self.profile.agents_s -= took;
             }
             agent.node.compose(now);
         }
@@ -665,6 +697,7 @@ impl<'w, M: Mesh> Sim<'w, M> {
             samples: self.samples,
             agents,
             tolerance: self.tolerance,
+            profile: self.profile,
         };
         (outcome, meshes)
     }
