@@ -4,7 +4,7 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use sim_harness::report::{Report, write_outputs};
-use sim_harness::scenario::{MeshKind, Partition, Scenario, StartMode};
+use sim_harness::scenario::{MeshKind, Partition, Replay, Scenario, StartMode};
 use sim_harness::sweep;
 use sim_harness::world::{World, WorldSpec, generate};
 use std::io::Write;
@@ -68,6 +68,28 @@ enum Command {
         /// How the robots start.
         #[arg(long, value_enum, default_value = "together")]
         start: StartArg,
+    },
+    /// The real-data mode: robots replay consecutive pieces of a real CARMEN log, each mapping
+    /// in its own frame; their agents merge as on robots.
+    Replay {
+        /// The log (plain or .gz).
+        #[arg(long)]
+        log: PathBuf,
+        /// The building's map (map_server YAML) in the log's frame, for the metrics.
+        #[arg(long)]
+        world: PathBuf,
+        /// Robots: pieces the log is cut into.
+        #[arg(long, default_value_t = 3)]
+        robots: usize,
+        /// Simulated seconds (default: the longest piece plus 20 s for the merges to settle).
+        #[arg(long)]
+        seconds: Option<f64>,
+        /// Map from the log's raw odometry with scan matching, not from its corrected poses.
+        #[arg(long)]
+        raw_odometry: bool,
+        /// Where the report, maps and charts go.
+        #[arg(long, default_value = "sim-out/replay")]
+        out: PathBuf,
     },
     /// Summarise a CARMEN laser log (plain or .gz): scans, beams, duration, path.
     LogInfo {
@@ -227,6 +249,28 @@ fn run(cli: Cli) -> Result<()> {
                     a.stats.last_compose.as_secs_f64() * 1e3,
                 )?;
             }
+        }
+        Command::Replay {
+            log,
+            world,
+            robots,
+            seconds,
+            raw_odometry,
+            out,
+        } => {
+            let scans = sim_harness::carmen::read_log(&log)?;
+            let mut replay = Replay::split(scans, robots).map_err(anyhow::Error::msg)?;
+            replay.raw_odometry = raw_odometry;
+            let seconds = seconds.unwrap_or(replay.duration_s() + 20.0);
+            let name = world.display().to_string();
+            let (world, _) = load_world(&name, 0)?;
+            let scenario = Scenario {
+                replay: Some(replay),
+                scan_matching: raw_odometry,
+                ..Scenario::new(robots, seconds, 0)
+            };
+            scenario.validate().map_err(anyhow::Error::msg)?;
+            simulate(&world, &log.display().to_string(), &scenario, &out)?;
         }
         Command::LogInfo { log } => log_info(&log)?,
     }

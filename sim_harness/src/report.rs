@@ -185,6 +185,10 @@ pub struct PeerJson {
     pub first_merge_s: Option<f64>,
     /// Whether a wrong placement was ever held.
     pub false_merge: bool,
+    /// Simulated time of the first wrong placement, seconds.
+    pub first_false_s: Option<f64>,
+    /// The largest translation error sampled while placed, metres.
+    pub worst_error_m: Option<f64>,
 }
 
 /// Summarises a run.
@@ -222,6 +226,12 @@ pub fn report(world: &World, world_name: &str, scenario: &Scenario, outcome: &Ou
                         rotation_error_deg: err.map(|e| e.1),
                         first_merge_s: p.first_merge_s,
                         false_merge: p.ever_false(),
+                        first_false_s: p.first_false_s,
+                        worst_error_m: p
+                            .samples
+                            .iter()
+                            .filter_map(|(_, e)| e.map(|e| e.0))
+                            .reduce(f64::max),
                     }
                 })
                 .collect();

@@ -2,6 +2,7 @@
 //! mesh between their agents, and how long it lasts. [`Scenario::demo`] and
 //! [`Scenario::room`] are the presets the CLI and the tests use.
 
+use crate::carmen::LaserScan;
 use crate::lidar::LidarSpec;
 use crate::robot::{DiffDrive, OdometryNoise};
 use agent::mesh::memory::Faults;
@@ -38,6 +39,79 @@ pub struct Partition {
     pub split: usize,
 }
 
+/// Speed at which a log without timestamps is replayed, metres per second.
+pub const REPLAY_SPEED_MPS: f64 = 0.5;
+
+/// The real-data mode: robots replay pieces of a real CARMEN log instead of driving.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Replay {
+    /// One piece of the log per robot, in time order within each piece.
+    pub pieces: Vec<Vec<LaserScan>>,
+    /// Feed the mapper the log's raw odometry (scan matching then does the SLAM) instead of
+    /// the log's corrected poses.
+    pub raw_odometry: bool,
+}
+
+impl Replay {
+    /// The log cut into `robots` consecutive pieces of equal scan counts; consecutive pieces
+    /// meet where one robot's path ends and the next one's begins, so their maps overlap.
+    ///
+    /// A log without usable timestamps (some CARMEN logs stamp every scan 0) is timed by its
+    /// path instead, at [`REPLAY_SPEED_MPS`].
+    pub fn split(mut scans: Vec<crate::carmen::LaserScan>, robots: usize) -> Result<Self, String> {
+        let stamped = scans
+            .windows(2)
+            .all(|w| w[1].stamp_s >= w[0].stamp_s && w[1].stamp_s.is_finite())
+            && scans.last().map(|s| s.stamp_s) > scans.first().map(|s| s.stamp_s);
+        if !stamped {
+            let mut t = 0.0;
+            let mut last = scans.first().map(|s| s.world_from_laser);
+            for scan in &mut scans {
+                if let Some(prev) = last {
+                    let step =
+                        (scan.world_from_laser.translation.vector - prev.translation.vector).norm();
+                    let turn = (scan.world_from_laser.rotation.angle() - prev.rotation.angle())
+                        .sin()
+                        .abs();
+                    // At least a tenth of a second a scan; a turn on the spot takes time too.
+                    t += (step / REPLAY_SPEED_MPS).max(turn / 0.5).max(0.1);
+                }
+                last = Some(scan.world_from_laser);
+                scan.stamp_s = t;
+            }
+        }
+        if robots == 0 || scans.len() < robots * 10 {
+            return Err(format!(
+                "{} scans cannot be split into {robots} pieces of at least 10",
+                scans.len()
+            ));
+        }
+        let per = scans.len() / robots;
+        let pieces = (0..robots)
+            .map(|k| {
+                let end = if k + 1 == robots {
+                    scans.len()
+                } else {
+                    (k + 1) * per
+                };
+                scans[k * per..end].to_vec()
+            })
+            .collect();
+        Ok(Self {
+            pieces,
+            raw_odometry: false,
+        })
+    }
+
+    /// The longest piece's duration, seconds.
+    pub fn duration_s(&self) -> f64 {
+        self.pieces
+            .iter()
+            .filter_map(|p| Some(p.last()?.stamp_s - p.first()?.stamp_s))
+            .fold(0.0, f64::max)
+    }
+}
+
 /// Everything about a run but the world.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Scenario {
@@ -71,6 +145,9 @@ pub struct Scenario {
     pub sample_interval_s: f64,
     /// Stop early once every robot's merged map covers this share of the free space.
     pub stop_at_coverage: Option<f64>,
+    /// Replay a real log instead of simulating motion and lidar (the world then only serves
+    /// the metrics).
+    pub replay: Option<Replay>,
 }
 
 impl Scenario {
@@ -97,6 +174,7 @@ impl Scenario {
             map_interval_s: 1.0,
             sample_interval_s: 1.0,
             stop_at_coverage: None,
+            replay: None,
         }
     }
 
@@ -145,6 +223,15 @@ impl Scenario {
         positive("map_interval_s", self.map_interval_s)?;
         positive("sample_interval_s", self.sample_interval_s)?;
         positive("lidar rate", self.lidar.rate_hz)?;
+        if let Some(r) = &self.replay {
+            if r.pieces.len() != self.robots || r.pieces.iter().any(Vec::is_empty) {
+                return Err(format!(
+                    "replay: {} pieces for {} robots",
+                    r.pieces.len(),
+                    self.robots
+                ));
+            }
+        }
         if let Some(p) = &self.partition {
             if !(p.split > 0 && p.split < self.robots && p.from_s < p.until_s) {
                 return Err(format!(

@@ -13,6 +13,7 @@
 //! Nothing here knows the truth but the simulation itself and the metrics: robots and agents
 //! see only their sensors and the mesh.
 
+use crate::carmen::LaserScan;
 use crate::explore::{Explorer, ExplorerOptions, Thresholds};
 use crate::lidar;
 use crate::mapping::{Mapper, MapperOptions};
@@ -78,6 +79,31 @@ struct SimRobot {
     trajectory: Vec<Point2<f64>>,
     distance_m: f64,
     blocked_steps: u64,
+    replay: Option<ReplayTrack>,
+}
+
+/// A robot replaying a piece of a real log.
+struct ReplayTrack {
+    scans: Vec<LaserScan>,
+    next: usize,
+    raw_odometry: bool,
+}
+
+/// Ranges at or beyond this in a real log are "no return" (CARMEN logs write the sensor's
+/// maximum, often 81.9 m, for nothing seen).
+const REPLAY_NO_RETURN_M: f32 = 40.0;
+
+/// A logged scan as the mapper takes it.
+fn scan_of(logged: &LaserScan) -> lidar::Scan {
+    let n = logged.ranges_m.len();
+    lidar::Scan {
+        ranges_m: logged
+            .ranges_m
+            .iter()
+            .map(|&r| (r.is_finite() && r > 0.01 && r < REPLAY_NO_RETURN_M).then_some(r))
+            .collect(),
+        angles_rad: (0..n).map(|i| logged.beam_angle_rad(i) as f32).collect(),
+    }
 }
 
 /// One agent and its endpoint (`None` once it left the mesh).
@@ -364,7 +390,14 @@ impl<'w, M: Mesh> Sim<'w, M> {
         meshes: Vec<M>,
     ) -> Result<Self, SimError> {
         let mut rng = ChaCha8Rng::seed_from_u64(scenario.seed);
-        let starts = start_poses(world, scenario, &mut rng)?;
+        let starts = match &scenario.replay {
+            Some(replay) => replay
+                .pieces
+                .iter()
+                .filter_map(|p| p.first().map(|s| s.world_from_laser))
+                .collect(),
+            None => start_poses(world, scenario, &mut rng)?,
+        };
         let mut robots = Vec::new();
         let mut agents = Vec::new();
         for (i, (start, mesh)) in starts.iter().zip(meshes).enumerate() {
@@ -388,6 +421,13 @@ impl<'w, M: Mesh> Sim<'w, M> {
                 trajectory: vec![start.translation.vector.into()],
                 distance_m: 0.0,
                 blocked_steps: 0,
+                replay: scenario.replay.as_ref().and_then(|r| {
+                    Some(ReplayTrack {
+                        scans: r.pieces.get(i)?.clone(),
+                        next: 0,
+                        raw_odometry: r.raw_odometry,
+                    })
+                }),
             });
             let config = NodeConfig {
                 swarm: swarm.clone(),
@@ -479,28 +519,19 @@ impl<'w, M: Mesh> Sim<'w, M> {
         let now = self.now();
         let scan_period = 1.0 / self.scenario.lidar.rate_hz;
         for (robot, agent) in self.robots.iter_mut().zip(&mut self.agents) {
-            let (v, w) = robot.command;
-            let motion = self.scenario.drive.step(self.world, &robot.truth, v, w, dt);
-            robot.distance_m += (motion.world_from_robot.translation.vector
-                - robot.truth.translation.vector)
-                .norm();
-            robot.blocked_steps += u64::from(motion.blocked);
-            robot.truth = motion.world_from_robot;
-            let odom = robot.odometry.update(&robot.truth, &mut robot.rng);
-            if t_s >= robot.next_scan_s {
-                robot.next_scan_s += scan_period;
-                let scan = lidar::scan(
-                    self.world,
-                    &robot.truth,
-                    &self.scenario.lidar,
-                    &mut robot.rng,
+            let estimate = if let Some(track) = robot.replay.as_mut() {
+                replay_step(
+                    &mut robot.mapper,
+                    track,
+                    &mut robot.truth,
+                    &mut robot.distance_m,
+                    &robot.world_from_start,
+                    t_s,
                 );
-                robot.mapper.update(&odom, &scan, &Se2::identity());
-            }
-            let estimate = robot
-                .mapper
-                .map_from_odom()
-                .map_or(odom, |map_from_odom| map_from_odom * odom);
+                robot.mapper.map_from_robot()
+            } else {
+                drive_step(robot, self.world, self.scenario, t_s, dt, scan_period)
+            };
             if t_s >= robot.next_map_s {
                 robot.next_map_s += self.scenario.map_interval_s;
                 agent.node.set_local_grid(robot.mapper.map().to_grid());
@@ -513,7 +544,67 @@ impl<'w, M: Mesh> Sim<'w, M> {
             );
         }
     }
+}
 
+/// Feeds the mapper every logged scan due by `t_s` (piece time, from its first scan).
+fn replay_step(
+    mapper: &mut Mapper,
+    track: &mut ReplayTrack,
+    truth: &mut Se2,
+    distance_m: &mut f64,
+    world_from_start: &Se2,
+    t_s: f64,
+) {
+    let Some(t0) = track.scans.first().map(|s| s.stamp_s) else {
+        return;
+    };
+    while let Some(logged) = track.scans.get(track.next) {
+        if logged.stamp_s - t0 > t_s {
+            break;
+        }
+        track.next += 1;
+        *distance_m +=
+            (logged.world_from_laser.translation.vector - truth.translation.vector).norm();
+        *truth = logged.world_from_laser;
+        let odom = if track.raw_odometry {
+            logged.odom_from_robot
+        } else {
+            world_from_start.inverse() * logged.world_from_laser
+        };
+        mapper.update(&odom, &scan_of(logged), &Se2::identity());
+    }
+}
+
+/// One step of a simulated robot: drive its command (stopping at walls), drift, and scan and
+/// map when the lidar is due. Returns the robot's pose estimate: the mapper's correction
+/// applied to the latest odometry.
+fn drive_step(
+    robot: &mut SimRobot,
+    world: &World,
+    scenario: &Scenario,
+    t_s: f64,
+    dt: f64,
+    scan_period: f64,
+) -> Se2 {
+    let (v, w) = robot.command;
+    let motion = scenario.drive.step(world, &robot.truth, v, w, dt);
+    robot.distance_m +=
+        (motion.world_from_robot.translation.vector - robot.truth.translation.vector).norm();
+    robot.blocked_steps += u64::from(motion.blocked);
+    robot.truth = motion.world_from_robot;
+    let odom = robot.odometry.update(&robot.truth, &mut robot.rng);
+    if t_s >= robot.next_scan_s {
+        robot.next_scan_s += scan_period;
+        let scan = lidar::scan(world, &robot.truth, &scenario.lidar, &mut robot.rng);
+        robot.mapper.update(&odom, &scan, &Se2::identity());
+    }
+    robot
+        .mapper
+        .map_from_odom()
+        .map_or(odom, |map_from_odom| map_from_odom * odom)
+}
+
+impl<'w, M: Mesh> Sim<'w, M> {
     fn step_agents(&mut self) {
         let now = self.now();
         for agent in &mut self.agents {
@@ -549,6 +640,10 @@ impl<'w, M: Mesh> Sim<'w, M> {
     fn step_explorers(&mut self, t_s: f64) {
         let now = self.now();
         for (robot, agent) in self.robots.iter_mut().zip(&mut self.agents) {
+            if robot.replay.is_some() {
+                // A replayed robot follows its log.
+                continue;
+            }
             let node = &mut agent.node;
             let Some(map) = node.merged().or(node.local_grid()).cloned() else {
                 continue;

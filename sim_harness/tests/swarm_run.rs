@@ -178,3 +178,56 @@ fn nonsense_scenarios_are_refused_with_a_reason() {
         assert!(err.contains(what), "{err}");
     }
 }
+
+#[test]
+fn a_real_log_replayed_as_three_robots_merges_where_the_log_says() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let scans =
+        sim_harness::carmen::read_log(&root.join("fixtures/logs/freiburg-079-corrected.log.gz"))
+            .unwrap();
+    let map = agent::mapfile::load_map(
+        &root.join("fixtures/maps/freiburg_079_corrected.yaml"),
+        &Default::default(),
+    )
+    .unwrap();
+    let world = World::from_map(map.grid).unwrap();
+    // Cut in three: each robot's path ends where the next one's begins.
+    let replay = sim_harness::scenario::Replay::split(scans, 3).unwrap();
+    let seconds = replay.duration_s() + 15.0;
+    let scenario = Scenario {
+        replay: Some(replay),
+        scan_matching: false,
+        ..Scenario::new(3, seconds, 0)
+    };
+    let outcome = run(&world, &scenario);
+    let report = sim_harness::report::report(&world, "freiburg-079", &scenario, &outcome);
+    // Consecutive pieces overlap; the first and the last may only meet through the middle one.
+    for agent in &report.agents {
+        let me: usize = agent.id[1..].parse().unwrap();
+        for peer in &agent.peers {
+            let other: usize = peer.id[1..].parse().unwrap();
+            if me.abs_diff(other) == 1 {
+                assert!(peer.merged, "{} has not merged {}", agent.id, peer.id);
+            }
+            if peer.merged {
+                let (m, deg) = (
+                    peer.transform_error_m.unwrap(),
+                    peer.rotation_error_deg.unwrap(),
+                );
+                assert!(
+                    m < 0.15 && deg < 1.0,
+                    "{} places {} off by {m:.3} m, {deg:.2} deg",
+                    agent.id,
+                    peer.id
+                );
+            }
+        }
+        assert!(
+            agent.map_accuracy > 0.9,
+            "{}: {}",
+            agent.id,
+            agent.map_accuracy
+        );
+    }
+    assert_eq!(report.false_merges, 0);
+}
