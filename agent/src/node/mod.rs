@@ -225,7 +225,7 @@ struct MergeState {
 
 /// An input that grew by this factor of known cells since the last estimate is worth a new
 /// one...
-const ESTIMATE_GROWTH: f64 = 1.1;
+const ESTIMATE_GROWTH: f64 = 1.2;
 /// ...and every map that changed at all gets one at least this often.
 const ESTIMATE_REFRESH: Duration = Duration::from_secs(20);
 
@@ -804,7 +804,7 @@ impl Node {
         }
         // Maps that changed only a little keep their placements (the merged map still shows
         // their new cells): an estimate is worth it for a new map, new links, a map that grew
-        // by a tenth, or now and then.
+        // by a fifth, or now and then.
         let refresh = self
             .merge
             .started_at
