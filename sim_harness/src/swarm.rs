@@ -345,8 +345,7 @@ pub fn run(
             let partition = scenario.partition;
             let ids: Vec<RobotId> = (0..scenario.robots).map(robot_id).collect();
             let mut partitioned = false;
-            let (outcome, _meshes) = Sim::new(world, scenario, clock.clone(), &swarm_id, meshes)?
-                .run(progress, &mut |t_s| {
+            let mut partition_hook = |t_s: f64| {
                 let Some(p) = partition else {
                     return;
                 };
@@ -360,7 +359,9 @@ pub fn run(
                     hub.heal();
                     partitioned = false;
                 }
-            })?;
+            };
+            let sim = Sim::new(world, scenario, clock.clone(), &swarm_id, meshes)?;
+            let (outcome, _meshes) = sim.run(progress, &mut partition_hook)?;
             Ok(outcome)
         }
         MeshKind::Zenoh => crate::zenoh_sim::run(world, scenario, clock, &swarm_id, progress),
