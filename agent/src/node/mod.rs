@@ -888,13 +888,18 @@ impl Node {
                 .peer(&k.robot)
                 .is_some_and(|p| p.alive && p.epoch == Some(k.epoch))
         };
+        // A peer that publishes links runs its own merge: it searches its pairs itself.
+        let merging =
+            |k: &MapKey| alive(k) && self.peers.peer(&k.robot).is_some_and(|p| p.links.is_some());
         let mut skip = Vec::new();
         for i in 0..inputs.len() {
             for j in i + 1..inputs.len() {
-                // Two live peers align their own maps and publish the link, which comes back
-                // here as a hint to re-verify: searching their pair too would make the swarm's
-                // work grow with the cube of its size.
-                if i > 0 && alive(&inputs[i].key) && alive(&inputs[j].key) {
+                // Two live peers, one of them merging, align their maps themselves and publish
+                // the link, which comes back here as a hint to re-verify: searching their pair
+                // too would make the swarm's work grow with the cube of its size. Pairs of
+                // peers that publish no links (yet) are searched here.
+                let (a, b) = (&inputs[i].key, &inputs[j].key);
+                if i > 0 && alive(a) && alive(b) && (merging(a) || merging(b)) {
                     skip.push((i, j));
                     continue;
                 }
