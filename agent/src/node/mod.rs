@@ -861,20 +861,7 @@ impl Node {
 
     /// Pairs of input indices not worth searching again yet; records the inputs' known cells.
     fn skipped_pairs(&mut self, inputs: &[MergeInput], now: Now) -> Vec<(usize, usize)> {
-        let mut known = Vec::with_capacity(inputs.len());
-        for input in inputs {
-            let cached = self
-                .merge
-                .known
-                .get(&input.key)
-                .filter(|(revision, _)| *revision == input.revision)
-                .map(|(_, n)| *n);
-            let n = cached.unwrap_or_else(|| input.grid.census().known_cells());
-            self.merge
-                .known
-                .insert(input.key.clone(), (input.revision, n));
-            known.push(n);
-        }
+        let known: Vec<usize> = inputs.iter().map(|i| self.known_cells(i)).collect();
         self.merge
             .known
             .retain(|k, _| inputs.iter().any(|i| i.key == *k));
