@@ -6,9 +6,10 @@ use crate::metrics;
 use crate::picture;
 use crate::plot::{self, Chart, Series};
 use crate::scenario::{MeshKind, Scenario, StartMode};
-use crate::swarm::Outcome;
+use crate::swarm::{Outcome, robot_id};
 use crate::world::World;
 use agent::mapfile::{SaveOptions, save_map};
+use engine::geometry::Se2;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -350,7 +351,46 @@ pub fn write_outputs(
         .save(&world_png)
         .map_err(|e| write_err(&world_png, e))?;
     charts(dir, outcome)?;
+    write_evidence(dir, outcome)?;
     Ok(report)
+}
+
+/// Each pair's first false merge as a folder a developer can feed to `swarm-agent merge`:
+/// the two maps (map_server YAML + PGM) and what was estimated against the truth.
+fn write_evidence(dir: &Path, outcome: &Outcome) -> Result<(), ReportError> {
+    for e in &outcome.false_merge_evidence {
+        let (agent, peer) = (robot_id(e.agent), robot_id(e.peer));
+        let sub = dir
+            .join("false_merges")
+            .join(format!("{agent}_{peer}_t{:.1}", e.t_s));
+        std::fs::create_dir_all(&sub).map_err(|err| write_err(&sub, err))?;
+        for (name, grid) in [("agent", &e.agent_map), ("peer", &e.peer_map)] {
+            let yaml = sub.join(format!("{name}.yaml"));
+            save_map(grid, &yaml, &SaveOptions::default()).map_err(|err| write_err(&yaml, err))?;
+        }
+        let pose = |t: &Se2| {
+            serde_json::json!({
+                "x": t.translation.x,
+                "y": t.translation.y,
+                "theta": t.rotation.angle(),
+            })
+        };
+        let (error_m, error_deg) = metrics::transform_error(&e.estimate, &e.truth);
+        let info = serde_json::json!({
+            "t_s": e.t_s,
+            "agent": agent.to_string(),
+            "peer": peer.to_string(),
+            "estimate": pose(&e.estimate),
+            "truth": pose(&e.truth),
+            "error_m": error_m,
+            "error_deg": error_deg,
+            "rerun": "swarm-agent merge --report r.json agent.yaml peer.yaml",
+        });
+        let path = sub.join("evidence.json");
+        let json = serde_json::to_vec_pretty(&info).map_err(|err| write_err(&path, err))?;
+        agent::fsutil::atomic_write(&path, &json).map_err(|err| write_err(&path, err))?;
+    }
+    Ok(())
 }
 
 fn charts(dir: &Path, outcome: &Outcome) -> Result<(), ReportError> {

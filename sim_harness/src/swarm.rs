@@ -159,6 +159,26 @@ pub struct AgentOutcome {
     pub blocked_steps: u64,
 }
 
+/// What an agent held when it first placed a peer wrongly: the two maps it merged and the
+/// placement, so the case can be re-run through `swarm-agent merge` and studied.
+#[derive(Clone, Debug)]
+pub struct FalseMergeEvidence {
+    /// Simulated time of the sample that found it.
+    pub t_s: f64,
+    /// The agent (robot index).
+    pub agent: usize,
+    /// The peer it misplaced (robot index).
+    pub peer: usize,
+    /// Its estimate of the peer's map frame in its own.
+    pub estimate: Se2,
+    /// The true transform.
+    pub truth: Se2,
+    /// The agent's own map then.
+    pub agent_map: Arc<OccupancyGrid>,
+    /// The agent's copy of the peer's map then.
+    pub peer_map: Arc<OccupancyGrid>,
+}
+
 /// Where the wall-clock time of a run went, seconds.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Profile {
@@ -191,6 +211,8 @@ pub struct Outcome {
     pub tolerance: Tolerance,
     /// Where the time went.
     pub profile: Profile,
+    /// The maps behind each pair's first false merge.
+    pub false_merge_evidence: Vec<FalseMergeEvidence>,
 }
 
 impl Outcome {
@@ -376,6 +398,7 @@ pub(crate) struct Sim<'w, M> {
     robots: Vec<SimRobot>,
     agents: Vec<SimAgent<M>>,
     tracks: Vec<Vec<PairTrack>>,
+    evidence: Vec<FalseMergeEvidence>,
     samples: Vec<Sample>,
     tolerance: Tolerance,
     stride: usize,
@@ -455,6 +478,7 @@ impl<'w, M: Mesh> Sim<'w, M> {
             robots,
             agents,
             tracks: vec![vec![PairTrack::default(); n]; n],
+            evidence: Vec::new(),
             samples: Vec::new(),
             tolerance: Tolerance::default(),
             stride: coverage_stride(world),
@@ -695,7 +719,24 @@ impl<'w, M: Mesh> Sim<'w, M> {
                 }
                 let truth = starts[k].inverse() * starts[j];
                 let estimate = placement(&agent.node, j);
+                let was_false = track.ever_false();
                 track.sample(t_s, estimate.as_ref(), &truth, &self.tolerance);
+                if track.ever_false() && !was_false {
+                    let peer_map = peer_grid(&agent.node, j);
+                    if let (Some(estimate), Some(agent_map), Some(peer_map)) =
+                        (estimate, locals[k].clone(), peer_map)
+                    {
+                        self.evidence.push(FalseMergeEvidence {
+                            t_s,
+                            agent: k,
+                            peer: j,
+                            estimate,
+                            truth,
+                            agent_map,
+                            peer_map,
+                        });
+                    }
+                }
             }
         }
         let team_coverage = self.team_coverage(&locals);
@@ -794,9 +835,17 @@ impl<'w, M: Mesh> Sim<'w, M> {
             agents,
             tolerance: self.tolerance,
             profile: self.profile,
+            false_merge_evidence: self.evidence,
         };
         (outcome, meshes)
     }
+}
+
+/// The agent's copy of robot `j`'s current map.
+fn peer_grid(node: &Node, j: usize) -> Option<Arc<OccupancyGrid>> {
+    let robot = robot_id(j);
+    let epoch = node.peers().peer(&robot).and_then(|p| p.epoch)?;
+    node.peers().map(&MapKey { robot, epoch })?.grid().cloned()
 }
 
 /// Agent's current placement of robot `j`'s current map.
