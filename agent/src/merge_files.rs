@@ -172,7 +172,11 @@ pub fn merge_files(request: &MergeRequest) -> Result<ReportJson, MergeFilesError
             orb_inliers = a.orb_inliers,
             candidates = a.candidates,
             acceptance = format_args!("{:.3}", a.agreement.acceptance()),
+            agree = a.agreement.agree,
+            conflict = a.agreement.conflict,
             runner_up = format_args!("{:.3}", a.runner_up_ratio),
+            cross = format_args!("{:.0}", a.agreement.cross_agree),
+            overlap_cells = format_args!("{:.0}", a.agreement.overlap_cells),
             overlap = format_args!("{:.3}", a.agreement.overlap_share()),
             verdict = ?a.verdict,
             "pair aligned"

@@ -48,8 +48,29 @@ pub struct AlignOptions {
     pub fine_max_points: usize,
     /// Least acceptance index (wall agreement) for a merge.
     pub min_acceptance: f64,
+    /// Least lower bound on the acceptance index at `acceptance_z` standard deviations (see
+    /// [`Agreement::acceptance_bound`]): small fits must agree better than large ones.
+    pub min_acceptance_bound: f64,
+    /// Standard deviations for that bound.
+    pub acceptance_z: f64,
     /// Least length of agreeing wall for a merge (metres, both directions summed).
     pub min_agree_m: f64,
+    /// Least agreeing wall across the least constrained direction (metres, both directions
+    /// summed; see [`Agreement::cross_agree`]): maps that agree only along parallel walls, a
+    /// hallway seen from inside, fit anywhere along them.
+    pub min_cross_agree_m: f64,
+    /// Least area both maps know where one is placed on the other, m². A fit of two maps that
+    /// are each a few scans wide is a local pattern that a large building repeats.
+    pub min_overlap_m2: f64,
+    /// A winner whose agreeing walls constrain one direction much less than the other
+    /// (`cross_agree` below this share of `agree`: a hallway, not a room) is slid along that
+    /// direction and tried again at each step as a rival: a hallway piece that fits as well a
+    /// few metres along is ambiguous, and the search, keeping few hits, may not have seen it.
+    pub slide_below_ratio: f64,
+    /// Step of that slide, metres; it starts one step beyond `perturbation_m`.
+    pub slide_step_m: f64,
+    /// How far the slide goes each way, metres.
+    pub slide_max_m: f64,
     /// Least overlap of known cells, as a share of the smaller map, for a merge. Correct
     /// placements of maps that must merge overlap by 0.15 or more; wrong placements that happen
     /// to line up a few walls overlap by almost nothing.
@@ -81,8 +102,15 @@ impl Default for AlignOptions {
             coarse_max_points: 400,
             fine_max_points: 800,
             min_acceptance: 0.85,
+            min_acceptance_bound: 0.82,
+            acceptance_z: 2.0,
             min_agree_m: 5.0,
+            min_cross_agree_m: 0.4,
             min_overlap_share: 0.08,
+            min_overlap_m2: 12.0,
+            slide_below_ratio: 0.2,
+            slide_step_m: 0.25,
+            slide_max_m: 5.0,
             max_runner_up_ratio: 0.8,
             perturbation_m: 1.0,
             perturbation_rad: 0.12,
@@ -190,6 +218,8 @@ pub enum Rejection {
     LowAcceptance,
     /// The best hypothesis explains too little wall to be sure.
     SmallOverlap,
+    /// The agreeing walls all run one way: the placement along them is a guess.
+    Degenerate,
     /// Another, different hypothesis is nearly as good: ambiguous.
     Ambiguous,
 }
@@ -410,16 +440,32 @@ impl<'a> Refiner<'a> {
         let rank = agr.rank(&self.options.verify);
         (t, agr, rank)
     }
+
+    /// Like `refine_and_verify` for a candidate already at the right angle and within a cell
+    /// or two across (the winner slid along its weak direction): a much smaller window.
+    fn touch_up_and_verify(&self, c: &Se2) -> (Se2, Agreement, f64) {
+        let field = &self.a.fine.score;
+        let near = refine(field, &self.refine_points, c, 3, 1, self.fine_step);
+        let t = refine(field, &self.fine_points, &near, 1, 1, self.fine_step * 0.5);
+        let agr = verify::agreement(&self.a.fine, &self.b.fine, &t, &self.options.verify);
+        let rank = agr.rank(&self.options.verify);
+        (t, agr, rank)
+    }
 }
 
 /// The checks a placement must pass on its own, whatever its rivals.
 fn absolute_verdict(agr: &Agreement, res: f64, options: &AlignOptions) -> Result<(), Rejection> {
-    if agr.acceptance() < options.min_acceptance {
+    if agr.acceptance() < options.min_acceptance
+        || agr.acceptance_bound(options.acceptance_z) < options.min_acceptance_bound
+    {
         Err(Rejection::LowAcceptance)
     } else if (agr.agree as f64) * res < options.min_agree_m
         || agr.overlap_share() < options.min_overlap_share
+        || agr.overlap_cells * res * res < options.min_overlap_m2
     {
         Err(Rejection::SmallOverlap)
+    } else if agr.cross_agree * res < options.min_cross_agree_m {
+        Err(Rejection::Degenerate)
     } else {
         Ok(())
     }
@@ -628,6 +674,21 @@ fn align_directed(
     let pivot = Point2::from(
         b.fine.walls.iter().map(|p| p.coords).sum::<Vector2<f64>>() / b.fine.walls.len() as f64,
     );
+    // Rivals along the weak direction: the search keeps few hits and may have found only one
+    // of a hallway's many equally good places, so the winner slid along it is tried too.
+    let anisotropic = agr.cross_agree < options.slide_below_ratio * agr.agree as f64;
+    if anisotropic && absolute_verdict(&agr, res, options).is_ok() && options.slide_step_m > 0.0 {
+        let (sin, cos) = agr.weak_axis.sin_cos();
+        let mut d = options.perturbation_m + options.slide_step_m;
+        while d <= options.slide_max_m + 1e-9 {
+            for signed in [d, -d] {
+                let cells = signed / res;
+                let slid = Isometry2::translation(cells * cos, cells * sin) * best;
+                verified.push(refiner.touch_up_and_verify(&slid));
+            }
+            d += options.slide_step_m;
+        }
+    }
     // Rivals are other real placements (enough overlap to be true), whatever their agreement.
     let runner_up = verified
         .iter()

@@ -90,6 +90,8 @@ pub struct Fields {
     pub search: Option<SearchLayer>,
     /// Centres of known cells, evenly subsampled to at most `MAX_KNOWN_SAMPLES`.
     pub known_samples: Vec<Point2<f64>>,
+    /// Known cells in all.
+    pub known_cells: usize,
 }
 
 /// Known cells kept for measuring overlap.
@@ -203,6 +205,7 @@ impl Fields {
             score,
             walls,
             known_samples,
+            known_cells: known,
             search,
         })
     }

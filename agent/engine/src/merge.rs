@@ -312,6 +312,8 @@ pub fn estimate(
             agree = alignment.agreement.agree,
             conflict = alignment.agreement.conflict,
             runner_up = format_args!("{:.3}", alignment.runner_up_ratio),
+            cross = format_args!("{:.0}", alignment.agreement.cross_agree),
+            overlap_cells = format_args!("{:.0}", alignment.agreement.overlap_cells),
             overlap = format_args!("{:.3}", alignment.agreement.overlap_share()),
             transform = ?alignment.a_map_from_b_map.map(|t| crate::geometry::xytheta(&t)),
             verdict = ?alignment.verdict,

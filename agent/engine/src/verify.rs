@@ -6,6 +6,11 @@
 //! lands on unknown says nothing. True placements of cut real maps agree on about 0.9 of their
 //! walls, wrong ones near 0.3. Hypotheses are ranked by agreement minus conflicts, so a wrong
 //! placement that lines up many walls but also drives walls through open space loses.
+//!
+//! Agreement along one straight wall, or two parallel ones, says where the map lies across the
+//! wall but nothing about where along it: a hallway matches itself shifted by any amount. So
+//! each agreeing wall cell also contributes its wall's normal to a direction tensor, whose
+//! smaller eigenvalue is how much agreeing wall constrains the least constrained direction.
 
 use crate::fields::{CellKind, Fields};
 use nalgebra::Isometry2;
@@ -21,6 +26,8 @@ pub struct VerifyOptions {
     pub conflict_weight: f64,
     /// Walls checked per direction at most (evenly subsampled beyond).
     pub max_points: usize,
+    /// Half-width of the window whose wall cells give a wall cell's direction (cells).
+    pub normal_radius: i64,
 }
 
 impl Default for VerifyOptions {
@@ -30,6 +37,7 @@ impl Default for VerifyOptions {
             conflict_cells: 2.5,
             conflict_weight: 2.0,
             max_points: 6_000,
+            normal_radius: 3,
         }
     }
 }
@@ -53,6 +61,15 @@ pub struct Agreement {
     pub known_overlap_source: f64,
     /// Share of the target's known cells landing on the source's known cells.
     pub known_overlap_target: f64,
+    /// Agreeing walls, in checked cells, across the least constrained direction: the smaller
+    /// eigenvalue of the sum of their normals' outer products, each weighted by how straight
+    /// its wall is there. Near zero when every agreeing wall is parallel.
+    pub cross_agree: f64,
+    /// The least constrained direction, radians in the target's cell frame.
+    pub weak_axis: f64,
+    /// Cells where both maps are known: the area the two maps can be checked against each
+    /// other on (the mean of the two directions' estimates).
+    pub overlap_cells: f64,
 }
 
 impl Agreement {
@@ -64,6 +81,22 @@ impl Agreement {
         } else {
             self.agree as f64 / d as f64
         }
+    }
+
+    /// Wilson score lower bound on the acceptance index at `z` standard deviations, counting
+    /// each checked wall as one trial: a fit of a few metres of wall that agrees at 0.85 is
+    /// a much weaker claim than one of a whole floor that does, since a search over a whole
+    /// building finds some small patch that fits that well by chance.
+    pub fn acceptance_bound(&self, z: f64) -> f64 {
+        let n = (self.agree + self.conflict) as f64;
+        if n == 0.0 {
+            return 0.0;
+        }
+        let p = self.agree as f64 / n;
+        let z2 = z * z;
+        let centre = p + z2 / (2.0 * n);
+        let half = z * (p * (1.0 - p) / n + z2 / (4.0 * n * n)).sqrt();
+        ((centre - half) / (1.0 + z2 / n)).max(0.0)
     }
 
     /// Overlap relative to the smaller map: the larger of the two known-cell overlap shares.
@@ -82,12 +115,48 @@ struct Tally {
     conflict: usize,
     overlap: usize,
     checked: usize,
+    /// Direction tensor [xx, xy, yy] of the agreeing walls' normals, in the common frame.
+    tensor: [f64; 3],
 }
 
+/// The unit normal of the wall through wall cell `(c, r)` of `fields`, weighted by the wall's
+/// coherence there (1 on a straight wall, 0 at a corner or a blob), from the scatter of the
+/// wall cells around it.
+fn wall_normal(fields: &Fields, c: i64, r: i64, radius: i64) -> Option<(f64, f64)> {
+    let (mut xx, mut xy, mut yy, mut n) = (0.0, 0.0, 0.0, 0usize);
+    for dr in -radius..=radius {
+        for dc in -radius..=radius {
+            if fields.kind(c + dc, r + dr) == CellKind::Wall {
+                let (x, y) = (dc as f64, dr as f64);
+                xx += x * x;
+                xy += x * y;
+                yy += y * y;
+                n += 1;
+            }
+        }
+    }
+    if n < 3 {
+        return None;
+    }
+    // Principal axis of the scatter is the wall's direction; the normal is across it.
+    let spread = (xx - yy).hypot(2.0 * xy);
+    let total = xx + yy;
+    if total <= 0.0 {
+        return None;
+    }
+    let coherence = spread / total;
+    let along = 0.5 * (2.0 * xy).atan2(xx - yy);
+    let normal = along + std::f64::consts::FRAC_PI_2;
+    Some((coherence * normal.cos(), coherence * normal.sin()))
+}
+
+/// Counts `from`'s walls landing on `onto`; normals are turned by `to_common` (radians) into
+/// the frame the two directions' tensors are summed in.
 fn count(
     from: &Fields,
     onto: &Fields,
     onto_from_walls: &Isometry2<f64>,
+    to_common: f64,
     options: &VerifyOptions,
 ) -> Tally {
     let mut out = Tally {
@@ -95,7 +164,9 @@ fn count(
         conflict: 0,
         overlap: 0,
         checked: 0,
+        tensor: [0.0; 3],
     };
+    let (sin, cos) = to_common.sin_cos();
     let walls = &from.walls;
     let stride = walls.len().div_ceil(options.max_points.max(1)).max(1);
     for p in walls.iter().step_by(stride) {
@@ -110,6 +181,18 @@ fn count(
         let d = onto.distance(c, r);
         if d <= options.agree_cells {
             out.agree += 1;
+            let (pc, pr) = (p.x.floor() as i64, p.y.floor() as i64);
+            if let Some((nx, ny)) = wall_normal(from, pc, pr, options.normal_radius) {
+                // Weighted normal turned into the common frame; its outer product, whose
+                // trace is the coherence squared, so a straight wall cell counts about one.
+                let (x, y) = (cos * nx - sin * ny, sin * nx + cos * ny);
+                let w = (x * x + y * y).sqrt();
+                if w > 0.0 {
+                    out.tensor[0] += x * x / w;
+                    out.tensor[1] += x * y / w;
+                    out.tensor[2] += y * y / w;
+                }
+            }
         } else if kind == CellKind::Free && d > options.conflict_cells {
             out.conflict += 1;
         }
@@ -140,8 +223,12 @@ pub fn agreement(
     options: &VerifyOptions,
 ) -> Agreement {
     let b_from_a = a_from_b.inverse();
-    let ab = count(b, a, a_from_b, options);
-    let ba = count(a, b, &b_from_a, options);
+    let ab = count(b, a, a_from_b, a_from_b.rotation.angle(), options);
+    let ba = count(a, b, &b_from_a, 0.0, options);
+    let [xx, xy, yy] = [0, 1, 2].map(|i| ab.tensor[i] + ba.tensor[i]);
+    let known_overlap_source = known_overlap(b, a, a_from_b);
+    let known_overlap_target = known_overlap(a, b, &b_from_a);
+    let cross_agree = (0.5 * (xx + yy) - (0.5 * (xx - yy)).hypot(xy)).max(0.0);
     Agreement {
         agree: ab.agree + ba.agree,
         conflict: ab.conflict + ba.conflict,
@@ -149,8 +236,13 @@ pub fn agreement(
         checked_source: ab.checked,
         overlap_target: ba.overlap,
         checked_target: ba.checked,
-        known_overlap_source: known_overlap(b, a, a_from_b),
-        known_overlap_target: known_overlap(a, b, &b_from_a),
+        known_overlap_source,
+        known_overlap_target,
+        cross_agree,
+        weak_axis: 0.5 * (2.0 * xy).atan2(xx - yy) + std::f64::consts::FRAC_PI_2,
+        overlap_cells: 0.5
+            * (known_overlap_source * b.known_cells as f64
+                + known_overlap_target * a.known_cells as f64),
     }
 }
 
@@ -193,6 +285,81 @@ mod tests {
         assert!(off.conflict > 20, "{off:?}");
         assert!(off.acceptance() < 0.8, "{off:?}");
         assert!(off.rank(&o) < same.rank(&o));
+    }
+
+    #[test]
+    fn parallel_walls_constrain_one_direction_only() {
+        // A hallway: two long parallel walls and nothing across them.
+        let g = GridGeometry::new(80, 12, 0.05, se2(0.0, 0.0, 0.0)).unwrap();
+        let mut hall = OccupancyGrid::filled(g, FREE);
+        for c in 0..80 {
+            hall.set(c, 0, OCCUPIED);
+            hall.set(c, 11, OCCUPIED);
+        }
+        let f = Fields::new(&hall, &FieldOptions::default()).unwrap();
+        let o = VerifyOptions::default();
+        let same = agreement(&f, &f, &se2(0.0, 0.0, 0.0), &o);
+        let slid = agreement(&f, &f, &se2(20.0, 0.0, 0.0), &o);
+        // Sliding along the hall agrees as well as the truth: only the tensor can tell.
+        assert_eq!(slid.conflict, 0);
+        assert!(same.agree > 300, "{same:?}");
+        assert!(same.cross_agree < 5.0, "{same:?}");
+        // The weak direction runs along the hall.
+        assert!(same.weak_axis.sin().abs() < 0.05, "{same:?}");
+        // The room's walls run both ways, and so does its agreement, however it is turned.
+        let room = Fields::new(&room(), &FieldOptions::default()).unwrap();
+        let r = agreement(&room, &room, &se2(0.0, 0.0, 0.0), &o);
+        assert!(r.cross_agree > 100.0, "{r:?}");
+    }
+
+    #[test]
+    fn the_tensor_sums_both_directions_in_one_frame() {
+        // The hallway against a copy of itself stood on end: B's walls run up the page, and
+        // the hypothesis turns them onto A's. Summed in one frame, every normal points across
+        // the hall; summed in each map's own frame, they would look like walls both ways.
+        let g = GridGeometry::new(80, 12, 0.05, se2(0.0, 0.0, 0.0)).unwrap();
+        let mut hall = OccupancyGrid::filled(g, FREE);
+        let g = GridGeometry::new(12, 80, 0.05, se2(0.0, 0.0, 0.0)).unwrap();
+        let mut upright = OccupancyGrid::filled(g, FREE);
+        for k in 0..80 {
+            hall.set(k, 0, OCCUPIED);
+            hall.set(k, 11, OCCUPIED);
+            upright.set(0, k, OCCUPIED);
+            upright.set(11, k, OCCUPIED);
+        }
+        let a = Fields::new(&hall, &FieldOptions::default()).unwrap();
+        let b = Fields::new(&upright, &FieldOptions::default()).unwrap();
+        let o = VerifyOptions::default();
+        let t = se2(0.0, 12.0, -std::f64::consts::FRAC_PI_2);
+        let agr = agreement(&a, &b, &t, &o);
+        assert!(agr.agree > 300 && agr.conflict == 0, "{agr:?}");
+        assert!(agr.cross_agree < 5.0, "{agr:?}");
+        assert!(agr.weak_axis.sin().abs() < 0.05, "{agr:?}");
+    }
+
+    #[test]
+    fn the_acceptance_bound_asks_more_of_little_evidence() {
+        let of = |agree, conflict| Agreement {
+            agree,
+            conflict,
+            ..Agreement::default()
+        };
+        let (small, large) = (of(190, 33), of(2_300, 310));
+        assert!((small.acceptance() - 0.852).abs() < 1e-3);
+        assert!(large.acceptance() > 0.88);
+        // Same z: the bound of the small fit falls well below its index, the large one's not.
+        assert!(
+            small.acceptance_bound(2.0) < 0.81,
+            "{}",
+            small.acceptance_bound(2.0)
+        );
+        assert!(
+            large.acceptance_bound(2.0) > 0.86,
+            "{}",
+            large.acceptance_bound(2.0)
+        );
+        assert_eq!(of(0, 0).acceptance_bound(2.0), 0.0);
+        assert!(of(10, 0).acceptance_bound(2.0) < 1.0);
     }
 
     #[test]

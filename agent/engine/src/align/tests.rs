@@ -230,3 +230,120 @@ fn same_input_same_answer() {
         align_pair(&pa, &pb, None, &opts).unwrap()
     );
 }
+
+/// A hallway `len` cells long, 40 wide (rows 20 to 59 of an 80-row grid, unknown outside),
+/// walls one cell thick, with identical doors every `period` cells on both sides. Each door
+/// has a short wall running outwards from each jamb, as the rooms behind it would.
+fn hallway(len: u32, period: Option<u32>) -> OccupancyGrid {
+    let g = GridGeometry::new(len, 80, 0.05, se2(0.0, 0.0, 0.0)).unwrap();
+    let mut grid = OccupancyGrid::filled(g, UNKNOWN);
+    for c in 0..len {
+        for r in 21..59 {
+            grid.set(c, r, FREE);
+        }
+        let door = period.is_some_and(|p| c % p >= 20 && c % p < 38);
+        if door {
+            for r in [20, 59] {
+                grid.set(c, r, FREE);
+            }
+        } else {
+            grid.set(c, 20, OCCUPIED);
+            grid.set(c, 59, OCCUPIED);
+        }
+        // The jambs' walls, outwards from the hallway.
+        if period.is_some_and(|p| c % p == 19 || c % p == 38) {
+            for r in (15..20).chain(60..65) {
+                grid.set(c, r, OCCUPIED);
+            }
+        }
+    }
+    grid
+}
+
+/// Options under which the search returns a single hit and ORB proposes nothing, so a rival
+/// can only come from the checks under test.
+fn single_hit_options() -> AlignOptions {
+    let mut opts = AlignOptions::default();
+    opts.search.max_hits = 1;
+    opts.ransac.min_inliers = usize::MAX;
+    opts
+}
+
+#[test]
+fn a_piece_of_a_featureless_hallway_is_degenerate() {
+    let opts = single_hit_options();
+    let a = hallway(1200, None);
+    let b = piece(&a, rect(400, 0, 200, 80), &se2(1.0, -2.0, 0.7), 4);
+    let pa = PreparedMap::new(a, &opts).unwrap();
+    let pb = PreparedMap::new(b, &opts).unwrap();
+    let r = align_pair(&pa, &pb, None, &opts).unwrap();
+    // It fits anywhere along the hallway, and with no rival to compare, only the direction
+    // of its agreeing walls says so.
+    assert_eq!(r.verdict, Err(Rejection::Degenerate), "{r:?}");
+    assert!(r.agreement.acceptance() > 0.9, "{r:?}");
+}
+
+#[test]
+fn a_hallway_piece_that_fits_one_door_along_is_ambiguous() {
+    let opts = single_hit_options();
+    let a = hallway(1200, Some(60));
+    let b = piece(&a, rect(400, 0, 240, 80), &se2(1.0, -2.0, 0.7), 4);
+    let pa = PreparedMap::new(a, &opts).unwrap();
+    let pb = PreparedMap::new(b, &opts).unwrap();
+    let r = align_pair(&pa, &pb, None, &opts).unwrap();
+    // The door walls pin it across and along, so it is not degenerate; but it fits as well
+    // three metres along, where sliding the winner finds the rival the search did not keep.
+    assert_eq!(r.verdict, Err(Rejection::Ambiguous), "{r:?}");
+    assert!(r.runner_up_ratio > 0.9, "{r:?}");
+    let no_slide = AlignOptions {
+        slide_step_m: 0.0,
+        ..opts
+    };
+    let r = align_pair(&pa, &pb, None, &no_slide).unwrap();
+    assert!(
+        r.accepted(),
+        "without the slide the guess goes through: {r:?}"
+    );
+}
+
+/// A 3.4 m x 2.6 m room, fully seen, with an L-shaped wall inside that breaks its symmetry.
+fn small_room() -> OccupancyGrid {
+    let g = GridGeometry::new(68, 52, 0.05, se2(0.0, 0.0, 0.0)).unwrap();
+    let mut grid = OccupancyGrid::filled(g, FREE);
+    for c in 0..68 {
+        grid.set(c, 0, OCCUPIED);
+        grid.set(c, 51, OCCUPIED);
+    }
+    for r in 0..52 {
+        grid.set(0, r, OCCUPIED);
+        grid.set(67, r, OCCUPIED);
+    }
+    for c in 12..30 {
+        grid.set(c, 14, OCCUPIED);
+    }
+    for r in 14..34 {
+        grid.set(12, r, OCCUPIED);
+    }
+    grid
+}
+
+#[test]
+fn maps_of_a_few_square_metres_are_not_merged() {
+    let opts = AlignOptions::default();
+    let room = small_room();
+    let wb = se2(0.7, -0.4, 1.1);
+    let a = piece(&room, rect(0, 0, 68, 52), &se2(0.0, 0.0, 0.0), 1);
+    let b = piece(&room, rect(0, 0, 68, 52), &wb, 2);
+    let pa = PreparedMap::new(a, &opts).unwrap();
+    let pb = PreparedMap::new(b.clone(), &opts).unwrap();
+    let r = align_pair(&pa, &pb, None, &opts).unwrap();
+    // It agrees, but 9 m² of room is a pattern a building repeats: not enough to merge on.
+    assert_eq!(r.verdict, Err(Rejection::SmallOverlap), "{r:?}");
+    let anything = AlignOptions {
+        min_overlap_m2: 0.0,
+        ..opts
+    };
+    let r = align_pair(&pa, &pb, None, &anything).unwrap();
+    assert!(r.accepted(), "{r:?}");
+    check_placed(&r.a_map_from_b_map.unwrap(), &wb, &b);
+}
