@@ -152,6 +152,11 @@ pub struct SearchOptions {
     pub suppress_rad: f64,
     /// Hits scoring below this share of the best possible (every point on a wall) are not kept.
     pub min_score_share: f64,
+    /// Hits scoring below this share of the best hit are not kept. The search expands every
+    /// block whose bound beats the last hit it returns, so a low last hit is what makes it
+    /// slow; candidates that far behind on the coarse score are rarely what verification
+    /// picks.
+    pub min_best_share: f64,
     /// Limit on nodes expanded per part, so a pathological input cannot run away.
     pub max_expansions: usize,
     /// Threads to search with (the result is the same for any number).
@@ -167,6 +172,7 @@ impl Default for SearchOptions {
             suppress_cells: 4.0,
             suppress_rad: 0.09,
             min_score_share: 0.1,
+            min_best_share: 0.5,
             max_expansions: 400_000,
             threads: 2,
         }
@@ -380,6 +386,12 @@ pub fn search(
             if hits.len() >= options.max_hits || expansions >= options.max_expansions {
                 break;
             }
+            if hits
+                .first()
+                .is_some_and(|h| (node.bound as f64) < options.min_best_share * h.score as f64)
+            {
+                break;
+            }
             if node.depth == 0 {
                 let hit = to_hit(&node);
                 if !hits.iter().any(|h| near(h, &hit)) {
@@ -435,8 +447,12 @@ pub fn search(
             .then(a.y.total_cmp(&b.y))
     });
     let mut hits: Vec<Hit> = Vec::new();
+    // Each part cut its hits against its own best; the cut that counts is the overall best.
+    let floor = all
+        .first()
+        .map_or(0.0, |h| options.min_best_share * h.score as f64);
     for h in all {
-        if hits.len() >= options.max_hits {
+        if hits.len() >= options.max_hits || (h.score as f64) < floor {
             break;
         }
         if !hits.iter().any(|k| near(k, &h)) {
@@ -594,5 +610,36 @@ mod tests {
             }
         }
         assert_eq!(best.score, brute);
+    }
+
+    #[test]
+    fn hits_far_behind_the_best_are_not_kept() {
+        let (f, pts) = field();
+        let layer = [Layer {
+            field: &f,
+            points: &pts,
+        }];
+        let all = SearchOptions {
+            min_best_share: 0.0,
+            ..SearchOptions::default()
+        };
+        let loose = search(&layer, None, &all);
+        let best = loose[0].score as f64;
+        // The L fits itself in one place only: other distinct hits trail far behind.
+        assert!(
+            loose.iter().any(|h| (h.score as f64) < 0.55 * best),
+            "{loose:?}"
+        );
+        let share = SearchOptions {
+            min_best_share: 0.55,
+            ..SearchOptions::default()
+        };
+        let kept = search(&layer, None, &share);
+        assert!(kept.len() < loose.len(), "{kept:?}");
+        assert!(
+            kept.iter().all(|h| h.score as f64 >= 0.55 * best),
+            "{kept:?}"
+        );
+        assert_eq!(kept[0], loose[0]);
     }
 }
