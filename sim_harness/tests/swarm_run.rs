@@ -224,7 +224,13 @@ fn a_real_log_replayed_as_three_robots_merges_where_the_log_says() {
         );
     }
     assert!(report.coverage_final > 0.95, "{}", report.coverage_final);
-    // Not asserted: `false_merges`. While both maps hold only a few scans (the first 15 s),
-    // the engine can accept a wrong placement that later rounds correct; that is an open
-    // defect of the merge engine (issue 3), reproduced by `swarm-sim replay` on this log.
+    // Never placed wrongly, not even while the maps held only a few scans: this log is where
+    // the engine once merged two tiny maps 18 m apart (before the overlap-area, direction and
+    // slide checks of verification).
+    let wrong: Vec<_> = outcome
+        .false_merge_evidence
+        .iter()
+        .map(|e| (e.t_s, e.agent, e.peer))
+        .collect();
+    assert_eq!(report.false_merges, 0, "(time, agent, peer): {wrong:?}");
 }
