@@ -147,6 +147,10 @@ struct RunArgs {
     /// Trust odometry: no scan matching.
     #[arg(long)]
     no_scan_matching: bool,
+    /// Simulated seconds a merge estimate takes (it runs beside the robots, as on a robot's
+    /// spare core); 0 runs it inline, at once.
+    #[arg(long, default_value_t = 0.5)]
+    estimate_latency: f64,
     /// Where the report, maps and charts go.
     #[arg(long, default_value = "sim-out/run")]
     out: PathBuf,
@@ -235,8 +239,13 @@ fn run(cli: Cli) -> Result<()> {
             let p = outcome.profile;
             writeln!(
                 stdout,
-                "wall time in:     estimates {:.1} s, robots and mapping {:.1} s, agents (mesh, compose) {:.1} s, exploration {:.1} s, metrics {:.1} s",
-                p.estimates_s, p.robots_s, p.agents_s, p.explore_s, p.metrics_s
+                "wall time in:     robots and mapping {:.1} s, agents (mesh, compose) {:.1} s, exploration {:.1} s, metrics {:.1} s, waiting for estimates {:.1} s",
+                p.robots_s, p.agents_s, p.explore_s, p.metrics_s, p.estimate_wait_s
+            )?;
+            writeln!(
+                stdout,
+                "estimates:        {:.1} s of CPU on worker threads, alongside the rest",
+                p.estimates_s
             )?;
             for a in &outcome.agents {
                 writeln!(
@@ -348,6 +357,7 @@ fn scenario_of(args: &RunArgs) -> Result<Scenario> {
         mesh,
         partition,
         scan_matching: !args.no_scan_matching,
+        estimate_latency_s: args.estimate_latency,
         ..Scenario::new(args.robots, args.seconds, args.seed)
     };
     scenario.validate().map_err(anyhow::Error::msg)?;

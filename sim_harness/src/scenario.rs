@@ -148,6 +148,9 @@ pub struct Scenario {
     /// Replay a real log instead of simulating motion and lidar (the world then only serves
     /// the metrics).
     pub replay: Option<Replay>,
+    /// Simulated time an estimate takes: it runs on a worker thread, as on a robot's spare
+    /// core, and its outcome lands this long after it started (0: inline, at once).
+    pub estimate_latency_s: f64,
 }
 
 impl Scenario {
@@ -175,6 +178,7 @@ impl Scenario {
             sample_interval_s: 1.0,
             stop_at_coverage: None,
             replay: None,
+            estimate_latency_s: 0.5,
         }
     }
 
@@ -223,6 +227,13 @@ impl Scenario {
         positive("map_interval_s", self.map_interval_s)?;
         positive("sample_interval_s", self.sample_interval_s)?;
         positive("lidar rate", self.lidar.rate_hz)?;
+        if !(self.estimate_latency_s.is_finite() && (0.0..=60.0).contains(&self.estimate_latency_s))
+        {
+            return Err(format!(
+                "estimate_latency_s: {} (0 to 60)",
+                self.estimate_latency_s
+            ));
+        }
         if let Some(r) = &self.replay {
             if r.pieces.len() != self.robots || r.pieces.iter().any(Vec::is_empty) {
                 return Err(format!(

@@ -24,6 +24,7 @@ use crate::world::World;
 use agent::clock::ManualClock;
 use agent::mesh::memory::MemoryMesh;
 use agent::mesh::{Mesh, MeshError};
+use agent::node::merger::EstimateOutcome;
 use agent::node::peers::MapKey;
 use agent::node::{Node, NodeConfig, NodeStats, Now, Outgoing};
 use engine::geometry::{Se2, se2};
@@ -111,6 +112,22 @@ struct SimAgent<M> {
     node: Node,
     mesh: Option<M>,
     bytes_sent: u64,
+    pending: Option<PendingEstimate>,
+}
+
+/// An estimate running on a worker thread, taken back at a fixed simulated step.
+struct PendingEstimate {
+    handle: std::thread::JoinHandle<EstimateOutcome>,
+    due_step: u64,
+}
+
+impl PendingEstimate {
+    /// Waits for the job; a panic in the engine is a bug, and goes on as one.
+    fn join(self) -> EstimateOutcome {
+        self.handle
+            .join()
+            .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
+    }
 }
 
 /// One metrics sample.
@@ -186,8 +203,11 @@ pub struct Profile {
     pub robots_s: f64,
     /// The agents' mesh traffic and bookkeeping (`handle`, `poll`), composition included.
     pub agents_s: f64,
-    /// The merge engine's estimates.
+    /// The merge engine's estimates (on worker threads when they take simulated time, so
+    /// partly in parallel with the rest).
     pub estimates_s: f64,
+    /// The main loop waiting for an estimate due back before it had finished.
+    pub estimate_wait_s: f64,
     /// Exploration planning.
     pub explore_s: f64,
     /// Metrics against the truth.
@@ -468,6 +488,7 @@ impl<'w, M: Mesh> Sim<'w, M> {
                 node: Node::new(config),
                 mesh: Some(mesh),
                 bytes_sent: 0,
+                pending: None,
             });
         }
         let n = scenario.robots;
@@ -510,7 +531,7 @@ impl<'w, M: Mesh> Sim<'w, M> {
             let t0 = Instant::now();
             self.step_robots(t_s, dt);
             let t1 = Instant::now();
-            self.step_agents();
+            self.step_agents(steps);
             let t2 = Instant::now();
             self.step_explorers(t_s);
             let t3 = Instant::now();
@@ -543,7 +564,10 @@ impl<'w, M: Mesh> Sim<'w, M> {
     fn step_robots(&mut self, t_s: f64, dt: f64) {
         let now = self.now();
         let scan_period = 1.0 / self.scenario.lidar.rate_hz;
-        for (robot, agent) in self.robots.iter_mut().zip(&mut self.agents) {
+        let (world, scenario) = (self.world, self.scenario);
+        // A robot touches only itself and reads the world, so robots step in parallel; each
+        // has its own random stream, so the split does not change the result.
+        let step_one = |robot: &mut SimRobot| -> (Se2, Option<OccupancyGrid>) {
             let estimate = if let Some(track) = robot.replay.as_mut() {
                 replay_step(
                     &mut robot.mapper,
@@ -555,11 +579,39 @@ impl<'w, M: Mesh> Sim<'w, M> {
                 );
                 robot.mapper.map_from_robot()
             } else {
-                drive_step(robot, self.world, self.scenario, t_s, dt, scan_period)
+                drive_step(robot, world, scenario, t_s, dt, scan_period)
             };
-            if t_s >= robot.next_map_s {
-                robot.next_map_s += self.scenario.map_interval_s;
-                agent.node.set_local_grid(robot.mapper.map().to_grid());
+            let grid = (t_s >= robot.next_map_s).then(|| {
+                robot.next_map_s += scenario.map_interval_s;
+                robot.mapper.map().to_grid()
+            });
+            (estimate, grid)
+        };
+        let threads = std::thread::available_parallelism()
+            .map_or(1, std::num::NonZero::get)
+            .min(self.robots.len());
+        let stepped: Vec<(Se2, Option<OccupancyGrid>)> = if threads > 1 {
+            let chunk = self.robots.len().div_ceil(threads);
+            let step_one = &step_one;
+            std::thread::scope(|scope| {
+                let handles: Vec<_> = self
+                    .robots
+                    .chunks_mut(chunk)
+                    .map(|part| {
+                        scope.spawn(move || part.iter_mut().map(step_one).collect::<Vec<_>>())
+                    })
+                    .collect();
+                handles
+                    .into_iter()
+                    .flat_map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
+                    .collect()
+            })
+        } else {
+            self.robots.iter_mut().map(step_one).collect()
+        };
+        for (agent, (estimate, grid)) in self.agents.iter_mut().zip(stepped) {
+            if let Some(grid) = grid {
+                agent.node.set_local_grid(grid);
             }
             // A scan matcher's pose is good to a few centimetres; say so.
             agent.node.set_local_pose(
@@ -630,8 +682,17 @@ fn drive_step(
 }
 
 impl<'w, M: Mesh> Sim<'w, M> {
-    fn step_agents(&mut self) {
+    /// Mesh traffic, estimates and composition for every agent at step `step`.
+    ///
+    /// An estimate that takes simulated time runs on its own thread from the step it starts
+    /// and is taken back exactly `estimate_latency_s` later, waiting for it if need be: the
+    /// outcome lands at the same simulated instant however fast the machine is, so runs stay
+    /// reproducible, while the estimates of several agents and the robots' stepping share
+    /// the machine's cores.
+    fn step_agents(&mut self, step: u64) {
         let now = self.now();
+        let latency_steps =
+            (self.scenario.estimate_latency_s / self.scenario.dt_s()).round() as u64;
         for agent in &mut self.agents {
             let Some(mesh) = agent.mesh.as_mut() else {
                 continue;
@@ -651,12 +712,30 @@ impl<'w, M: Mesh> Sim<'w, M> {
                     tracing::warn!(robot = %agent.node.me().robot, error = %e, "mesh refused a message");
                 }
             }
-            if let Some(job) = agent.node.start_estimate(now) {
+            if let Some(pending) = agent.pending.take_if(|p| step >= p.due_step) {
                 let started = Instant::now();
-                agent.node.finish_estimate(job.run());
-                let took = started.elapsed().as_secs_f64();
-                self.profile.estimates_s += took;
-                self.profile.agents_s -= took;
+                let outcome = pending.join();
+                let waited = started.elapsed().as_secs_f64();
+                self.profile.estimate_wait_s += waited;
+                self.profile.agents_s -= waited;
+                self.profile.estimates_s += outcome.elapsed.as_secs_f64();
+                agent.node.finish_estimate(outcome);
+            }
+            if agent.pending.is_some() {
+                // The node starts no second estimate while one runs; nothing to ask.
+            } else if let Some(job) = agent.node.start_estimate(now) {
+                if latency_steps == 0 {
+                    let started = Instant::now();
+                    agent.node.finish_estimate(job.run());
+                    let took = started.elapsed().as_secs_f64();
+                    self.profile.estimates_s += took;
+                    self.profile.agents_s -= took;
+                } else {
+                    agent.pending = Some(PendingEstimate {
+                        handle: std::thread::spawn(move || job.run()),
+                        due_step: step + latency_steps,
+                    });
+                }
             }
             agent.node.compose(now);
         }
@@ -782,8 +861,16 @@ impl<'w, M: Mesh> Sim<'w, M> {
         }
     }
 
-    fn finish(self, sim_s: f64, wall_s: f64, steps: u64) -> (Outcome, Vec<M>) {
+    fn finish(mut self, sim_s: f64, wall_s: f64, steps: u64) -> (Outcome, Vec<M>) {
         let now = Now::of(&*self.clock);
+        // Estimates still running are taken, as if the run ended once they had landed.
+        for agent in &mut self.agents {
+            if let Some(pending) = agent.pending.take() {
+                let outcome = pending.join();
+                self.profile.estimates_s += outcome.elapsed.as_secs_f64();
+                agent.node.finish_estimate(outcome);
+            }
+        }
         let mut agents = Vec::new();
         let mut meshes = Vec::new();
         for (k, ((robot, agent), pairs)) in self

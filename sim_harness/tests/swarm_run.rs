@@ -98,9 +98,16 @@ fn a_short_seeded_run_meets_the_demo_targets_and_writes_its_outputs() {
 #[test]
 fn the_same_seed_gives_the_same_run() {
     let world = small_world(5);
+    // Estimates run on worker threads and land a fixed simulated time later, and the robots
+    // step in parallel: neither may let the machine's timing into the run.
     let scenario = Scenario::new(2, 15.0, 5);
+    assert!(scenario.estimate_latency_s > 0.0);
     let a = run(&world, &scenario);
     let b = run(&world, &scenario);
+    assert!(
+        a.agents[0].pairs[1].first_merge_s.is_some(),
+        "nothing merged"
+    );
     assert_eq!(a.samples, b.samples);
     for (x, y) in a.agents.iter().zip(&b.agents) {
         assert_eq!(x.trajectory, y.trajectory);
@@ -171,6 +178,13 @@ fn nonsense_scenarios_are_refused_with_a_reason() {
         (Scenario::new(0, 10.0, 1), "robots"),
         (Scenario::new(2, -1.0, 1), "seconds"),
         (Scenario::new(200, 10.0, 1), "robots"),
+        (
+            Scenario {
+                estimate_latency_s: f64::NAN,
+                ..Scenario::new(2, 10.0, 1)
+            },
+            "estimate_latency_s",
+        ),
     ] {
         let err = swarm::run(&world, &scenario, &mut |_| {})
             .unwrap_err()
