@@ -587,28 +587,7 @@ impl<'w, M: Mesh> Sim<'w, M> {
             });
             (estimate, grid)
         };
-        let threads = std::thread::available_parallelism()
-            .map_or(1, std::num::NonZero::get)
-            .min(self.robots.len());
-        let stepped: Vec<(Se2, Option<OccupancyGrid>)> = if threads > 1 {
-            let chunk = self.robots.len().div_ceil(threads);
-            let step_one = &step_one;
-            std::thread::scope(|scope| {
-                let handles: Vec<_> = self
-                    .robots
-                    .chunks_mut(chunk)
-                    .map(|part| {
-                        scope.spawn(move || part.iter_mut().map(step_one).collect::<Vec<_>>())
-                    })
-                    .collect();
-                handles
-                    .into_iter()
-                    .flat_map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
-                    .collect()
-            })
-        } else {
-            self.robots.iter_mut().map(step_one).collect()
-        };
+        let stepped = in_parallel(self.robots.iter_mut().collect(), &step_one);
         for (agent, (estimate, grid)) in self.agents.iter_mut().zip(stepped) {
             if let Some(grid) = grid {
                 agent.node.set_local_grid(grid);
@@ -621,6 +600,41 @@ impl<'w, M: Mesh> Sim<'w, M> {
             );
         }
     }
+}
+
+/// What an explorer plans from.
+struct ExploreInput {
+    map: Arc<OccupancyGrid>,
+    pose: Se2,
+    teammates: Vec<Point2<f64>>,
+    claims: Vec<Point2<f64>>,
+}
+
+/// `f` over `items` on up to one thread per core, in order. Each item is independent work
+/// (one robot), so the result is the same for any number of threads.
+fn in_parallel<T: Send, R: Send>(items: Vec<T>, f: &(dyn Fn(T) -> R + Sync)) -> Vec<R> {
+    let threads = std::thread::available_parallelism()
+        .map_or(1, std::num::NonZero::get)
+        .min(items.len());
+    if threads <= 1 {
+        return items.into_iter().map(f).collect();
+    }
+    let chunk = items.len().div_ceil(threads);
+    let mut parts: Vec<Vec<T>> = Vec::new();
+    let mut items = items.into_iter().peekable();
+    while items.peek().is_some() {
+        parts.push(items.by_ref().take(chunk).collect());
+    }
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = parts
+            .into_iter()
+            .map(|part| scope.spawn(move || part.into_iter().map(f).collect::<Vec<R>>()))
+            .collect();
+        handles
+            .into_iter()
+            .flat_map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
+            .collect()
+    })
 }
 
 /// Feeds the mapper every logged scan due by `t_s` (piece time, from its first scan).
@@ -743,27 +757,50 @@ impl<'w, M: Mesh> Sim<'w, M> {
 
     fn step_explorers(&mut self, t_s: f64) {
         let now = self.now();
-        for (robot, agent) in self.robots.iter_mut().zip(&mut self.agents) {
-            if robot.replay.is_some() {
-                // A replayed robot follows its log.
-                continue;
-            }
-            let node = &mut agent.node;
-            let Some(map) = node.merged().or(node.local_grid()).cloned() else {
-                continue;
-            };
-            let Some(pose) = node.local_pose() else {
-                continue;
-            };
-            let status = node.peer_status(now);
-            let teammates: Vec<Point2<f64>> = status
-                .iter()
-                .filter_map(|p| p.pose.map(|q| q.translation.vector.into()))
-                .collect();
-            let claims: Vec<Point2<f64>> = status.iter().filter_map(|p| p.goal).collect();
-            let command = robot.explorer.step(&map, &pose, &teammates, &claims, t_s);
+        // What each explorer needs from its agent, gathered first, so the planning (the
+        // costly part) can run in parallel over robots.
+        let inputs: Vec<Option<ExploreInput>> = self
+            .robots
+            .iter()
+            .zip(&self.agents)
+            .map(|(robot, agent)| {
+                if robot.replay.is_some() {
+                    // A replayed robot follows its log.
+                    return None;
+                }
+                let node = &agent.node;
+                let map = node.merged().or(node.local_grid()).cloned()?;
+                let pose = node.local_pose()?;
+                let status = node.peer_status(now);
+                Some(ExploreInput {
+                    map,
+                    pose,
+                    teammates: status
+                        .iter()
+                        .filter_map(|p| p.pose.map(|q| q.translation.vector.into()))
+                        .collect(),
+                    claims: status.iter().filter_map(|p| p.goal).collect(),
+                })
+            })
+            .collect();
+        let plan = |(robot, input): (&mut SimRobot, Option<ExploreInput>)| {
+            let input = input?;
+            let command = robot.explorer.step(
+                &input.map,
+                &input.pose,
+                &input.teammates,
+                &input.claims,
+                t_s,
+            );
             robot.command = (command.v_mps, command.w_rps);
-            node.set_goal(command.goal);
+            Some(command.goal)
+        };
+        let goals: Vec<Option<Option<Point2<f64>>>> =
+            in_parallel(self.robots.iter_mut().zip(inputs).collect(), &plan);
+        for (agent, goal) in self.agents.iter_mut().zip(goals) {
+            if let Some(goal) = goal {
+                agent.node.set_goal(goal);
+            }
         }
     }
 
