@@ -104,7 +104,7 @@ impl Default for AlignOptions {
             min_acceptance: 0.85,
             min_acceptance_bound: 0.82,
             acceptance_z: 2.0,
-            min_agree_m: 5.0,
+            min_agree_m: 4.0,
             min_cross_agree_m: 0.4,
             min_overlap_share: 0.08,
             min_overlap_m2: 12.0,
@@ -591,6 +591,10 @@ fn align_directed(
 
     // The exhaustive coarse search, in coarse cells, scaled to fine cells.
     let windows = orientation::rotation_windows(&a.directions, &b.directions, &options.orientation);
+    tracing::trace!(
+        windows_deg = ?windows.as_ref().map(|ws| ws.iter().map(|w| w.0.to_degrees().round()).collect::<Vec<_>>()),
+        "rotation windows (cells of B into cells of A)"
+    );
     let coarse_points = subsample(&b.coarse.walls, options.coarse_max_points);
     let coarse_free = b.coarse.search.as_ref().map_or_else(Vec::new, |s| {
         subsample(&s.free_interior, options.coarse_max_points / 2)

@@ -168,7 +168,7 @@ impl Default for SearchOptions {
         Self {
             depth: 4,
             angle_step_rad: None,
-            max_hits: 8,
+            max_hits: 12,
             suppress_cells: 4.0,
             suppress_rad: 0.09,
             min_score_share: 0.1,
@@ -620,7 +620,7 @@ mod tests {
             points: &pts,
         }];
         let all = SearchOptions {
-            min_best_share: 0.0,
+            min_best_share: 0.5,
             ..SearchOptions::default()
         };
         let loose = search(&layer, None, &all);
