@@ -56,7 +56,13 @@ fn pair(world: &OccupancyGrid) -> (OccupancyGrid, OccupancyGrid) {
         })
         .unwrap();
     let world_from_b = se2(3.0, -2.0, 2.2);
-    let target = GridGeometry::new(1000, 1000, 0.05, se2(-30.0, -25.0, 0.0)).unwrap();
+    // B's grid is centred on the piece as B sees it, so none of it is cut off.
+    let centre = world_from_b.inverse()
+        * piece
+            .geometry()
+            .cell_centre_m(i64::from(piece.width() / 2), i64::from(piece.height() / 2));
+    let target =
+        GridGeometry::new(1000, 1000, 0.05, se2(centre.x - 25.0, centre.y - 25.0, 0.0)).unwrap();
     let b = piece.resample_nearest(target, &world_from_b.inverse());
     (a, b)
 }
