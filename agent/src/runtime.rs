@@ -69,7 +69,8 @@ pub async fn run<M: Mesh, S: MapSource>(
     let mut tick = tokio::time::interval(options.tick);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     // One estimate runs at a time, so one slot is enough.
-    let (done_tx, mut done_rx) = mpsc::channel::<EstimateOutcome>(1);
+    // `None`: the job panicked (a bug in the engine), and the next estimate may start.
+    let (done_tx, mut done_rx) = mpsc::channel::<Option<EstimateOutcome>>(1);
     let mut last_source_error: Option<String> = None;
     let mut written_at: Option<Duration> = None;
     let mut written_compositions = 0;
@@ -90,10 +91,16 @@ pub async fn run<M: Mesh, S: MapSource>(
                 }
             },
             // An estimate finished on the worker.
-            Some(outcome) = done_rx.recv() => {
-                node.finish_estimate(outcome);
-                summary.estimates += 1;
-            }
+            Some(outcome) = done_rx.recv() => match outcome {
+                Some(outcome) => {
+                    node.finish_estimate(outcome);
+                    summary.estimates += 1;
+                }
+                None => {
+                    tracing::error!("an estimate panicked; merging goes on with the last placements");
+                    node.abandon_estimate();
+                }
+            },
             // The heartbeat: everything that runs at a rate.
             _ = tick.tick() => {
                 let now = Now::of(&*clock);
@@ -120,7 +127,10 @@ pub async fn run<M: Mesh, S: MapSource>(
                 if let Some(job) = node.start_estimate(now) {
                     let done = done_tx.clone();
                     tokio::task::spawn_blocking(move || {
-                        let outcome = job.run();
+                        // A panic must not leave the node waiting for this outcome forever.
+                        let outcome =
+                            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| job.run()))
+                                .ok();
                         // Fails only when the loop has ended; the outcome is then moot.
                         if done.blocking_send(outcome).is_err() {
                             tracing::debug!("estimate finished after shutdown");

@@ -37,6 +37,8 @@ fn partial(grid: &OccupancyGrid, share: f64) -> OccupancyGrid {
 struct Agent {
     node: Node,
     endpoint: Option<MemoryEndpoint>,
+    /// Estimates still to lose, as a worker whose job panicked would.
+    lose_estimates: usize,
 }
 
 struct Swarm {
@@ -85,6 +87,7 @@ impl Swarm {
         self.agents.push(Agent {
             node,
             endpoint: Some(endpoint),
+            lose_estimates: 0,
         });
         self.agents.len() - 1
     }
@@ -115,7 +118,13 @@ impl Swarm {
                 }
             }
             if let Some(job) = agent.node.start_estimate(now) {
-                agent.node.finish_estimate(job.run());
+                if agent.lose_estimates > 0 {
+                    agent.lose_estimates -= 1;
+                    drop(job);
+                    agent.node.abandon_estimate();
+                } else {
+                    agent.node.finish_estimate(job.run());
+                }
             }
             agent.node.compose(now);
         }
@@ -182,6 +191,23 @@ fn three_agents_merge_each_other_and_agree_with_the_truth() {
             "merged map holds more than the own map"
         );
     }
+}
+
+#[test]
+fn an_estimate_that_never_comes_back_does_not_stop_merging() {
+    let mut swarm = Swarm::new(Faults::default());
+    for i in 0..2 {
+        swarm.join(i, 100 + i as u64, map_of_robot(i));
+    }
+    swarm.agents[0].lose_estimates = 2;
+    swarm.run_until(
+        Duration::from_secs(30),
+        "merged after lost estimates",
+        |s| s.merged_all(0, &[1]),
+    );
+    assert_eq!(swarm.agents[0].lose_estimates, 0);
+    assert!(!swarm.agents[0].node.estimate_in_flight());
+    swarm.assert_correct(0, 1);
 }
 
 #[test]

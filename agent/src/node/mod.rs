@@ -966,6 +966,15 @@ impl Node {
         );
     }
 
+    /// Gives up on the estimate in flight, whose outcome will never come (its worker
+    /// panicked): the next may start when due, and the last placements stand.
+    pub fn abandon_estimate(&mut self) {
+        if self.merge.in_flight {
+            tracing::warn!("estimate abandoned; keeping the last placements");
+        }
+        self.merge.in_flight = false;
+    }
+
     /// Whether an estimate is running.
     pub fn estimate_in_flight(&self) -> bool {
         self.merge.in_flight
