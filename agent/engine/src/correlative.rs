@@ -620,7 +620,7 @@ mod tests {
             points: &pts,
         }];
         let all = SearchOptions {
-            min_best_share: 0.5,
+            min_best_share: 0.0,
             ..SearchOptions::default()
         };
         let loose = search(&layer, None, &all);
