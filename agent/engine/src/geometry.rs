@@ -33,6 +33,51 @@ pub fn apply(a_from_b: &Se2, p_b: Point2<f64>) -> Point2<f64> {
     a_from_b * p_b
 }
 
+/// A symmetric 2x2 tensor `[[xx, xy], [xy, yy]]`: a structure tensor of gradients, the scatter
+/// of points, or a sum of normals' outer products.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct SymTensor2 {
+    /// Top-left entry.
+    pub xx: f64,
+    /// Off-diagonal entry.
+    pub xy: f64,
+    /// Bottom-right entry.
+    pub yy: f64,
+}
+
+impl SymTensor2 {
+    /// Adds the outer product of `(x, y)` with itself, times `w`.
+    pub fn add_outer(&mut self, x: f64, y: f64, w: f64) {
+        self.xx += w * x * x;
+        self.xy += w * x * y;
+        self.yy += w * y * y;
+    }
+
+    /// The sum of two tensors.
+    pub fn plus(&self, other: &Self) -> Self {
+        Self {
+            xx: self.xx + other.xx,
+            xy: self.xy + other.xy,
+            yy: self.yy + other.yy,
+        }
+    }
+
+    /// Direction of the eigenvector of the larger eigenvalue, radians, in (-pi/2, pi/2].
+    pub fn major_axis(&self) -> f64 {
+        0.5 * (2.0 * self.xy).atan2(self.xx - self.yy)
+    }
+
+    /// The larger eigenvalue minus the smaller.
+    pub fn eigen_gap(&self) -> f64 {
+        (self.xx - self.yy).hypot(2.0 * self.xy)
+    }
+
+    /// The smaller eigenvalue.
+    pub fn min_eigenvalue(&self) -> f64 {
+        0.5 * (self.xx + self.yy) - (0.5 * (self.xx - self.yy)).hypot(self.xy)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -461,6 +461,24 @@ impl GridView<'_> {
     }
 }
 
+/// A fully known free room of `w` x `h` cells at 0.05 m, with one-cell walls all round: what
+/// the tests' hand-made grids start from.
+#[cfg(test)]
+pub(crate) fn walled_room(w: u32, h: u32) -> OccupancyGrid {
+    let g = GridGeometry::new(w, h, 0.05, crate::geometry::se2(0.0, 0.0, 0.0))
+        .unwrap_or_else(|e| panic!("test room {w}x{h}: {e}"));
+    let mut grid = OccupancyGrid::filled(g, FREE);
+    for c in 0..w {
+        grid.set(c, 0, OCCUPIED);
+        grid.set(c, h - 1, OCCUPIED);
+    }
+    for r in 0..h {
+        grid.set(0, r, OCCUPIED);
+        grid.set(w - 1, r, OCCUPIED);
+    }
+    grid
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

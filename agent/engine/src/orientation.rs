@@ -8,6 +8,7 @@
 //! exact within the windows.
 
 use crate::features::{FeatureError, FeatureOptions, feature_image};
+use crate::geometry::SymTensor2;
 use crate::grid::OccupancyGrid;
 use opencv::core::{self, Mat};
 use opencv::imgproc;
@@ -113,10 +114,14 @@ impl OrientationHistogram {
             if w < 64 {
                 continue;
             }
-            let (xx, yy, xy) = (f64::from(jxx[i]), f64::from(jyy[i]), f64::from(jxy[i]));
+            let tensor = SymTensor2 {
+                xx: f64::from(jxx[i]),
+                xy: f64::from(jxy[i]),
+                yy: f64::from(jyy[i]),
+            };
             // Dominant gradient direction and how much stronger it is than the other (λ1 - λ2).
-            let a = (0.5 * (2.0 * xy).atan2(xx - yy)).rem_euclid(PI);
-            let m = (xx - yy).hypot(2.0 * xy).sqrt();
+            let a = tensor.major_axis().rem_euclid(PI);
+            let m = tensor.eigen_gap().sqrt();
             let b = ((a / PI * BINS as f64) as usize).min(BINS - 1);
             bins[b] += m;
         }

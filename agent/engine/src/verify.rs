@@ -13,6 +13,7 @@
 //! smaller eigenvalue is how much agreeing wall constrains the least constrained direction.
 
 use crate::fields::{CellKind, Fields};
+use crate::geometry::SymTensor2;
 use nalgebra::Isometry2;
 
 /// Verification thresholds.
@@ -115,22 +116,20 @@ struct Tally {
     conflict: usize,
     overlap: usize,
     checked: usize,
-    /// Direction tensor [xx, xy, yy] of the agreeing walls' normals, in the common frame.
-    tensor: [f64; 3],
+    /// Direction tensor of the agreeing walls' normals, in the common frame.
+    tensor: SymTensor2,
 }
 
 /// The unit normal of the wall through wall cell `(c, r)` of `fields`, weighted by the wall's
 /// coherence there (1 on a straight wall, 0 at a corner or a blob), from the scatter of the
 /// wall cells around it.
 fn wall_normal(fields: &Fields, c: i64, r: i64, radius: i64) -> Option<(f64, f64)> {
-    let (mut xx, mut xy, mut yy, mut n) = (0.0, 0.0, 0.0, 0usize);
+    let mut scatter = SymTensor2::default();
+    let mut n = 0usize;
     for dr in -radius..=radius {
         for dc in -radius..=radius {
             if fields.kind(c + dc, r + dr) == CellKind::Wall {
-                let (x, y) = (dc as f64, dr as f64);
-                xx += x * x;
-                xy += x * y;
-                yy += y * y;
+                scatter.add_outer(dc as f64, dr as f64, 1.0);
                 n += 1;
             }
         }
@@ -139,14 +138,12 @@ fn wall_normal(fields: &Fields, c: i64, r: i64, radius: i64) -> Option<(f64, f64
         return None;
     }
     // Principal axis of the scatter is the wall's direction; the normal is across it.
-    let spread = (xx - yy).hypot(2.0 * xy);
-    let total = xx + yy;
+    let total = scatter.xx + scatter.yy;
     if total <= 0.0 {
         return None;
     }
-    let coherence = spread / total;
-    let along = 0.5 * (2.0 * xy).atan2(xx - yy);
-    let normal = along + std::f64::consts::FRAC_PI_2;
+    let coherence = scatter.eigen_gap() / total;
+    let normal = scatter.major_axis() + std::f64::consts::FRAC_PI_2;
     Some((coherence * normal.cos(), coherence * normal.sin()))
 }
 
@@ -164,7 +161,7 @@ fn count(
         conflict: 0,
         overlap: 0,
         checked: 0,
-        tensor: [0.0; 3],
+        tensor: SymTensor2::default(),
     };
     let (sin, cos) = to_common.sin_cos();
     let walls = &from.walls;
@@ -188,9 +185,7 @@ fn count(
                 let (x, y) = (cos * nx - sin * ny, sin * nx + cos * ny);
                 let w = (x * x + y * y).sqrt();
                 if w > 0.0 {
-                    out.tensor[0] += x * x / w;
-                    out.tensor[1] += x * y / w;
-                    out.tensor[2] += y * y / w;
+                    out.tensor.add_outer(x, y, 1.0 / w);
                 }
             }
         } else if kind == CellKind::Free && d > options.conflict_cells {
@@ -225,10 +220,9 @@ pub fn agreement(
     let b_from_a = a_from_b.inverse();
     let ab = count(b, a, a_from_b, a_from_b.rotation.angle(), options);
     let ba = count(a, b, &b_from_a, 0.0, options);
-    let [xx, xy, yy] = [0, 1, 2].map(|i| ab.tensor[i] + ba.tensor[i]);
+    let tensor = ab.tensor.plus(&ba.tensor);
     let known_overlap_source = known_overlap(b, a, a_from_b);
     let known_overlap_target = known_overlap(a, b, &b_from_a);
-    let cross_agree = (0.5 * (xx + yy) - (0.5 * (xx - yy)).hypot(xy)).max(0.0);
     Agreement {
         agree: ab.agree + ba.agree,
         conflict: ab.conflict + ba.conflict,
@@ -238,8 +232,8 @@ pub fn agreement(
         checked_target: ba.checked,
         known_overlap_source,
         known_overlap_target,
-        cross_agree,
-        weak_axis: 0.5 * (2.0 * xy).atan2(xx - yy) + std::f64::consts::FRAC_PI_2,
+        cross_agree: tensor.min_eigenvalue().max(0.0),
+        weak_axis: tensor.major_axis() + std::f64::consts::FRAC_PI_2,
         overlap_cells: 0.5
             * (known_overlap_source * b.known_cells as f64
                 + known_overlap_target * a.known_cells as f64),
@@ -251,22 +245,13 @@ mod tests {
     use super::*;
     use crate::fields::FieldOptions;
     use crate::geometry::se2;
-    use crate::grid::{FREE, GridGeometry, OCCUPIED, OccupancyGrid};
+    use crate::grid::{FREE, GridGeometry, OCCUPIED, OccupancyGrid, walled_room};
 
     /// A free room with walls around and a wall across its middle.
     fn room() -> OccupancyGrid {
-        let g = GridGeometry::new(60, 40, 0.05, se2(0.0, 0.0, 0.0)).unwrap();
-        let mut grid = OccupancyGrid::filled(g, FREE);
-        for c in 0..60 {
-            grid.set(c, 0, OCCUPIED);
-            grid.set(c, 39, OCCUPIED);
-        }
-        for r in 0..40 {
-            grid.set(0, r, OCCUPIED);
-            grid.set(59, r, OCCUPIED);
-            if r < 25 {
-                grid.set(30, r, OCCUPIED);
-            }
+        let mut grid = walled_room(60, 40);
+        for r in 0..25 {
+            grid.set(30, r, OCCUPIED);
         }
         grid
     }

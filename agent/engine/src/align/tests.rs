@@ -1,25 +1,16 @@
 use super::*;
 use crate::geometry::{se2, xytheta};
-use crate::grid::{CellRect, FREE, GridGeometry, OCCUPIED, UNKNOWN};
+use crate::grid::{CellRect, FREE, GridGeometry, OCCUPIED, UNKNOWN, walled_room};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 /// A floor of irregular rooms: free inside, one-cell walls with door gaps, some clutter.
 pub(crate) fn floor(w: u32, h: u32, seed: u64) -> OccupancyGrid {
-    let g = GridGeometry::new(w, h, 0.05, se2(0.0, 0.0, 0.0)).unwrap();
-    let mut grid = OccupancyGrid::filled(g, FREE);
+    let mut grid = walled_room(w, h);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let wall = |grid: &mut OccupancyGrid, c: u32, r: u32| {
         grid.set(c, r, OCCUPIED);
     };
-    for c in 0..w {
-        wall(&mut grid, c, 0);
-        wall(&mut grid, c, h - 1);
-    }
-    for r in 0..h {
-        wall(&mut grid, 0, r);
-        wall(&mut grid, w - 1, r);
-    }
     // Vertical walls at irregular spacing, each with a door; horizontal ones likewise.
     let mut c = rng.random_range(40..90);
     while c < w - 30 {
@@ -308,16 +299,7 @@ fn a_hallway_piece_that_fits_one_door_along_is_ambiguous() {
 
 /// A 3.4 m x 2.6 m room, fully seen, with an L-shaped wall inside that breaks its symmetry.
 fn small_room() -> OccupancyGrid {
-    let g = GridGeometry::new(68, 52, 0.05, se2(0.0, 0.0, 0.0)).unwrap();
-    let mut grid = OccupancyGrid::filled(g, FREE);
-    for c in 0..68 {
-        grid.set(c, 0, OCCUPIED);
-        grid.set(c, 51, OCCUPIED);
-    }
-    for r in 0..52 {
-        grid.set(0, r, OCCUPIED);
-        grid.set(67, r, OCCUPIED);
-    }
+    let mut grid = walled_room(68, 52);
     for c in 12..30 {
         grid.set(c, 14, OCCUPIED);
     }
