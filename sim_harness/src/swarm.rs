@@ -735,9 +735,8 @@ impl<'w, M: Mesh> Sim<'w, M> {
                 self.profile.estimates_s += outcome.elapsed.as_secs_f64();
                 agent.node.finish_estimate(outcome);
             }
-            if agent.pending.is_some() {
-                // The node starts no second estimate while one runs; nothing to ask.
-            } else if let Some(job) = agent.node.start_estimate(now) {
+            // While one runs, the node starts no other.
+            if let Some(job) = agent.node.start_estimate(now) {
                 if latency_steps == 0 {
                     let started = Instant::now();
                     agent.node.finish_estimate(job.run());
@@ -967,15 +966,18 @@ impl<'w, M: Mesh> Sim<'w, M> {
 
 /// The agent's copy of robot `j`'s current map.
 fn peer_grid(node: &Node, j: usize) -> Option<Arc<OccupancyGrid>> {
-    let robot = robot_id(j);
-    let epoch = node.peers().peer(&robot).and_then(|p| p.epoch)?;
-    node.peers().map(&MapKey { robot, epoch })?.grid().cloned()
+    node.peers().map(&current_map(node, j)?)?.grid().cloned()
 }
 
 /// Agent's current placement of robot `j`'s current map.
 fn placement(node: &Node, j: usize) -> Option<Se2> {
+    node.placement(&current_map(node, j)?)
+        .map(|p| p.my_from_map)
+}
+
+/// The key of robot `j`'s current map, as the agent knows it.
+fn current_map(node: &Node, j: usize) -> Option<MapKey> {
     let robot = robot_id(j);
     let epoch = node.peers().peer(&robot).and_then(|p| p.epoch)?;
-    node.placement(&MapKey { robot, epoch })
-        .map(|p| p.my_from_map)
+    Some(MapKey { robot, epoch })
 }
