@@ -11,7 +11,7 @@
 use crate::correlative::{self, Hit, Layer, ScoreField, SearchOptions};
 use crate::features::{self, FeatureError, FeatureOptions, FeatureSet};
 use crate::fields::{FieldOptions, Fields};
-use crate::geometry::{Se2, wrap_angle};
+use crate::geometry::{Se2, floor_i32, wrap_angle};
 use crate::grid::OccupancyGrid;
 use crate::matching::{self, MatchOptions};
 use crate::orientation::{self, OrientationHistogram, OrientationOptions};
@@ -278,13 +278,20 @@ fn hit_to_se2(h: &Hit, scale: f64) -> Se2 {
     Isometry2::new(Vector2::new(h.x * scale, h.y * scale), h.theta)
 }
 
-fn score_at(field: &ScoreField, points: &[Point2<f64>], t: &Se2) -> i64 {
-    points
+/// Every point's cell under `t`.
+fn cells_under(points: &[Point2<f64>], t: &Se2, out: &mut Vec<(i32, i32)>) {
+    out.clear();
+    out.extend(points.iter().map(|p| {
+        let q = t * p;
+        (floor_i32(q.x), floor_i32(q.y))
+    }));
+}
+
+/// Score of cells shifted by whole cells.
+fn score_shifted(field: &ScoreField, cells: &[(i32, i32)], dx: i32, dy: i32) -> i64 {
+    cells
         .iter()
-        .map(|p| {
-            let q = t * p;
-            i64::from(field.get(q.x.floor() as i32, q.y.floor() as i32))
-        })
+        .map(|&(c, r)| i64::from(field.get(c + dx, r + dy)))
         .sum()
 }
 
@@ -315,19 +322,18 @@ fn refine(
     };
     let mut best = *start;
     let mut best_score = i64::MIN;
+    // A shift by whole cells moves every point's cell by the same whole cells: one transform
+    // of the points per angle, then integer lookups for the window.
+    let mut cells = Vec::with_capacity(points.len());
     for a in -angle_steps..=angle_steps {
+        let turned = around(start, f64::from(a) * angle_step, 0.0, 0.0);
+        cells_under(points, &turned, &mut cells);
         for dy in -window_cells..=window_cells {
             for dx in -window_cells..=window_cells {
-                let t = around(
-                    start,
-                    f64::from(a) * angle_step,
-                    f64::from(dx),
-                    f64::from(dy),
-                );
-                let s = score_at(field, points, &t);
+                let s = score_shifted(field, &cells, dx, dy);
                 if s > best_score {
                     best_score = s;
-                    best = t;
+                    best = Isometry2::translation(f64::from(dx), f64::from(dy)) * turned;
                 }
             }
         }
@@ -424,28 +430,30 @@ impl<'a> Refiner<'a> {
         }
     }
 
-    /// Refines a candidate (cells of B into cells of A) and measures it.
+    /// Refines a candidate (cells of B into cells of A) from the coarse search or RANSAC,
+    /// good to a coarse cell and a coarse angle step, and measures it.
     fn refine_and_verify(&self, c: &Se2) -> (Se2, Agreement, f64) {
-        let field = &self.a.fine.score;
-        let near = refine(
-            field,
-            &self.refine_points,
-            c,
-            self.window,
-            self.angle_steps,
-            self.fine_step,
-        );
-        let t = refine(field, &self.fine_points, &near, 1, 1, self.fine_step * 0.5);
-        let agr = verify::agreement(&self.a.fine, &self.b.fine, &t, &self.options.verify);
-        let rank = agr.rank(&self.options.verify);
-        (t, agr, rank)
+        self.refine_within(c, self.window, self.angle_steps)
     }
 
     /// Like `refine_and_verify` for a candidate already at the right angle and within a cell
     /// or two across (the winner slid along its weak direction): a much smaller window.
     fn touch_up_and_verify(&self, c: &Se2) -> (Se2, Agreement, f64) {
+        self.refine_within(c, 3, 1)
+    }
+
+    /// Exhaustive within `window` cells and `angle_steps` fine steps on a subsample, a finer
+    /// pass on more walls, then the verdict's measures.
+    fn refine_within(&self, c: &Se2, window: i32, angle_steps: i32) -> (Se2, Agreement, f64) {
         let field = &self.a.fine.score;
-        let near = refine(field, &self.refine_points, c, 3, 1, self.fine_step);
+        let near = refine(
+            field,
+            &self.refine_points,
+            c,
+            window,
+            angle_steps,
+            self.fine_step,
+        );
         let t = refine(field, &self.fine_points, &near, 1, 1, self.fine_step * 0.5);
         let agr = verify::agreement(&self.a.fine, &self.b.fine, &t, &self.options.verify);
         let rank = agr.rank(&self.options.verify);

@@ -11,6 +11,7 @@
 //!
 //! Everything here works in cells of one resolution; callers convert to metres.
 
+use crate::geometry::floor_i32;
 use nalgebra::Point2;
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
@@ -60,9 +61,8 @@ impl ScoreField {
     /// Score at a fractional cell position, interpolated bilinearly between cell centres.
     pub fn interpolate(&self, p: Point2<f64>) -> f64 {
         let (x, y) = (p.x - 0.5, p.y - 0.5);
-        let (x0, y0) = (x.floor(), y.floor());
-        let (fx, fy) = (x - x0, y - y0);
-        let (c, r) = (x0 as i32, y0 as i32);
+        let (c, r) = (floor_i32(x), floor_i32(y));
+        let (fx, fy) = (x - f64::from(c), y - f64::from(r));
         let v = |dc, dr| f64::from(self.get(c + dc, r + dr));
         (1.0 - fy) * ((1.0 - fx) * v(0, 0) + fx * v(1, 0))
             + fy * ((1.0 - fx) * v(0, 1) + fx * v(1, 1))
@@ -293,7 +293,7 @@ pub fn search(
                         .map(|p| {
                             let d = p - pivot;
                             let q = (c * d.x - s * d.y, s * d.x + c * d.y);
-                            (q.0.floor() as i32, q.1.floor() as i32)
+                            (floor_i32(q.0), floor_i32(q.1))
                         })
                         .collect()
                 })

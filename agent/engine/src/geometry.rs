@@ -28,6 +28,21 @@ pub fn wrap_angle(a: f64) -> f64 {
     w
 }
 
+/// `x.floor() as i32`, without the call: on x86-64 without SSE4.1 `floor` is a software
+/// routine, and it dominated the score loops. Saturates like `as`; NaN gives 0.
+#[inline]
+pub fn floor_i32(x: f64) -> i32 {
+    let t = x as i32;
+    t.saturating_sub(i32::from(f64::from(t) > x))
+}
+
+/// `x.floor() as i64`, as [`floor_i32`].
+#[inline]
+pub fn floor_i64(x: f64) -> i64 {
+    let t = x as i64;
+    t.saturating_sub(i64::from((t as f64) > x))
+}
+
 /// Applies `a_from_b` to a point given in frame b.
 pub fn apply(a_from_b: &Se2, p_b: Point2<f64>) -> Point2<f64> {
     a_from_b * p_b
@@ -102,7 +117,27 @@ mod tests {
         assert!((wrap_angle(-0.5) + 0.5).abs() < 1e-12);
     }
 
+    #[test]
+    fn fast_floor_at_the_edges() {
+        for x in [
+            0.0, -0.0, 0.5, -0.5, 1.0, -1.0, -1e-300, 2.999_999, -2.000_001,
+        ] {
+            assert_eq!(floor_i32(x), x.floor() as i32, "{x}");
+            assert_eq!(floor_i64(x), x.floor() as i64, "{x}");
+        }
+        assert_eq!(floor_i32(f64::NAN), 0);
+        assert_eq!(floor_i32(1e20), i32::MAX);
+        assert_eq!(floor_i32(-1e20), i32::MIN);
+        assert_eq!(floor_i64(-1e30), i64::MIN);
+    }
+
     proptest! {
+        #[test]
+        fn fast_floor_is_floor(x in -1e7..1e7f64) {
+            prop_assert_eq!(floor_i32(x), x.floor() as i32);
+            prop_assert_eq!(floor_i64(x), x.floor() as i64);
+        }
+
         #[test]
         fn xytheta_round_trips(x in -1e3..1e3f64, y in -1e3..1e3f64, th in -3.1..3.1f64) {
             let (x2, y2, th2) = xytheta(&se2(x, y, th));

@@ -13,7 +13,7 @@
 //! smaller eigenvalue is how much agreeing wall constrains the least constrained direction.
 
 use crate::fields::{CellKind, Fields};
-use crate::geometry::SymTensor2;
+use crate::geometry::{SymTensor2, floor_i64};
 use nalgebra::Isometry2;
 
 /// Verification thresholds.
@@ -168,7 +168,7 @@ fn count(
     let stride = walls.len().div_ceil(options.max_points.max(1)).max(1);
     for p in walls.iter().step_by(stride) {
         let q = onto_from_walls * p;
-        let (c, r) = (q.x.floor() as i64, q.y.floor() as i64);
+        let (c, r) = (floor_i64(q.x), floor_i64(q.y));
         out.checked += 1;
         let kind = onto.kind(c, r);
         if kind == CellKind::Unknown {
@@ -178,7 +178,7 @@ fn count(
         let d = onto.distance(c, r);
         if d <= options.agree_cells {
             out.agree += 1;
-            let (pc, pr) = (p.x.floor() as i64, p.y.floor() as i64);
+            let (pc, pr) = (floor_i64(p.x), floor_i64(p.y));
             if let Some((nx, ny)) = wall_normal(from, pc, pr, options.normal_radius) {
                 // Weighted normal turned into the common frame; its outer product, whose
                 // trace is the coherence squared, so a straight wall cell counts about one.
@@ -204,7 +204,7 @@ fn known_overlap(from: &Fields, onto: &Fields, onto_from: &Isometry2<f64>) -> f6
         .iter()
         .filter(|p| {
             let q = onto_from * *p;
-            onto.kind(q.x.floor() as i64, q.y.floor() as i64) != CellKind::Unknown
+            onto.kind(floor_i64(q.x), floor_i64(q.y)) != CellKind::Unknown
         })
         .count();
     hits as f64 / from.known_samples.len() as f64
