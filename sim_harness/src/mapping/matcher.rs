@@ -28,7 +28,7 @@
 use super::LocalMap;
 use super::MappingError;
 use crate::lidar::Scan;
-use engine::geometry::{Se2, wrap_angle};
+use engine::geometry::{Se2, floor_i64, wrap_angle};
 use nalgebra::{Point2, Vector2};
 
 /// Search window, field shape and acceptance thresholds.
@@ -129,10 +129,11 @@ struct Field {
 }
 
 impl Field {
+    /// Value of a cell; zero outside.
     #[inline]
-    fn nearest(&self, x: f64, y: f64) -> f32 {
-        let (c, r) = (x.floor(), y.floor());
-        if c < 0.0 || r < 0.0 || c >= self.width as f64 || r >= self.height as f64 {
+    fn cell(&self, c: i64, r: i64) -> f32 {
+        // One unsigned comparison per axis also rejects negatives.
+        if c as u64 >= self.width as u64 || r as u64 >= self.height as u64 {
             return 0.0;
         }
         self.values
@@ -143,20 +144,14 @@ impl Field {
 
     #[inline]
     fn at(&self, c: i64, r: i64) -> f64 {
-        if c < 0 || r < 0 || c >= self.width as i64 || r >= self.height as i64 {
-            return 0.0;
-        }
-        self.values
-            .get(r as usize * self.width + c as usize)
-            .map_or(0.0, |v| f64::from(*v))
+        f64::from(self.cell(c, r))
     }
 
     /// Bilinear between cell centres.
     fn interpolate(&self, x: f64, y: f64) -> f64 {
         let (x, y) = (x - 0.5, y - 0.5);
-        let (x0, y0) = (x.floor(), y.floor());
-        let (fx, fy) = (x - x0, y - y0);
-        let (c, r) = (x0 as i64, y0 as i64);
+        let (c, r) = (floor_i64(x), floor_i64(y));
+        let (fx, fy) = (x - c as f64, y - r as f64);
         (1.0 - fy) * ((1.0 - fx) * self.at(c, r) + fx * self.at(c + 1, r))
             + fy * ((1.0 - fx) * self.at(c, r + 1) + fx * self.at(c + 1, r + 1))
     }
@@ -361,19 +356,20 @@ impl ScanMatcher {
         for k in -steps..=steps {
             let yaw = start.yaw + (k as f64 * o.coarse_step_rad).clamp(-o.window_rad, o.window_rad);
             let rot = nalgebra::Rotation2::new(yaw);
+            // A whole-cell shift moves every point's cell by the same whole cells: one
+            // transform per angle, integer offsets for the translations.
             rotated.clear();
-            rotated.extend(
-                points
-                    .iter()
-                    .map(|p| rot * p + Vector2::new(start.x, start.y)),
-            );
+            rotated.extend(points.iter().map(|p| {
+                let q = rot * p + Vector2::new(start.x, start.y);
+                (floor_i64(q.x), floor_i64(q.y))
+            }));
             let mut best: Option<(Pose, f64)> = None;
             for dy in -span..=span {
                 for dx in -span..=span {
                     let (ox, oy) = (dx as f64, dy as f64);
                     let sum: f32 = rotated
                         .iter()
-                        .map(|q| field.nearest(q.x + ox, q.y + oy))
+                        .map(|&(c, r)| field.cell(c + dx, r + dy))
                         .sum();
                     let pose = Pose {
                         x: start.x + ox,
