@@ -23,6 +23,8 @@ pub struct MergeInput {
     pub revision: u64,
     /// Features its owner computed on this revision, if any.
     pub features: Option<Arc<FeatureSet>>,
+    /// Known cells in this revision.
+    pub known_cells: usize,
 }
 
 /// A prepared map with what it was prepared from.

@@ -706,27 +706,27 @@ impl Node {
             .collect()
     }
 
-    fn inputs(&self) -> Vec<MergeInput> {
+    /// The maps an estimate would run on, own map first, with their known cells.
+    fn inputs(&mut self) -> Vec<MergeInput> {
         let mut inputs = Vec::new();
         if let Some(grid) = &self.local.grid {
-            inputs.push(MergeInput {
-                key: self.me.clone(),
-                grid: Arc::clone(grid),
-                revision: self.local.revision,
-                features: None,
-            });
+            inputs.push((self.me.clone(), Arc::clone(grid), self.local.revision, None));
         }
         for (k, m) in self.peers.maps() {
             if let (Some(grid), Some(revision)) = (m.grid(), m.revision()) {
-                inputs.push(MergeInput {
-                    key: k.clone(),
-                    grid: Arc::clone(grid),
-                    revision,
-                    features: m.features().cloned(),
-                });
+                inputs.push((k.clone(), Arc::clone(grid), revision, m.features().cloned()));
             }
         }
         inputs
+            .into_iter()
+            .map(|(key, grid, revision, features)| MergeInput {
+                known_cells: self.known_cells(&key, revision, &grid),
+                key,
+                grid,
+                revision,
+                features,
+            })
+            .collect()
     }
 
     /// Links peers published, as hints between inputs.
@@ -766,10 +766,12 @@ impl Node {
         if self.merge.in_flight {
             return None;
         }
-        let inputs = self.inputs();
-        let new_map = inputs
-            .iter()
-            .any(|i| !self.merge.estimated.iter().any(|(k, _)| *k == i.key));
+        let estimated = |k: &MapKey| self.merge.estimated.iter().any(|(e, _)| e == k);
+        let new_map = (self.local.grid.is_some() && !estimated(&self.me))
+            || self
+                .peers
+                .maps()
+                .any(|(k, m)| m.grid().is_some() && m.revision().is_some() && !estimated(k));
         let interval = self.config.timing.estimate_interval;
         let waited = self
             .merge
@@ -778,6 +780,8 @@ impl Node {
         if !(new_map || waited) {
             return None;
         }
+        // Only now, as this counts the known cells of every new revision.
+        let inputs = self.inputs();
         if inputs.first().map(|i| &i.key) != Some(&self.me) {
             return None;
         }
@@ -830,24 +834,22 @@ impl Node {
         ))
     }
 
-    /// Known cells of an input (counted once per revision).
-    fn known_cells(&mut self, input: &MergeInput) -> usize {
+    /// Known cells of a map's revision (counted once per revision).
+    fn known_cells(&mut self, key: &MapKey, revision: u64, grid: &OccupancyGrid) -> usize {
         let cached = self
             .merge
             .known
-            .get(&input.key)
-            .filter(|(revision, _)| *revision == input.revision)
+            .get(key)
+            .filter(|(r, _)| *r == revision)
             .map(|(_, n)| *n);
-        let n = cached.unwrap_or_else(|| input.grid.census().known_cells());
-        self.merge
-            .known
-            .insert(input.key.clone(), (input.revision, n));
+        let n = cached.unwrap_or_else(|| grid.census().known_cells());
+        self.merge.known.insert(key.clone(), (revision, n));
         n
     }
 
     /// Whether some input knows [`ESTIMATE_GROWTH`] times the cells it knew at the last
     /// estimate's start.
-    fn grew_since_estimate(&mut self, inputs: &[MergeInput]) -> bool {
+    fn grew_since_estimate(&self, inputs: &[MergeInput]) -> bool {
         inputs.iter().any(|input| {
             let then = self
                 .merge
@@ -855,13 +857,13 @@ impl Node {
                 .get(&input.key)
                 .copied()
                 .unwrap_or(0);
-            self.known_cells(input) as f64 >= then as f64 * ESTIMATE_GROWTH
+            input.known_cells as f64 >= then as f64 * ESTIMATE_GROWTH
         })
     }
 
     /// Pairs of input indices not worth searching again yet; records the inputs' known cells.
     fn skipped_pairs(&mut self, inputs: &[MergeInput], now: Now) -> Vec<(usize, usize)> {
-        let known: Vec<usize> = inputs.iter().map(|i| self.known_cells(i)).collect();
+        let known: Vec<usize> = inputs.iter().map(|i| i.known_cells).collect();
         self.merge
             .known
             .retain(|k, _| inputs.iter().any(|i| i.key == *k));
