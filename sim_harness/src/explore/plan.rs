@@ -473,23 +473,41 @@ fn clearance_sq_cells(classes: &[CellClass], w: usize, h: usize, margin: usize) 
 /// Squared Euclidean distance in cells from each cell's centre to the nearest occupied cell's
 /// centre (0 on occupied cells, infinite when there are none).
 fn distance_transform_sq(classes: &[CellClass], w: usize, h: usize) -> Vec<f32> {
-    let mut cols = vec![f64::INFINITY; w * h];
-    let mut f = vec![0.0; h.max(w)];
-    let mut out = vec![0.0; h.max(w)];
-    let (mut v, mut z) = (Vec::new(), Vec::new());
-    for c in 0..w {
-        for r in 0..h {
-            f[r] = if classes[r * w + c] == CellClass::Occupied {
-                0.0
+    // First pass, along columns: on a binary image it is the squared distance to the nearest
+    // occupied cell of the same column, which two sweeps over whole rows give (row-major, so
+    // cache-friendly, unlike walking each column).
+    const NO_WALL: u32 = u32::MAX;
+    let mut col_dist = vec![NO_WALL; w * h];
+    for r in 0..h {
+        for c in 0..w {
+            let i = r * w + c;
+            col_dist[i] = if classes[i] == CellClass::Occupied {
+                0
+            } else if r > 0 {
+                col_dist[i - w].saturating_add(1)
             } else {
-                f64::INFINITY
+                NO_WALL
             };
         }
-        edt_1d(&f[..h], &mut out[..h], &mut v, &mut z);
-        for r in 0..h {
-            cols[r * w + c] = out[r];
+    }
+    for r in (0..h.saturating_sub(1)).rev() {
+        for c in 0..w {
+            let i = r * w + c;
+            col_dist[i] = col_dist[i].min(col_dist[i + w].saturating_add(1));
         }
     }
+    let cols: Vec<f64> = col_dist
+        .iter()
+        .map(|&d| {
+            if d == NO_WALL {
+                f64::INFINITY
+            } else {
+                f64::from(d) * f64::from(d)
+            }
+        })
+        .collect();
+    let mut out = vec![0.0; w];
+    let (mut v, mut z) = (Vec::new(), Vec::new());
     let mut result = vec![0.0f32; w * h];
     for r in 0..h {
         edt_1d(&cols[r * w..(r + 1) * w], &mut out[..w], &mut v, &mut z);
