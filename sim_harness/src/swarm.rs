@@ -750,8 +750,12 @@ impl<'w, M: Mesh> Sim<'w, M> {
                     });
                 }
             }
-            agent.node.compose(now);
         }
+        // Composition is each agent's own work, the costly part of its step: in parallel.
+        let nodes: Vec<&mut Node> = self.agents.iter_mut().map(|a| &mut a.node).collect();
+        in_parallel(nodes, &|node: &mut Node| {
+            node.compose(now);
+        });
     }
 
     fn step_explorers(&mut self, t_s: f64) {
@@ -814,20 +818,33 @@ impl<'w, M: Mesh> Sim<'w, M> {
             .map(|a| a.node.local_grid().cloned())
             .collect();
         let starts: Vec<Se2> = self.robots.iter().map(|r| r.world_from_start).collect();
+        // Coverage reads every world cell per map: the costly part, each agent's own.
+        type Maps = (Option<Arc<OccupancyGrid>>, Option<Arc<OccupancyGrid>>, Se2);
+        let maps: Vec<Maps> = self
+            .agents
+            .iter()
+            .zip(&locals)
+            .zip(&starts)
+            .map(|((agent, local), start)| {
+                let merged = agent.node.merged().cloned().or_else(|| local.clone());
+                (merged, local.clone(), *start)
+            })
+            .collect();
+        let (world, stride) = (self.world, self.stride);
+        let covers = in_parallel(maps, &|(merged, local, start)| {
+            let cover = |g: Option<Arc<OccupancyGrid>>| {
+                g.map_or(0.0, |g| metrics::coverage(world, &g, &start, stride))
+            };
+            (cover(merged), cover(local))
+        });
         for (k, (robot, agent)) in self.robots.iter_mut().zip(&self.agents).enumerate() {
             robot.trajectory.push(robot.truth.translation.vector.into());
             let truth_in_map = robot.world_from_start.inverse() * robot.truth;
             let estimate = agent.node.local_pose().unwrap_or_else(Se2::identity);
             pose_error_m.push(metrics::transform_error(&estimate, &truth_in_map).0);
-            let local = locals[k].as_deref();
-            let merged = agent.node.merged().map(|m| &**m).or(local);
-            let cover = |g: Option<&OccupancyGrid>| {
-                g.map_or(0.0, |g| {
-                    metrics::coverage(self.world, g, &robot.world_from_start, self.stride)
-                })
-            };
-            merged_coverage.push(cover(merged));
-            local_coverage.push(cover(local));
+            let (merged, local) = covers[k];
+            merged_coverage.push(merged);
+            local_coverage.push(local);
             for (j, track) in self.tracks[k].iter_mut().enumerate() {
                 if j == k {
                     continue;
