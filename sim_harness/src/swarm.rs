@@ -24,7 +24,7 @@ use crate::world::World;
 use agent::clock::ManualClock;
 use agent::mesh::memory::MemoryMesh;
 use agent::mesh::{Mesh, MeshError};
-use agent::node::merger::EstimateOutcome;
+use agent::node::merger::{EstimateOutcome, PreparationPool};
 use agent::node::peers::MapKey;
 use agent::node::{Node, NodeConfig, NodeStats, Now, Outgoing};
 use engine::geometry::{Se2, se2};
@@ -444,6 +444,7 @@ impl<'w, M: Mesh> Sim<'w, M> {
         };
         let mut robots = Vec::new();
         let mut agents = Vec::new();
+        let pool = PreparationPool::default();
         for (i, (start, mesh)) in starts.iter().zip(meshes).enumerate() {
             let mapper = Mapper::new(MapperOptions {
                 scan_matching: scenario.scan_matching,
@@ -484,8 +485,12 @@ impl<'w, M: Mesh> Sim<'w, M> {
                     ..MergeOptions::default()
                 },
             };
+            // One process prepares each map revision once for all agents, as each robot
+            // would on its own core (the same cells give the same preparation).
+            let mut node = Node::new(config);
+            node.share_preparations(pool.clone());
             agents.push(SimAgent {
-                node: Node::new(config),
+                node,
                 mesh: Some(mesh),
                 bytes_sent: 0,
                 pending: None,

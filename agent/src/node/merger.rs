@@ -2,14 +2,14 @@
 //! can run on any thread, and composition of the merged map from the current placements.
 
 use super::peers::MapKey;
-use engine::align::PreparedMap;
+use engine::align::{AlignOptions, PreparedMap};
 use engine::features::FeatureSet;
 use engine::geometry::Se2;
 use engine::grid::OccupancyGrid;
 use engine::merge::{self, Estimate, MergeError, MergeOptions, PairHint, Priors};
 use nalgebra::Vector3;
 use std::collections::BTreeMap;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 /// One map handed to an estimate.
@@ -38,6 +38,48 @@ pub struct Prepared {
     pub map: Arc<PreparedMap>,
 }
 
+/// Preparations shared by the nodes of one process: a simulated swarm, where every agent
+/// would otherwise prepare each robot's map revision once more on the same cores. Preparing
+/// is a pure function of the grid and the options, so a preparation is reused only for a
+/// grid equal cell for cell and equal options: estimates come out the same with or without.
+#[derive(Clone, Debug, Default)]
+pub struct PreparationPool {
+    /// The latest preparation of each map.
+    latest: Arc<Mutex<BTreeMap<MapKey, Pooled>>>,
+}
+
+/// A preparation and the options it was made with.
+#[derive(Debug)]
+struct Pooled {
+    options: AlignOptions,
+    map: Arc<PreparedMap>,
+}
+
+impl PreparationPool {
+    /// A preparation of exactly `grid` with `options`, if some node made one.
+    fn get(
+        &self,
+        key: &MapKey,
+        grid: &OccupancyGrid,
+        options: &AlignOptions,
+    ) -> Option<Arc<PreparedMap>> {
+        // A poisoned lock only loses the sharing, never a result.
+        let latest = self.latest.lock().ok()?;
+        let pooled = latest.get(key)?;
+        (pooled.options == *options && pooled.map.grid() == grid).then(|| Arc::clone(&pooled.map))
+    }
+
+    fn put(&self, key: &MapKey, options: &AlignOptions, map: &Arc<PreparedMap>) {
+        if let Ok(mut latest) = self.latest.lock() {
+            let pooled = Pooled {
+                options: *options,
+                map: Arc::clone(map),
+            };
+            latest.insert(key.clone(), pooled);
+        }
+    }
+}
+
 /// Everything an estimate needs, detached from the node so it can run on a worker thread.
 /// Input 0 is this agent's own map.
 #[derive(Debug)]
@@ -48,6 +90,7 @@ pub struct EstimateJob {
     hints: Vec<PairHint>,
     skip: Vec<(usize, usize)>,
     options: MergeOptions,
+    pool: Option<PreparationPool>,
 }
 
 /// Where one map was placed.
@@ -125,7 +168,14 @@ impl EstimateJob {
             hints,
             skip,
             options,
+            pool: None,
         }
+    }
+
+    /// The same job, taking preparations from `pool` and adding its own to it.
+    pub fn sharing(mut self, pool: Option<PreparationPool>) -> Self {
+        self.pool = pool;
+        self
     }
 
     /// Prepares what is not cached, aligns and solves. Blocking; seconds at most.
@@ -148,16 +198,34 @@ impl EstimateJob {
                 continue;
             }
             let grid = merge::at_resolution(&input.grid, res);
-            let same_res = (input.grid.geometry().res_m_per_cell() - res).abs() <= 1e-12 * res;
-            let built = match input.features.as_ref().filter(|_| same_res) {
-                Some(f) => PreparedMap::with_features(grid, (**f).clone(), &self.options.align),
-                None => PreparedMap::new(grid, &self.options.align),
+            let align = &self.options.align;
+            let pooled = self
+                .pool
+                .as_ref()
+                .and_then(|p| p.get(&input.key, &grid, align));
+            let built = match pooled {
+                Some(map) => Ok(map),
+                None => {
+                    let same_res =
+                        (input.grid.geometry().res_m_per_cell() - res).abs() <= 1e-12 * res;
+                    match input.features.as_ref().filter(|_| same_res) {
+                        Some(f) => PreparedMap::with_features(grid, (**f).clone(), align),
+                        None => PreparedMap::new(grid, align),
+                    }
+                    .map(|map| {
+                        let map = Arc::new(map);
+                        if let Some(p) = &self.pool {
+                            p.put(&input.key, align, &map);
+                        }
+                        map
+                    })
+                }
             };
             match built {
                 Ok(map) => prepared.push(Some(Prepared {
                     revision: input.revision,
                     res_m_per_cell: res,
-                    map: Arc::new(map),
+                    map,
                 })),
                 Err(e) => {
                     tracing::warn!(robot = %input.key.robot, epoch = input.key.epoch, error = %e, "map left out of the merge: it could not be prepared");
@@ -291,4 +359,76 @@ fn placements(
 /// Durations are reported in milliseconds.
 pub fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+    use engine::grid::{FREE, GridGeometry, OCCUPIED, UNKNOWN};
+    use protocol::keys::RobotId;
+
+    /// A room with a wall of its own at `notch` rows from the bottom.
+    fn room(notch: u32) -> OccupancyGrid {
+        let (w, h) = (80u32, 60u32);
+        let geometry = GridGeometry::new(w, h, 0.05, Se2::identity()).unwrap();
+        let cells = (0..h)
+            .flat_map(|r| (0..w).map(move |c| (c, r)))
+            .map(|(c, r)| {
+                if c < 5 || r < 5 || c >= w - 5 || r >= h - 5 {
+                    UNKNOWN
+                } else if c == 5 || r == 5 || c == w - 6 || r == h - 6 || (r == notch && c < 40) {
+                    OCCUPIED
+                } else {
+                    FREE
+                }
+            })
+            .collect();
+        OccupancyGrid::new(geometry, cells).unwrap()
+    }
+
+    fn job(grid: OccupancyGrid, revision: u64, pool: &PreparationPool) -> EstimateJob {
+        let input = MergeInput {
+            key: MapKey {
+                robot: RobotId::new("r0").unwrap(),
+                epoch: 1,
+            },
+            grid: Arc::new(grid),
+            revision,
+            features: None,
+            known_cells: 0,
+        };
+        EstimateJob::new(
+            vec![input],
+            &BTreeMap::new(),
+            |_| None,
+            Vec::new(),
+            Vec::new(),
+            MergeOptions::default(),
+        )
+        .sharing(Some(pool.clone()))
+    }
+
+    fn prepared(outcome: &EstimateOutcome) -> Arc<PreparedMap> {
+        Arc::clone(&outcome.prepared[0].1.map)
+    }
+
+    #[test]
+    fn a_pool_shares_a_preparation_only_for_the_same_cells() {
+        let pool = PreparationPool::default();
+        // Two nodes with their own copies of one revision: the second reuses the first's.
+        let first = prepared(&job(room(30), 7, &pool).run());
+        let second = prepared(&job(room(30), 7, &pool).run());
+        assert!(Arc::ptr_eq(&first, &second));
+        // Other cells (a new revision) are prepared afresh, and that one is shared next.
+        let third = prepared(&job(room(31), 8, &pool).run());
+        assert!(!Arc::ptr_eq(&first, &third));
+        assert_eq!(third.grid(), &room(31));
+        // Without a pool, every job prepares its own.
+        let alone = EstimateJob {
+            pool: None,
+            ..job(room(31), 8, &pool)
+        };
+        assert!(!Arc::ptr_eq(&third, &prepared(&alone.run())));
+    }
 }

@@ -19,7 +19,7 @@ use engine::features::FeatureSet;
 use engine::geometry::{Se2, xytheta};
 use engine::grid::OccupancyGrid;
 use engine::merge::{MergeOptions, PairHint};
-use merger::{EstimateJob, EstimateOutcome, MergeInput, Placed, Prepared};
+use merger::{EstimateJob, EstimateOutcome, MergeInput, Placed, PreparationPool, Prepared};
 use nalgebra::Point2;
 use peers::{GridOutcome, MapKey, PeerGoal, PeerPose, PeerTable};
 use protocol::{
@@ -221,6 +221,8 @@ struct MergeState {
     started_known: BTreeMap<MapKey, usize>,
     /// Pairs whose last try failed: (known cells of both maps, when); see [`search_again`].
     failed: BTreeMap<(MapKey, MapKey), (usize, usize, Duration)>,
+    /// Preparations shared with the other nodes of this process, if any.
+    pool: Option<PreparationPool>,
 }
 
 /// An input that grew by this factor of known cells since the last estimate is worth a new
@@ -824,14 +826,23 @@ impl Node {
         let hints = self.hints(&inputs);
         let skip = self.skipped_pairs(&inputs, now);
         let placed = &self.merge.placed;
-        Some(EstimateJob::new(
-            inputs,
-            &self.merge.cache,
-            |k| placed.get(k).map(|p| p.my_from_map),
-            hints,
-            skip,
-            self.config.merge,
-        ))
+        Some(
+            EstimateJob::new(
+                inputs,
+                &self.merge.cache,
+                |k| placed.get(k).map(|p| p.my_from_map),
+                hints,
+                skip,
+                self.config.merge,
+            )
+            .sharing(self.merge.pool.clone()),
+        )
+    }
+
+    /// Shares map preparations with the other nodes of this process that get the same pool
+    /// (a simulated swarm): see [`PreparationPool`]. Results are the same either way.
+    pub fn share_preparations(&mut self, pool: PreparationPool) {
+        self.merge.pool = Some(pool);
     }
 
     /// Known cells of a map's revision (counted once per revision).
