@@ -496,68 +496,81 @@ fn distance_transform_sq(classes: &[CellClass], w: usize, h: usize) -> Vec<f32> 
             col_dist[i] = col_dist[i].min(col_dist[i + w].saturating_add(1));
         }
     }
-    let cols: Vec<f64> = col_dist
+    // Second pass, along rows, on exact integers: no cell is farther than the grid is wide
+    // and high, so squares and the envelope's cross products fit i64 with room to spare.
+    let cols: Vec<Option<i64>> = col_dist
         .iter()
-        .map(|&d| {
-            if d == NO_WALL {
-                f64::INFINITY
-            } else {
-                f64::from(d) * f64::from(d)
-            }
-        })
+        .map(|&d| (d != NO_WALL).then(|| i64::from(d) * i64::from(d)))
         .collect();
-    let mut out = vec![0.0; w];
-    let (mut v, mut z) = (Vec::new(), Vec::new());
+    let mut out = vec![None; w];
+    let mut env = Vec::new();
     let mut result = vec![0.0f32; w * h];
     for r in 0..h {
-        edt_1d(&cols[r * w..(r + 1) * w], &mut out[..w], &mut v, &mut z);
+        edt_1d(&cols[r * w..(r + 1) * w], &mut out[..w], &mut env);
         for c in 0..w {
-            result[r * w + c] = out[c] as f32;
+            result[r * w + c] = out[c].map_or(f32::INFINITY, |d| d as f32);
         }
     }
     result
 }
 
+/// A parabola of the lower envelope: rooted at sample `q`, lowest from `from` on (a fraction
+/// `num / den`, `den > 0`; `None` for minus infinity).
+#[derive(Clone, Copy)]
+struct Parabola {
+    q: i64,
+    from: Option<(i64, i64)>,
+}
+
 /// One-dimensional squared distance transform of the sampled function `f` (lower envelope of
-/// parabolas rooted at the finite samples); infinite everywhere when no sample is finite.
-fn edt_1d(f: &[f64], out: &mut [f64], v: &mut Vec<usize>, z: &mut Vec<f64>) {
-    v.clear();
-    z.clear();
-    for (q, &fq) in f.iter().enumerate() {
-        if !fq.is_finite() {
+/// parabolas rooted at the samples that are `Some`), Felzenszwalb & Huttenlocher's, with the
+/// intersections kept as exact fractions; `None` everywhere when no sample is.
+fn edt_1d(f: &[Option<i64>], out: &mut [Option<i64>], env: &mut Vec<Parabola>) {
+    env.clear();
+    let height = |q: i64| f[q as usize].unwrap_or(0) + q * q;
+    for (q, fq) in f.iter().enumerate() {
+        let Some(fq) = *fq else {
             continue;
-        }
-        let qf = q as f64;
+        };
+        let q = q as i64;
         loop {
-            let Some(&p) = v.last() else {
-                v.push(q);
-                z.push(f64::NEG_INFINITY);
+            let Some(last) = env.last() else {
+                env.push(Parabola { q, from: None });
                 break;
             };
-            let pf = p as f64;
-            let s = ((fq + qf * qf) - (f[p] + pf * pf)) / (2.0 * (qf - pf));
-            if z.last().is_some_and(|&zl| s <= zl) {
-                v.pop();
-                z.pop();
+            // Where the parabolas at `last.q` and `q` cross: num / den.
+            let p = last.q;
+            let (num, den) = ((fq + q * q) - height(p), 2 * (q - p));
+            // At or before where `last` starts to be lowest: `last` is never lowest.
+            let hidden = last.from.is_some_and(|(zn, zd)| num * zd <= zn * den);
+            if hidden {
+                env.pop();
             } else {
-                v.push(q);
-                z.push(s);
+                env.push(Parabola {
+                    q,
+                    from: Some((num, den)),
+                });
                 break;
             }
         }
     }
-    if v.is_empty() {
-        out.fill(f64::INFINITY);
+    if env.is_empty() {
+        out.fill(None);
         return;
     }
     let mut k = 0;
     for (x, o) in out.iter_mut().enumerate() {
-        let xf = x as f64;
-        while k + 1 < v.len() && z[k + 1] < xf {
+        let x = x as i64;
+        while env
+            .get(k + 1)
+            .and_then(|p| p.from)
+            .is_some_and(|(zn, zd)| zn < x * zd)
+        {
             k += 1;
         }
-        let d = xf - v[k] as f64;
-        *o = d * d + f[v[k]];
+        let q = env[k].q;
+        let d = x - q;
+        *o = Some(d * d + f[q as usize].unwrap_or(0));
     }
 }
 
