@@ -63,9 +63,22 @@ impl ScoreField {
         let (x, y) = (p.x - 0.5, p.y - 0.5);
         let (c, r) = (floor_i32(x), floor_i32(y));
         let (fx, fy) = (x - f64::from(c), y - f64::from(r));
-        let v = |dc, dr| f64::from(self.get(c + dc, r + dr));
-        (1.0 - fy) * ((1.0 - fx) * v(0, 0) + fx * v(1, 0))
-            + fy * ((1.0 - fx) * v(0, 1) + fx * v(1, 1))
+        // All four cells inside (the usual case): two row slices instead of four checked reads.
+        let inside = (c as u32) < (self.width as u32).saturating_sub(1)
+            && (r as u32) < (self.height as u32).saturating_sub(1);
+        let (v00, v10, v01, v11) = if inside {
+            let i = r as usize * self.width as usize + c as usize;
+            let j = i + self.width as usize;
+            match (self.scores.get(i..i + 2), self.scores.get(j..j + 2)) {
+                (Some(&[a, b]), Some(&[d, e])) => (a, b, d, e),
+                _ => (0, 0, 0, 0),
+            }
+        } else {
+            let v = |dc, dr| self.get(c + dc, r + dr);
+            (v(0, 0), v(1, 0), v(0, 1), v(1, 1))
+        };
+        let v = f64::from;
+        (1.0 - fy) * ((1.0 - fx) * v(v00) + fx * v(v10)) + fy * ((1.0 - fx) * v(v01) + fx * v(v11))
     }
 }
 
