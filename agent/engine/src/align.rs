@@ -291,7 +291,8 @@ fn cells_under(points: &[Point2<f64>], t: &Se2, out: &mut Vec<(i32, i32)>) {
 fn score_shifted(field: &ScoreField, cells: &[(i32, i32)], dx: i32, dy: i32) -> i64 {
     cells
         .iter()
-        .map(|&(c, r)| i64::from(field.get(c + dx, r + dy)))
+        // Saturating: a wild prior's cells saturate, and must read as off the field.
+        .map(|&(c, r)| i64::from(field.get(c.saturating_add(dx), r.saturating_add(dy))))
         .sum()
 }
 

@@ -74,7 +74,7 @@ impl ScoreField {
                 _ => (0, 0, 0, 0),
             }
         } else {
-            let v = |dc, dr| self.get(c + dc, r + dr);
+            let v = |dc: i32, dr: i32| self.get(c.saturating_add(dc), r.saturating_add(dr));
             (v(0, 0), v(1, 0), v(0, 1), v(1, 1))
         };
         let v = f64::from;

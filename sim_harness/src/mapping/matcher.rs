@@ -158,7 +158,7 @@ impl Field {
                 _ => (0.0, 0.0, 0.0, 0.0),
             }
         } else {
-            let v = |dc, dr| self.cell(c + dc, r + dr);
+            let v = |dc: i64, dr: i64| self.cell(c.saturating_add(dc), r.saturating_add(dr));
             (v(0, 0), v(1, 0), v(0, 1), v(1, 1))
         };
         let v = f64::from;
@@ -378,7 +378,7 @@ impl ScanMatcher {
                     let (ox, oy) = (dx as f64, dy as f64);
                     let sum: f32 = rotated
                         .iter()
-                        .map(|&(c, r)| field.cell(c + dx, r + dy))
+                        .map(|&(c, r)| field.cell(c.saturating_add(dx), r.saturating_add(dy)))
                         .sum();
                     let pose = Pose {
                         x: start.x + ox,

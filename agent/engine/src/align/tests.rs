@@ -209,6 +209,21 @@ fn an_implied_relation_between_maps_apart_needs_no_search() {
 }
 
 #[test]
+fn an_absurd_prior_is_left_out_without_a_panic() {
+    // A peer's link can say anything: a prior a billion metres off puts every wall beyond
+    // the grid (cells saturate), where the search must read nothing rather than overflow.
+    let world = floor(300, 240, 4);
+    let opts = AlignOptions::default();
+    let a = piece(&world, rect(0, 0, 200, 200), &se2(0.0, 0.0, 0.0), 1);
+    let b = piece(&world, rect(80, 40, 200, 200), &se2(0.5, 0.2, 0.3), 2);
+    let pa = PreparedMap::new(a, &opts).unwrap();
+    let pb = PreparedMap::new(b, &opts).unwrap();
+    let absurd = se2(1e9, -1e9, 0.5);
+    let r = align_pair(&pa, &pb, Some(&PairPrior::Implied(absurd)), &opts).unwrap();
+    assert!(!r.accepted(), "{r:?}");
+}
+
+#[test]
 fn same_input_same_answer() {
     let world = floor(500, 400, 13);
     let opts = AlignOptions::default();
