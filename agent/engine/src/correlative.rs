@@ -12,6 +12,7 @@
 //! Everything here works in cells of one resolution; callers convert to metres.
 
 use crate::geometry::floor_i32;
+use crate::grid;
 use nalgebra::Point2;
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
@@ -60,25 +61,7 @@ impl ScoreField {
 
     /// Score at a fractional cell position, interpolated bilinearly between cell centres.
     pub fn interpolate(&self, p: Point2<f64>) -> f64 {
-        let (x, y) = (p.x - 0.5, p.y - 0.5);
-        let (c, r) = (floor_i32(x), floor_i32(y));
-        let (fx, fy) = (x - f64::from(c), y - f64::from(r));
-        // All four cells inside (the usual case): two row slices instead of four checked reads.
-        let inside = (c as u32) < (self.width as u32).saturating_sub(1)
-            && (r as u32) < (self.height as u32).saturating_sub(1);
-        let (v00, v10, v01, v11) = if inside {
-            let i = r as usize * self.width as usize + c as usize;
-            let j = i + self.width as usize;
-            match (self.scores.get(i..i + 2), self.scores.get(j..j + 2)) {
-                (Some(&[a, b]), Some(&[d, e])) => (a, b, d, e),
-                _ => (0, 0, 0, 0),
-            }
-        } else {
-            let v = |dc: i32, dr: i32| self.get(c.saturating_add(dc), r.saturating_add(dr));
-            (v(0, 0), v(1, 0), v(0, 1), v(1, 1))
-        };
-        let v = f64::from;
-        (1.0 - fy) * ((1.0 - fx) * v(v00) + fx * v(v10)) + fy * ((1.0 - fx) * v(v01) + fx * v(v11))
+        grid::bilinear(&self.scores, self.width as usize, p.x, p.y)
     }
 }
 

@@ -5,7 +5,7 @@
 //! `map_from_grid ⊕ ((c + 0.5)·res, (r + 0.5)·res)`, where `map_from_grid` is the map_server
 //! origin (the pose of the grid's lower-left corner, yaw included).
 
-use crate::geometry::Se2;
+use crate::geometry::{Se2, floor_i64};
 use nalgebra::{Point2, Vector2};
 
 /// Value of a cell nobody has observed.
@@ -459,6 +459,41 @@ impl GridView<'_> {
             cells,
         }
     }
+}
+
+/// Bilinear interpolation between cell centres of a row-major field `width` cells wide, at
+/// the fractional cell position `(x, y)`; cells off the field read as zero. The score fields
+/// of alignment and of scan matching are both read this way.
+pub fn bilinear<T: Copy + Into<f64>>(values: &[T], width: usize, x: f64, y: f64) -> f64 {
+    let height = values.len().checked_div(width).unwrap_or(0);
+    let (x, y) = (x - 0.5, y - 0.5);
+    let (c, r) = (floor_i64(x), floor_i64(y));
+    let (fx, fy) = (x - c as f64, y - r as f64);
+    // All four cells inside (the usual case): two row slices instead of four checked reads.
+    let inside = (c as u64) < (width as u64).saturating_sub(1)
+        && (r as u64) < (height as u64).saturating_sub(1);
+    let [v00, v10, v01, v11] = if inside {
+        let i = r as usize * width + c as usize;
+        let j = i + width;
+        match (values.get(i..i + 2), values.get(j..j + 2)) {
+            (Some(&[a, b]), Some(&[d, e])) => [a.into(), b.into(), d.into(), e.into()],
+            _ => [0.0; 4],
+        }
+    } else {
+        // One unsigned comparison per axis also rejects negatives.
+        let at = |dc: i64, dr: i64| {
+            let (c, r) = (c.saturating_add(dc), r.saturating_add(dr));
+            if c as u64 >= width as u64 || r as u64 >= height as u64 {
+                0.0
+            } else {
+                values
+                    .get(r as usize * width + c as usize)
+                    .map_or(0.0, |&v| v.into())
+            }
+        };
+        [at(0, 0), at(1, 0), at(0, 1), at(1, 1)]
+    };
+    (1.0 - fy) * ((1.0 - fx) * v00 + fx * v10) + fy * ((1.0 - fx) * v01 + fx * v11)
 }
 
 /// A fully known free room of `w` x `h` cells at 0.05 m, with one-cell walls all round: what

@@ -144,25 +144,7 @@ impl Field {
 
     /// Bilinear between cell centres.
     fn interpolate(&self, x: f64, y: f64) -> f64 {
-        let (x, y) = (x - 0.5, y - 0.5);
-        let (c, r) = (floor_i64(x), floor_i64(y));
-        let (fx, fy) = (x - c as f64, y - r as f64);
-        // All four cells inside (the usual case): two row slices instead of four checked reads.
-        let inside = (c as u64) < (self.width as u64).saturating_sub(1)
-            && (r as u64) < (self.height as u64).saturating_sub(1);
-        let (v00, v10, v01, v11) = if inside {
-            let i = r as usize * self.width + c as usize;
-            let j = i + self.width;
-            match (self.values.get(i..i + 2), self.values.get(j..j + 2)) {
-                (Some(&[a, b]), Some(&[d, e])) => (a, b, d, e),
-                _ => (0.0, 0.0, 0.0, 0.0),
-            }
-        } else {
-            let v = |dc: i64, dr: i64| self.cell(c.saturating_add(dc), r.saturating_add(dr));
-            (v(0, 0), v(1, 0), v(0, 1), v(1, 1))
-        };
-        let v = f64::from;
-        (1.0 - fy) * ((1.0 - fx) * v(v00) + fx * v(v10)) + fy * ((1.0 - fx) * v(v01) + fx * v(v11))
+        engine::grid::bilinear(&self.values, self.width, x, y)
     }
 }
 
