@@ -708,19 +708,31 @@ impl Node {
             .collect()
     }
 
+    /// The maps an estimate can take: own map first, then every peer map with a grid.
+    fn mergeable(
+        &self,
+    ) -> impl Iterator<Item = (&MapKey, &Arc<OccupancyGrid>, u64, Option<&Arc<FeatureSet>>)> {
+        let own = self
+            .local
+            .grid
+            .as_ref()
+            .map(|grid| (&self.me, grid, self.local.revision, None));
+        let peers = self.peers.maps().filter_map(|(k, m)| {
+            let (grid, revision) = (m.grid()?, m.revision()?);
+            Some((k, grid, revision, m.features()))
+        });
+        own.into_iter().chain(peers)
+    }
+
     /// The maps an estimate would run on, own map first, with their known cells.
     fn inputs(&mut self) -> Vec<MergeInput> {
-        let mut inputs = Vec::new();
-        if let Some(grid) = &self.local.grid {
-            inputs.push((self.me.clone(), Arc::clone(grid), self.local.revision, None));
-        }
-        for (k, m) in self.peers.maps() {
-            if let (Some(grid), Some(revision)) = (m.grid(), m.revision()) {
-                inputs.push((k.clone(), Arc::clone(grid), revision, m.features().cloned()));
-            }
-        }
-        inputs
-            .into_iter()
+        let maps: Vec<_> = self
+            .mergeable()
+            .map(|(k, grid, revision, features)| {
+                (k.clone(), Arc::clone(grid), revision, features.cloned())
+            })
+            .collect();
+        maps.into_iter()
             .map(|(key, grid, revision, features)| MergeInput {
                 known_cells: self.known_cells(&key, revision, &grid),
                 key,
@@ -768,12 +780,9 @@ impl Node {
         if self.merge.in_flight {
             return None;
         }
-        let estimated = |k: &MapKey| self.merge.estimated.iter().any(|(e, _)| e == k);
-        let new_map = (self.local.grid.is_some() && !estimated(&self.me))
-            || self
-                .peers
-                .maps()
-                .any(|(k, m)| m.grid().is_some() && m.revision().is_some() && !estimated(k));
+        let new_map = self
+            .mergeable()
+            .any(|(k, ..)| !self.merge.estimated.iter().any(|(e, _)| e == k));
         let interval = self.config.timing.estimate_interval;
         let waited = self
             .merge
