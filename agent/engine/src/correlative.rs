@@ -140,7 +140,10 @@ pub struct SearchOptions {
     pub depth: u32,
     /// Angular step in radians; `None` picks one so the farthest point moves about a cell.
     pub angle_step_rad: Option<f64>,
-    /// Hits wanted (distinct ones, see the suppression radii).
+    /// Hits wanted (distinct ones, see the suppression radii). The search ranks on a blurred
+    /// coarse field, where a small true overlap in a building of repeated parallel walls can
+    /// rank about 20th behind placements that verification rejects at full resolution, so the
+    /// default keeps two dozen: each costs one refinement (about 1 ms).
     pub max_hits: usize,
     /// A later hit within this many cells and `suppress_rad` of an earlier one is skipped.
     pub suppress_cells: f64,
@@ -164,7 +167,7 @@ impl Default for SearchOptions {
         Self {
             depth: 4,
             angle_step_rad: None,
-            max_hits: 12,
+            max_hits: 24,
             suppress_cells: 4.0,
             suppress_rad: 0.09,
             min_score_share: 0.1,
