@@ -229,14 +229,17 @@ impl Plan {
         // Dial's algorithm: integer costs, every step at most `max_step`, so a ring of
         // `max_step + 1` buckets holds everything queued.
         let max_step = STEP_DIAGONAL * u32::from(trav.max_factor_pct) / 100;
-        let ring = max_step as usize + 1;
+        // A power of two, so that a bucket is a mask away rather than a division; any size
+        // of at least `max_step + 1` gives the same order.
+        let ring = (max_step as usize + 1).next_power_of_two();
+        let mask = ring - 1;
         let mut buckets: Vec<Vec<u32>> = vec![Vec::new(); ring];
         let mut pending = 1usize;
         cost[start] = 0;
         buckets[0].push(start as u32);
         let mut d = 0u32;
         while pending > 0 && d != NONE {
-            let slot = d as usize % ring;
+            let slot = d as usize & mask;
             while let Some(u) = buckets[slot].pop() {
                 pending -= 1;
                 let u = u as usize;
@@ -244,10 +247,12 @@ impl Plan {
                     continue; // Superseded by a cheaper way in.
                 }
                 let (c, r) = ((u % w) as i64, (u / w) as i64);
+                // Away from the edges no neighbour can be off the grid.
+                let interior = c > 0 && r > 0 && c + 1 < w as i64 && r + 1 < h as i64;
                 let escaping = !pass[u];
                 for (dc, dr) in NEIGHBOURS_8 {
                     let (nc, nr) = (c + dc, r + dr);
-                    if nc < 0 || nr < 0 || nc >= w as i64 || nr >= h as i64 {
+                    if !interior && (nc < 0 || nr < 0 || nc >= w as i64 || nr >= h as i64) {
                         continue;
                     }
                     let v = nr as usize * w + nc as usize;
@@ -279,7 +284,7 @@ impl Plan {
                     if nd < cost[v] {
                         cost[v] = nd;
                         parent[v] = u as u32;
-                        buckets[nd as usize % ring].push(v as u32);
+                        buckets[nd as usize & mask].push(v as u32);
                         pending += 1;
                     }
                 }
@@ -440,78 +445,88 @@ impl Plan {
 /// covers the inflation and the soft band). On a map that is mostly unexplored, this is most
 /// of the saving.
 fn clearance_sq_cells(classes: &[CellClass], w: usize, h: usize, margin: usize) -> Vec<f32> {
+    let mut out = vec![f32::INFINITY; w * h];
+    if w == 0 {
+        return out;
+    }
+    // Bounds of the occupied cells, a row at a time (a search from each end of the row).
     let mut bounds: Option<(usize, usize, usize, usize)> = None;
-    for (i, _) in classes
-        .iter()
-        .enumerate()
-        .filter(|(_, c)| **c == CellClass::Occupied)
-    {
-        let (c, r) = (i % w, i / w);
+    for (r, row) in classes.chunks_exact(w).enumerate() {
+        let occupied = |c: &CellClass| *c == CellClass::Occupied;
+        let (Some(first), Some(last)) = (
+            row.iter().position(occupied),
+            row.iter().rposition(occupied),
+        ) else {
+            continue;
+        };
         bounds = Some(match bounds {
-            None => (c, r, c, r),
-            Some((c0, r0, c1, r1)) => (c0.min(c), r0.min(r), c1.max(c), r1.max(r)),
+            None => (first, r, last, r),
+            Some((c0, r0, c1, r1)) => (c0.min(first), r0, c1.max(last), r1.max(r)),
         });
     }
-    let mut out = vec![f32::INFINITY; w * h];
     let Some((c0, r0, c1, r1)) = bounds else {
         return out;
     };
     let (c0, r0) = (c0.saturating_sub(margin), r0.saturating_sub(margin));
     let (c1, r1) = ((c1 + margin).min(w - 1), (r1 + margin).min(h - 1));
-    let (bw, bh) = (c1 - c0 + 1, r1 - r0 + 1);
-    let mut sub = Vec::with_capacity(bw * bh);
-    for r in r0..=r1 {
-        sub.extend_from_slice(&classes[r * w + c0..=r * w + c1]);
-    }
-    let d = distance_transform_sq(&sub, bw, bh);
-    for r in 0..bh {
-        out[(r + r0) * w + c0..=(r + r0) * w + c1].copy_from_slice(&d[r * bw..(r + 1) * bw]);
-    }
+    distance_transform_window(classes, w, (c0, r0, c1 - c0 + 1, r1 - r0 + 1), &mut out);
     out
 }
 
 /// Squared Euclidean distance in cells from each cell's centre to the nearest occupied cell's
 /// centre (0 on occupied cells, infinite when there are none).
+#[cfg(test)]
 fn distance_transform_sq(classes: &[CellClass], w: usize, h: usize) -> Vec<f32> {
-    // First pass, along columns: on a binary image it is the squared distance to the nearest
-    // occupied cell of the same column, which two sweeps over whole rows give (row-major, so
+    let mut out = vec![f32::INFINITY; w * h];
+    distance_transform_window(classes, w, (0, 0, w, h), &mut out);
+    out
+}
+
+/// No occupied cell in the column (a column distance).
+const NO_WALL: u32 = u32::MAX;
+
+/// [`distance_transform_sq`] of the window `(c0, r0, bw, bh)` of a `w`-wide grid, on the
+/// window's cells alone, written into the same window of `out`.
+fn distance_transform_window(
+    classes: &[CellClass],
+    w: usize,
+    (c0, r0, bw, bh): (usize, usize, usize, usize),
+    out: &mut [f32],
+) {
+    // First pass, along columns: on a binary image it is the distance to the nearest occupied
+    // cell of the same column, which two sweeps over whole rows give (row-major, so
     // cache-friendly, unlike walking each column).
-    const NO_WALL: u32 = u32::MAX;
-    let mut col_dist = vec![NO_WALL; w * h];
-    for r in 0..h {
-        for c in 0..w {
-            let i = r * w + c;
-            col_dist[i] = if classes[i] == CellClass::Occupied {
+    let mut col_dist = vec![NO_WALL; bw * bh];
+    for r in 0..bh {
+        let src = &classes[(r0 + r) * w + c0..(r0 + r) * w + c0 + bw];
+        let (done, rest) = col_dist.split_at_mut(r * bw);
+        let row = &mut rest[..bw];
+        let above = done.get(done.len().saturating_sub(bw)..).filter(|_| r > 0);
+        for (c, (d, class)) in row.iter_mut().zip(src).enumerate() {
+            *d = if *class == CellClass::Occupied {
                 0
-            } else if r > 0 {
-                col_dist[i - w].saturating_add(1)
             } else {
-                NO_WALL
+                above.map_or(NO_WALL, |a| a[c].saturating_add(1))
             };
         }
     }
-    for r in (0..h.saturating_sub(1)).rev() {
-        for c in 0..w {
-            let i = r * w + c;
-            col_dist[i] = col_dist[i].min(col_dist[i + w].saturating_add(1));
+    for r in (0..bh.saturating_sub(1)).rev() {
+        let (row, below) = col_dist[r * bw..(r + 2) * bw].split_at_mut(bw);
+        for (d, b) in row.iter_mut().zip(below.iter()) {
+            *d = (*d).min(b.saturating_add(1));
         }
     }
     // Second pass, along rows, on exact integers: no cell is farther than the grid is wide
     // and high, so squares and the envelope's cross products fit i64 with room to spare.
-    let cols: Vec<Option<i64>> = col_dist
-        .iter()
-        .map(|&d| (d != NO_WALL).then(|| i64::from(d) * i64::from(d)))
-        .collect();
-    let mut out = vec![None; w];
     let mut env = Vec::new();
-    let mut result = vec![0.0f32; w * h];
-    for r in 0..h {
-        edt_1d(&cols[r * w..(r + 1) * w], &mut out[..w], &mut env);
-        for c in 0..w {
-            result[r * w + c] = out[c].map_or(f32::INFINITY, |d| d as f32);
-        }
+    for r in 0..bh {
+        let start = (r0 + r) * w + c0;
+        edt_1d(
+            &col_dist[r * bw..(r + 1) * bw],
+            &mut out[start..start + bw],
+            &mut env,
+        );
     }
-    result
 }
 
 /// A parabola of the lower envelope: rooted at sample `q`, lowest from `from` on (a fraction
@@ -522,17 +537,23 @@ struct Parabola {
     from: Option<(i64, i64)>,
 }
 
-/// One-dimensional squared distance transform of the sampled function `f` (lower envelope of
-/// parabolas rooted at the samples that are `Some`), Felzenszwalb & Huttenlocher's, with the
-/// intersections kept as exact fractions; `None` everywhere when no sample is.
-fn edt_1d(f: &[Option<i64>], out: &mut [Option<i64>], env: &mut Vec<Parabola>) {
+/// One-dimensional squared distance transform of the column distances `col` (lower envelope
+/// of parabolas `(x - q)² + col[q]²` over the samples that are not [`NO_WALL`]),
+/// Felzenszwalb & Huttenlocher's, with the intersections kept as exact fractions; infinite
+/// everywhere when every sample is `NO_WALL`.
+fn edt_1d(col: &[u32], out: &mut [f32], env: &mut Vec<Parabola>) {
     env.clear();
-    let height = |q: i64| f[q as usize].unwrap_or(0) + q * q;
-    for (q, fq) in f.iter().enumerate() {
-        let Some(fq) = *fq else {
+    let f = |q: i64| {
+        let d = i64::from(col[q as usize]);
+        d * d
+    };
+    let height = |q: i64| f(q) + q * q;
+    for (q, &d) in col.iter().enumerate() {
+        if d == NO_WALL {
             continue;
-        };
+        }
         let q = q as i64;
+        let fq = f(q);
         loop {
             let Some(last) = env.last() else {
                 env.push(Parabola { q, from: None });
@@ -555,7 +576,7 @@ fn edt_1d(f: &[Option<i64>], out: &mut [Option<i64>], env: &mut Vec<Parabola>) {
         }
     }
     if env.is_empty() {
-        out.fill(None);
+        out.fill(f32::INFINITY);
         return;
     }
     let mut k = 0;
@@ -570,7 +591,7 @@ fn edt_1d(f: &[Option<i64>], out: &mut [Option<i64>], env: &mut Vec<Parabola>) {
         }
         let q = env[k].q;
         let d = x - q;
-        *o = Some(d * d + f[q as usize].unwrap_or(0));
+        *o = (d * d + f(q)) as f32;
     }
 }
 
