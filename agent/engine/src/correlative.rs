@@ -65,71 +65,154 @@ impl ScoreField {
     }
 }
 
-/// Maxima of a field over `2^k` windows: `level(k)[c] = max field[c .. c + 2^k]` in x and y.
+/// Maxima of a field over `2^k` windows: `level(k)[c] = max field[c .. c + 2^k]` in x and y,
+/// zero outside the field. Every level covers the same cells, the field plus a margin of `pad`
+/// on each side, so that one row stride serves every level and a point's offset from the
+/// translation it is scored at is one linear index for all of them.
 struct Pyramid {
-    levels: Vec<PaddedGrid>,
-}
-
-/// A grid covering cells `-pad .. width` in x and `-pad .. height` in y.
-struct PaddedGrid {
     pad: i32,
     stride: i32,
     rows: i32,
-    values: Vec<i16>,
+    levels: Vec<Vec<i16>>,
 }
 
-impl PaddedGrid {
+/// Cells a pyramid level may hold: beyond this the margin is cut (nodes whose points reach past
+/// it take the checked path), so a huge map costs time rather than memory.
+const MAX_LEVEL_CELLS: i64 = 4 << 20;
+
+impl Pyramid {
+    /// Levels `0..=depth`, with a margin of up to `want_pad` cells (at least `2^depth - 1`,
+    /// which windows hanging off the low edges need), cut to keep a level within `max_cells`.
+    fn new(field: &ScoreField, depth: u32, want_pad: i32, max_cells: i64) -> Self {
+        let (w, h) = (i64::from(field.width), i64::from(field.height));
+        let least = (1i64 << depth) - 1;
+        let mut pad = i64::from(want_pad).max(least);
+        while pad > least && (w + 2 * pad) * (h + 2 * pad) > max_cells {
+            pad = (pad / 2).max(least);
+        }
+        // Each fits i32: the field's sides do, and the margin is cut to the budget above
+        // (or is `2^depth - 1`, a few cells).
+        let (pad, stride, rows) = (pad as i32, (w + 2 * pad) as i32, (h + 2 * pad) as i32);
+        let mut pyramid = Self {
+            pad,
+            stride,
+            rows,
+            levels: Vec::with_capacity(depth as usize + 1),
+        };
+        let mut base = vec![0i16; stride as usize * rows as usize];
+        for (r, row) in field
+            .scores
+            .chunks_exact(field.width.max(1) as usize)
+            .enumerate()
+        {
+            let start = pyramid.index(0, r as i32);
+            base[start..start + row.len()].copy_from_slice(row);
+        }
+        pyramid.levels.push(base);
+        for k in 1..=depth {
+            let half = 1i32 << (k - 1);
+            let reach = (1i32 << k) - 1;
+            let prev = &pyramid.levels[pyramid.levels.len() - 1];
+            let at = |c: i32, r: i32| pyramid.get(prev, c, r);
+            let mut values = vec![0i16; stride as usize * rows as usize];
+            // Windows that reach no field cell hold zero, as the margin already does.
+            for r in -reach..field.height {
+                for c in -reach..field.width {
+                    let m = at(c, r)
+                        .max(at(c + half, r))
+                        .max(at(c, r + half))
+                        .max(at(c + half, r + half));
+                    values[pyramid.index(c, r)] = m;
+                }
+            }
+            pyramid.levels.push(values);
+        }
+        pyramid
+    }
+
+    /// Index of cell `(c, r)`, which must lie within the margin.
     #[inline]
-    fn get(&self, c: i32, r: i32) -> i16 {
+    fn index(&self, c: i32, r: i32) -> usize {
+        (r + self.pad) as usize * self.stride as usize + (c + self.pad) as usize
+    }
+
+    /// Value of cell `(c, r)` of a level; zero off the stored cells.
+    #[inline]
+    fn get(&self, level: &[i16], c: i32, r: i32) -> i16 {
         // One unsigned comparison per axis also rejects negatives.
         let (x, y) = ((c + self.pad) as u32, (r + self.pad) as u32);
         if x >= self.stride as u32 || y >= self.rows as u32 {
             0
         } else {
-            self.values
+            level
                 .get(y as usize * self.stride as usize + x as usize)
                 .copied()
                 .unwrap_or(0)
         }
     }
+
+    /// True when every cell of `lo..=hi` (inclusive corners) is stored.
+    #[inline]
+    fn holds(&self, lo: (i32, i32), hi: (i32, i32)) -> bool {
+        lo.0 >= -self.pad
+            && lo.1 >= -self.pad
+            && hi.0 < self.stride - self.pad
+            && hi.1 < self.rows - self.pad
+    }
 }
 
-impl Pyramid {
-    fn new(field: &ScoreField, depth: u32) -> Self {
-        let base = PaddedGrid {
-            pad: 0,
-            stride: field.width,
-            rows: field.height,
-            values: field.scores.clone(),
-        };
-        let mut levels = vec![base];
-        for k in 1..=depth {
-            let prev = &levels[levels.len() - 1];
-            let half = 1i32 << (k - 1);
-            let pad = (1i32 << k) - 1;
-            let stride = field.width + pad;
-            let rows = field.height + pad;
-            let mut values = vec![0i16; (stride * rows) as usize];
-            for y in 0..rows {
-                let r = y - pad;
-                for x in 0..stride {
-                    let c = x - pad;
-                    let m = prev
-                        .get(c, r)
-                        .max(prev.get(c + half, r))
-                        .max(prev.get(c, r + half))
-                        .max(prev.get(c + half, r + half));
-                    values[(y * stride + x) as usize] = m;
-                }
-            }
-            levels.push(PaddedGrid {
-                pad,
-                stride,
-                rows,
-                values,
-            });
+/// One layer's points under one rotation: cell offsets from the translation, the same as one
+/// linear index step in the pyramid, and their bounding box.
+struct Offsets {
+    cells: Vec<(i32, i32)>,
+    linear: Vec<isize>,
+    lo: (i32, i32),
+    hi: (i32, i32),
+}
+
+impl Offsets {
+    fn new(cells: Vec<(i32, i32)>, stride: i32) -> Self {
+        let linear = cells
+            .iter()
+            .map(|&(x, y)| y as isize * stride as isize + x as isize)
+            .collect();
+        let lo = cells
+            .iter()
+            .fold((i32::MAX, i32::MAX), |a, &(x, y)| (a.0.min(x), a.1.min(y)));
+        let hi = cells
+            .iter()
+            .fold((i32::MIN, i32::MIN), |a, &(x, y)| (a.0.max(x), a.1.max(y)));
+        Self {
+            cells,
+            linear,
+            lo,
+            hi,
         }
-        Self { levels }
+    }
+
+    /// Sum of a level's values under the points shifted by `(x, y)`.
+    #[inline]
+    fn score(&self, pyramid: &Pyramid, level: &[i16], x: i32, y: i32) -> i64 {
+        if self.cells.is_empty() {
+            return 0;
+        }
+        let lo = (self.lo.0.saturating_add(x), self.lo.1.saturating_add(y));
+        let hi = (self.hi.0.saturating_add(x), self.hi.1.saturating_add(y));
+        if pyramid.holds(lo, hi) {
+            // Every point lands on a stored cell: one index each, no edge checks.
+            let base = pyramid.index(x, y) as isize;
+            self.linear
+                .iter()
+                .map(|&o| i64::from(level.get((base + o) as usize).copied().unwrap_or(0)))
+                .sum()
+        } else {
+            self.cells
+                .iter()
+                .map(|&(ox, oy)| {
+                    i64::from(pyramid.get(level, ox.saturating_add(x), oy.saturating_add(y)))
+                })
+                .sum()
+        }
     }
 }
 
@@ -272,29 +355,36 @@ pub fn search(
             })
         })
         .collect();
-    let pyramids: Vec<Pyramid> = layers
-        .iter()
-        .map(|l| Pyramid::new(l.field, options.depth))
-        .collect();
     let top = options.depth;
     let block = 1i32 << top;
+    // Translations run `reach` beyond the field and points lie within `radius` of the pivot:
+    // a margin of both, and a block, holds every lookup of the search.
+    let reach = radius.ceil() as i32 + 1;
+    let want_pad = reach.saturating_mul(2).saturating_add(block + 2);
+    let pyramids: Vec<Pyramid> = layers
+        .iter()
+        .map(|l| Pyramid::new(l.field, options.depth, want_pad, MAX_LEVEL_CELLS))
+        .collect();
 
     // Rotated offsets of every point about the pivot, rounded to cells, per angle and layer.
-    let offsets: Vec<Vec<Vec<(i32, i32)>>> = angles
+    let offsets: Vec<Vec<Offsets>> = angles
         .iter()
         .map(|th| {
             let (s, c) = th.sin_cos();
             layers
                 .iter()
-                .map(|l| {
-                    l.points
+                .zip(&pyramids)
+                .map(|(l, pyr)| {
+                    let cells = l
+                        .points
                         .iter()
                         .map(|p| {
                             let d = p - pivot;
                             let q = (c * d.x - s * d.y, s * d.x + c * d.y);
                             (floor_i32(q.0), floor_i32(q.1))
                         })
-                        .collect()
+                        .collect();
+                    Offsets::new(cells, pyr.stride)
                 })
                 .collect()
         })
@@ -313,17 +403,11 @@ pub fn search(
             .zip(&offsets[angle])
             .zip(&never_positive)
             .filter(|(_, skip)| depth <= 1 || !**skip)
-            .map(|((pyr, offs), _)| {
-                let level = &pyr.levels[depth as usize];
-                offs.iter()
-                    .map(|&(ox, oy)| i64::from(level.get(ox + x, oy + y)))
-                    .sum::<i64>()
-            })
+            .map(|((pyr, offs), _)| offs.score(pyr, &pyr.levels[depth as usize], x, y))
             .sum()
     };
 
     // Translations that put the rotated pivot anywhere from which some point can land inside.
-    let reach = radius.ceil() as i32 + 1;
     let (x_lo, x_hi) = (-reach, field.width + reach);
     let (y_lo, y_hi) = (-reach, field.height + reach);
     let max_cell = i64::from(field.scores.iter().copied().max().unwrap_or(0).max(1));
@@ -609,6 +693,43 @@ mod tests {
             }
         }
         assert_eq!(best.score, brute);
+    }
+
+    /// A margin cut to fit the memory budget changes no score: lookups past it take the
+    /// checked path and read zero, as they would from a wider margin.
+    #[test]
+    fn a_cut_margin_scores_as_a_full_one() {
+        let (f, pts) = field();
+        let pivot = Point2::new(60.0, 45.0);
+        let full = Pyramid::new(&f, 3, 200, i64::MAX);
+        let cut = Pyramid::new(&f, 3, 200, 1);
+        assert_eq!(cut.pad, 7, "cut to the least margin windows need");
+        assert!(full.pad == 200);
+        for th in [0.0f64, 0.4, 2.0] {
+            let (s, c) = th.sin_cos();
+            let cells: Vec<(i32, i32)> = pts
+                .iter()
+                .map(|p| {
+                    let d = p - pivot;
+                    (floor_i32(c * d.x - s * d.y), floor_i32(s * d.x + c * d.y))
+                })
+                .collect();
+            let (a, b) = (
+                Offsets::new(cells.clone(), full.stride),
+                Offsets::new(cells, cut.stride),
+            );
+            for k in 0..=3 {
+                for y in (-150..250).step_by(7) {
+                    for x in (-150..250).step_by(5) {
+                        assert_eq!(
+                            a.score(&full, &full.levels[k], x, y),
+                            b.score(&cut, &cut.levels[k], x, y),
+                            "level {k} at ({x}, {y}), angle {th}"
+                        );
+                    }
+                }
+            }
+        }
     }
 
     #[test]
