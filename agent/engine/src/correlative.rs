@@ -199,8 +199,11 @@ impl Offsets {
         let lo = (self.lo.0.saturating_add(x), self.lo.1.saturating_add(y));
         let hi = (self.hi.0.saturating_add(x), self.hi.1.saturating_add(y));
         if pyramid.holds(lo, hi) {
-            // Every point lands on a stored cell: one index each, no edge checks.
-            let base = pyramid.index(x, y) as isize;
+            // Every point lands on a stored cell: one index each, no edge checks. The
+            // translation itself may lie off the stored cells (points all to one side of it),
+            // so its index is signed.
+            let base = (y as isize + pyramid.pad as isize) * pyramid.stride as isize
+                + (x as isize + pyramid.pad as isize);
             self.linear
                 .iter()
                 .map(|&o| i64::from(level.get((base + o) as usize).copied().unwrap_or(0)))
@@ -705,7 +708,13 @@ mod tests {
         let cut = Pyramid::new(&f, 3, 200, 1);
         assert_eq!(cut.pad, 7, "cut to the least margin windows need");
         assert!(full.pad == 200);
-        for th in [0.0f64, 0.4, 2.0] {
+        // The last pivot lies off the points, so they all fall to one side of the translation.
+        for (th, pivot) in [
+            (0.0f64, pivot),
+            (0.4, pivot),
+            (2.0, pivot),
+            (0.0, Point2::new(-400.0, -300.0)),
+        ] {
             let (s, c) = th.sin_cos();
             let cells: Vec<(i32, i32)> = pts
                 .iter()
@@ -719,8 +728,8 @@ mod tests {
                 Offsets::new(cells, cut.stride),
             );
             for k in 0..=3 {
-                for y in (-150..250).step_by(7) {
-                    for x in (-150..250).step_by(5) {
+                for y in (-500..250).step_by(7) {
+                    for x in (-600..250).step_by(5) {
                         assert_eq!(
                             a.score(&full, &full.levels[k], x, y),
                             b.score(&cut, &cut.levels[k], x, y),
