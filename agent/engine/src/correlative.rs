@@ -48,15 +48,13 @@ impl ScoreField {
     /// Score of a cell; zero (nothing known) outside.
     #[inline]
     pub fn get(&self, c: i32, r: i32) -> i16 {
-        // One unsigned comparison per axis also rejects negatives.
-        if c as u32 >= self.width as u32 || r as u32 >= self.height as u32 {
-            0
-        } else {
-            self.scores
-                .get(r as usize * self.width as usize + c as usize)
-                .copied()
-                .unwrap_or(0)
-        }
+        grid::cell_or_zero(
+            &self.scores,
+            self.width as usize,
+            self.height as usize,
+            i64::from(c),
+            i64::from(r),
+        )
     }
 
     /// Score at a fractional cell position, interpolated bilinearly between cell centres.
@@ -139,16 +137,14 @@ impl Pyramid {
     /// Value of cell `(c, r)` of a level; zero off the stored cells.
     #[inline]
     fn get(&self, level: &[i16], c: i32, r: i32) -> i16 {
-        // One unsigned comparison per axis also rejects negatives.
-        let (x, y) = ((c + self.pad) as u32, (r + self.pad) as u32);
-        if x >= self.stride as u32 || y >= self.rows as u32 {
-            0
-        } else {
-            level
-                .get(y as usize * self.stride as usize + x as usize)
-                .copied()
-                .unwrap_or(0)
-        }
+        let pad = i64::from(self.pad);
+        grid::cell_or_zero(
+            level,
+            self.stride as usize,
+            self.rows as usize,
+            i64::from(c) + pad,
+            i64::from(r) + pad,
+        )
     }
 
     /// True when every cell of `lo..=hi` (inclusive corners) is stored.

@@ -461,10 +461,32 @@ impl GridView<'_> {
     }
 }
 
+/// Cell `(c, r)` of a row-major field `width` x `height` cells; zero (`T::default()`) off the
+/// field. The score fields of alignment, the search's pyramids and the scan matcher's
+/// likelihood field are all read this way.
+#[inline]
+pub fn cell_or_zero<T: Copy + Default>(
+    values: &[T],
+    width: usize,
+    height: usize,
+    c: i64,
+    r: i64,
+) -> T {
+    // One unsigned comparison per axis also rejects negatives.
+    if c as u64 >= width as u64 || r as u64 >= height as u64 {
+        T::default()
+    } else {
+        values
+            .get(r as usize * width + c as usize)
+            .copied()
+            .unwrap_or_default()
+    }
+}
+
 /// Bilinear interpolation between cell centres of a row-major field `width` cells wide, at
 /// the fractional cell position `(x, y)`; cells off the field read as zero. The score fields
 /// of alignment and of scan matching are both read this way.
-pub fn bilinear<T: Copy + Into<f64>>(values: &[T], width: usize, x: f64, y: f64) -> f64 {
+pub fn bilinear<T: Copy + Default + Into<f64>>(values: &[T], width: usize, x: f64, y: f64) -> f64 {
     let height = values.len().checked_div(width).unwrap_or(0);
     let (x, y) = (x - 0.5, y - 0.5);
     let (c, r) = (floor_i64(x), floor_i64(y));
@@ -480,16 +502,15 @@ pub fn bilinear<T: Copy + Into<f64>>(values: &[T], width: usize, x: f64, y: f64)
             _ => [0.0; 4],
         }
     } else {
-        // One unsigned comparison per axis also rejects negatives.
-        let at = |dc: i64, dr: i64| {
-            let (c, r) = (c.saturating_add(dc), r.saturating_add(dr));
-            if c as u64 >= width as u64 || r as u64 >= height as u64 {
-                0.0
-            } else {
-                values
-                    .get(r as usize * width + c as usize)
-                    .map_or(0.0, |&v| v.into())
-            }
+        let at = |dc: i64, dr: i64| -> f64 {
+            cell_or_zero(
+                values,
+                width,
+                height,
+                c.saturating_add(dc),
+                r.saturating_add(dr),
+            )
+            .into()
         };
         [at(0, 0), at(1, 0), at(0, 1), at(1, 1)]
     };

@@ -132,14 +132,7 @@ impl Field {
     /// Value of a cell; zero outside.
     #[inline]
     fn cell(&self, c: i64, r: i64) -> f32 {
-        // One unsigned comparison per axis also rejects negatives.
-        if c as u64 >= self.width as u64 || r as u64 >= self.height as u64 {
-            return 0.0;
-        }
-        self.values
-            .get(r as usize * self.width + c as usize)
-            .copied()
-            .unwrap_or(0.0)
+        engine::grid::cell_or_zero(&self.values, self.width, self.height, c, r)
     }
 
     /// Bilinear between cell centres.
