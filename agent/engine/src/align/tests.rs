@@ -88,6 +88,14 @@ fn piece(
     out
 }
 
+/// Both maps prepared with `opts`.
+fn prepare(a: OccupancyGrid, b: OccupancyGrid, opts: &AlignOptions) -> (PreparedMap, PreparedMap) {
+    (
+        PreparedMap::new(a, opts).unwrap(),
+        PreparedMap::new(b, opts).unwrap(),
+    )
+}
+
 fn rect(col: u32, row: u32, width: u32, height: u32) -> CellRect {
     CellRect {
         col,
@@ -124,8 +132,7 @@ fn aligns_overlapping_pieces_of_a_floor() {
     let wb = se2(3.0, 1.0, 2.2);
     let a = piece(&world, rect(0, 0, 380, 300), &wa, 1);
     let b = piece(&world, rect(180, 100, 400, 300), &wb, 2);
-    let pa = PreparedMap::new(a, &opts).unwrap();
-    let pb = PreparedMap::new(b.clone(), &opts).unwrap();
+    let (pa, pb) = prepare(a, b.clone(), &opts);
     let r = align_pair(&pa, &pb, None, &opts).unwrap();
     assert!(r.accepted(), "{r:?}");
     let truth = wa.inverse() * wb;
@@ -139,8 +146,7 @@ fn rejects_pieces_that_do_not_overlap() {
     let opts = AlignOptions::default();
     let a = piece(&world, rect(0, 0, 330, 420), &se2(0.0, 0.0, 0.0), 1);
     let b = piece(&world, rect(560, 0, 340, 420), &se2(1.0, 2.0, -1.0), 2);
-    let pa = PreparedMap::new(a, &opts).unwrap();
-    let pb = PreparedMap::new(b, &opts).unwrap();
+    let (pa, pb) = prepare(a, b, &opts);
     let r = align_pair(&pa, &pb, None, &opts).unwrap();
     assert!(!r.accepted(), "{r:?}");
 }
@@ -152,8 +158,7 @@ fn a_good_prior_is_kept_and_a_wrong_one_is_not_trusted() {
     let wb = se2(-2.0, 4.0, 0.9);
     let a = piece(&world, rect(0, 0, 400, 320), &se2(0.0, 0.0, 0.0), 1);
     let b = piece(&world, rect(150, 80, 420, 320), &wb, 2);
-    let pa = PreparedMap::new(a, &opts).unwrap();
-    let pb = PreparedMap::new(b.clone(), &opts).unwrap();
+    let (pa, pb) = prepare(a, b.clone(), &opts);
     let wrong = se2(5.0, -3.0, 0.2);
     let r = align_pair(&pa, &pb, Some(&PairPrior::Guess(wrong)), &opts).unwrap();
     assert!(r.accepted(), "{r:?}");
@@ -180,8 +185,7 @@ fn a_previous_estimate_is_reverified_without_searching() {
     let wb = se2(1.5, -0.5, -2.0);
     let a = piece(&world, rect(0, 0, 400, 320), &se2(0.0, 0.0, 0.0), 1);
     let b = piece(&world, rect(150, 80, 420, 320), &wb, 2);
-    let pa = PreparedMap::new(a, &opts).unwrap();
-    let pb = PreparedMap::new(b.clone(), &opts).unwrap();
+    let (pa, pb) = prepare(a, b.clone(), &opts);
     // Last round's estimate, a little off: refined back onto the walls from it alone.
     let nudged = se2(0.08, -0.05, 0.01) * wb;
     let r = align_pair(&pa, &pb, Some(&PairPrior::Previous(nudged)), &opts).unwrap();
@@ -198,8 +202,7 @@ fn an_implied_relation_between_maps_apart_needs_no_search() {
     let wb = se2(1.0, 2.0, -1.0);
     let a = piece(&world, rect(0, 0, 330, 420), &se2(0.0, 0.0, 0.0), 1);
     let b = piece(&world, rect(560, 0, 340, 420), &wb, 2);
-    let pa = PreparedMap::new(a, &opts).unwrap();
-    let pb = PreparedMap::new(b, &opts).unwrap();
+    let (pa, pb) = prepare(a, b, &opts);
     let r = align_pair(&pa, &pb, Some(&PairPrior::Implied(wb)), &opts).unwrap();
     assert!(!r.accepted(), "{r:?}");
     assert_eq!(
@@ -216,8 +219,7 @@ fn an_absurd_prior_is_left_out_without_a_panic() {
     let opts = AlignOptions::default();
     let a = piece(&world, rect(0, 0, 200, 200), &se2(0.0, 0.0, 0.0), 1);
     let b = piece(&world, rect(80, 40, 200, 200), &se2(0.5, 0.2, 0.3), 2);
-    let pa = PreparedMap::new(a, &opts).unwrap();
-    let pb = PreparedMap::new(b, &opts).unwrap();
+    let (pa, pb) = prepare(a, b, &opts);
     let absurd = se2(1e9, -1e9, 0.5);
     let r = align_pair(&pa, &pb, Some(&PairPrior::Implied(absurd)), &opts).unwrap();
     assert!(!r.accepted(), "{r:?}");
@@ -229,8 +231,7 @@ fn same_input_same_answer() {
     let opts = AlignOptions::default();
     let a = piece(&world, rect(0, 0, 320, 300), &se2(0.0, 0.0, 0.0), 1);
     let b = piece(&world, rect(120, 60, 320, 300), &se2(1.0, 1.0, 1.0), 2);
-    let pa = PreparedMap::new(a, &opts).unwrap();
-    let pb = PreparedMap::new(b, &opts).unwrap();
+    let (pa, pb) = prepare(a, b, &opts);
     assert_eq!(
         align_pair(&pa, &pb, None, &opts).unwrap(),
         align_pair(&pa, &pb, None, &opts).unwrap()
@@ -280,8 +281,7 @@ fn a_piece_of_a_featureless_hallway_is_degenerate() {
     let opts = single_hit_options();
     let a = hallway(1200, None);
     let b = piece(&a, rect(400, 0, 200, 80), &se2(1.0, -2.0, 0.7), 4);
-    let pa = PreparedMap::new(a, &opts).unwrap();
-    let pb = PreparedMap::new(b, &opts).unwrap();
+    let (pa, pb) = prepare(a, b, &opts);
     let r = align_pair(&pa, &pb, None, &opts).unwrap();
     // It fits anywhere along the hallway, and with no rival to compare, only the direction
     // of its agreeing walls says so.
@@ -294,8 +294,7 @@ fn a_hallway_piece_that_fits_one_door_along_is_ambiguous() {
     let opts = single_hit_options();
     let a = hallway(1200, Some(60));
     let b = piece(&a, rect(400, 0, 240, 80), &se2(1.0, -2.0, 0.7), 4);
-    let pa = PreparedMap::new(a, &opts).unwrap();
-    let pb = PreparedMap::new(b, &opts).unwrap();
+    let (pa, pb) = prepare(a, b, &opts);
     let r = align_pair(&pa, &pb, None, &opts).unwrap();
     // The door walls pin it across and along, so it is not degenerate; but it fits as well
     // three metres along, where sliding the winner finds the rival the search did not keep.
@@ -331,8 +330,7 @@ fn maps_of_a_few_square_metres_are_not_merged() {
     let wb = se2(0.7, -0.4, 1.1);
     let a = piece(&room, rect(0, 0, 68, 52), &se2(0.0, 0.0, 0.0), 1);
     let b = piece(&room, rect(0, 0, 68, 52), &wb, 2);
-    let pa = PreparedMap::new(a, &opts).unwrap();
-    let pb = PreparedMap::new(b.clone(), &opts).unwrap();
+    let (pa, pb) = prepare(a, b.clone(), &opts);
     let r = align_pair(&pa, &pb, None, &opts).unwrap();
     // It agrees, but 9 m² of room is a pattern a building repeats: not enough to merge on.
     assert_eq!(r.verdict, Err(Rejection::SmallOverlap), "{r:?}");
