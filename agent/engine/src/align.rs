@@ -15,6 +15,7 @@ use crate::geometry::{Se2, floor_i32, wrap_angle};
 use crate::grid::OccupancyGrid;
 use crate::matching::{self, MatchOptions};
 use crate::orientation::{self, OrientationHistogram, OrientationOptions};
+use crate::parallel;
 use crate::ransac::{self, RansacOptions};
 use crate::verify::{self, Agreement, VerifyOptions};
 use nalgebra::{Isometry2, Point2, Vector2};
@@ -627,37 +628,10 @@ fn align_directed(
     }
 
     // Refine every candidate at full resolution and verify it.
-    let threads = options.search.threads.clamp(1, candidates.len());
-    let mut verified: Vec<(Se2, Agreement, f64)> = if threads > 1 {
-        let chunk = candidates.len().div_ceil(threads);
-        std::thread::scope(|scope| {
-            let handles: Vec<_> = candidates
-                .chunks(chunk)
-                .map(|part| {
-                    let refiner = &refiner;
-                    scope.spawn(move || {
-                        part.iter()
-                            .map(|c| refiner.refine_and_verify(c))
-                            .collect::<Vec<_>>()
-                    })
-                })
-                .collect();
-            handles
-                .into_iter()
-                .zip(candidates.chunks(chunk))
-                .flat_map(|(h, part)| {
-                    h.join().unwrap_or_else(|_| {
-                        part.iter().map(|c| refiner.refine_and_verify(c)).collect()
-                    })
-                })
-                .collect()
-        })
-    } else {
-        candidates
-            .iter()
-            .map(|c| refiner.refine_and_verify(c))
-            .collect()
-    };
+    let mut verified: Vec<(Se2, Agreement, f64)> =
+        parallel::map_chunked(&candidates, options.search.threads, "refine", |c, _| {
+            refiner.refine_and_verify(c)
+        });
     tracing::debug!(
         rotation_windows = windows.as_ref().map_or(0, Vec::len),
         orb_ms = t_orb.as_secs_f64() * 1e3,

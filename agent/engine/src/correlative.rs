@@ -507,18 +507,8 @@ pub fn search(
     let parts: Vec<Vec<usize>> = (0..SEARCH_PARTS)
         .map(|k| (k..angles.len()).step_by(SEARCH_PARTS).collect())
         .collect();
-    let results: Vec<(Vec<Hit>, usize)> = if options.threads > 1 {
-        std::thread::scope(|scope| {
-            let handles: Vec<_> = parts.iter().map(|part| scope.spawn(|| run(part))).collect();
-            handles
-                .into_iter()
-                .zip(&parts)
-                .map(|(h, part)| h.join().unwrap_or_else(|_| run(part)))
-                .collect()
-        })
-    } else {
-        parts.iter().map(|part| run(part)).collect()
-    };
+    let results: Vec<(Vec<Hit>, usize)> =
+        crate::parallel::map_chunked(&parts, options.threads, "search", |part, _| run(part));
     let expansions: usize = results.iter().map(|r| r.1).sum();
     let mut all: Vec<Hit> = results.into_iter().flat_map(|r| r.0).collect();
     all.sort_by(|a, b| {

@@ -33,6 +33,7 @@ pub mod grid;
 pub mod matching;
 pub mod merge;
 pub mod orientation;
+mod parallel;
 pub mod posegraph;
 pub mod ransac;
 pub mod verify;

@@ -9,6 +9,7 @@ use crate::compose::{self, ComposeError, ComposeInput, ComposeOptions};
 use crate::geometry::Se2;
 use crate::grid::{GridGeometry, OccupancyGrid};
 use crate::matching;
+use crate::parallel;
 use crate::posegraph::{self, Link, PoseGraphError, PoseGraphOptions, Prior, Solution};
 use nalgebra::Vector3;
 use std::collections::{BTreeMap, BTreeSet};
@@ -395,42 +396,15 @@ fn ordered(a: usize, b: usize) -> (usize, usize) {
     (a.min(b), a.max(b))
 }
 
-/// Runs `job` over `jobs` on up to `threads` threads, each result in its own slot so the
-/// outcome does not depend on scheduling; `job` is told how many threads it may use itself.
+/// Runs `job` over `jobs` on up to `threads` threads (see [`parallel::map_chunked`]); the
+/// first error, in job order, if any.
 fn in_parallel<J: Sync, R: Send>(
     jobs: &[J],
     threads: usize,
     job: impl Fn(&J, usize) -> Result<R, MergeError> + Sync,
 ) -> Result<Vec<R>, MergeError> {
-    if jobs.is_empty() {
-        return Ok(Vec::new());
-    }
-    let workers = threads.clamp(1, jobs.len());
-    // Cores not used by parallel jobs go to each job.
-    let inner = (threads / workers).max(1);
-    let chunk = jobs.len().div_ceil(workers);
-    let mut slots: Vec<Option<Result<R, MergeError>>> = (0..jobs.len()).map(|_| None).collect();
-    std::thread::scope(|scope| {
-        for (k, (out, todo)) in slots.chunks_mut(chunk).zip(jobs.chunks(chunk)).enumerate() {
-            let job = &job;
-            let run = move || {
-                for (slot, j) in out.iter_mut().zip(todo) {
-                    *slot = Some(job(j, inner));
-                }
-            };
-            if std::thread::Builder::new()
-                .name(format!("align-{k}"))
-                .spawn_scoped(scope, run)
-                .is_err()
-            {
-                tracing::warn!("could not start an alignment thread; running its jobs here");
-            }
-        }
-    });
-    slots
+    parallel::map_chunked(jobs, threads, "align", job)
         .into_iter()
-        .zip(jobs)
-        .map(|(slot, j)| slot.unwrap_or_else(|| job(j, threads)))
         .collect()
 }
 
