@@ -16,7 +16,8 @@
 //! gets `logit(p_hit)`, then the cells along each beam up to (not including) its hit cell get
 //! `logit(p_miss)`; each cell is updated at most once per scan (a per-cell scan stamp), so the
 //! hundreds of beams crossing the cells next to the robot count once, and a beam grazing a wall
-//! does not clear the hit another beam of the same scan put there.
+//! does not clear the hit another beam of the same scan put there. Each cell also counts the
+//! scans that hit it (saturating at 65 535), which the scan matcher's surface weights read.
 //!
 //! **No echo.** A beam without a return clears nothing by default
 //! ([`MappingOptions::no_echo_free_m`] = 0). The simulated X4 (like a real one) gives no echo not
@@ -111,12 +112,14 @@ pub struct MapStats {
     pub cells_out_of_bounds: u64,
 }
 
-/// One cell: fixed-point log-odds ([`UNSEEN`] when never observed) and the stamp of the last
-/// scan that updated it.
+/// One cell: fixed-point log-odds ([`UNSEEN`] when never observed), the stamp of the last
+/// scan that updated it, and how many scans hit it (saturating; the scan matcher's surface
+/// weights).
 #[derive(Clone, Copy)]
 struct Cell {
     logodds: i16,
     stamp: u16,
+    hits: u16,
 }
 
 struct Tile {
@@ -130,6 +133,7 @@ impl Tile {
                 Cell {
                     logodds: UNSEEN,
                     stamp: 0,
+                    hits: 0,
                 };
                 TILE_LEN
             ],
@@ -370,7 +374,7 @@ impl LocalMap {
             }
             let end = origin + dir * len;
             let cell = (end.x.floor() as i64, end.y.floor() as i64);
-            match self.touch(cell.0, cell.1, self.model.hit) {
+            match self.touch(cell.0, cell.1, self.model.hit, true) {
                 Touch::Updated => changed = true,
                 Touch::Again => {}
                 Touch::OutOfBounds => self.stats.cells_out_of_bounds += 1,
@@ -382,7 +386,7 @@ impl LocalMap {
                 if Some((step.col, step.row)) == *hit_cell {
                     break;
                 }
-                match self.touch(step.col, step.row, self.model.miss) {
+                match self.touch(step.col, step.row, self.model.miss, false) {
                     Touch::Updated => changed = true,
                     Touch::Again => {}
                     Touch::OutOfBounds => self.stats.cells_out_of_bounds += 1,
@@ -409,8 +413,8 @@ impl LocalMap {
             return OccupancyGrid::filled(self.empty, UNKNOWN);
         };
         let (lo, lut) = (self.model.min, &self.lut);
-        let cells = self.window(known, UNKNOWN, |l| {
-            lut.get((i32::from(l) - lo) as usize)
+        let cells = self.window(known, UNKNOWN, |c| {
+            lut.get((i32::from(c.logodds) - lo) as usize)
                 .copied()
                 .unwrap_or(UNKNOWN)
         });
@@ -420,7 +424,8 @@ impl LocalMap {
     }
 
     /// Cells `col0..col0+width` x `row0..row0+height`, row-major from the lowest row: `f` of
-    /// the stored log-odds where observed, `unseen` elsewhere (the matcher's window reader).
+    /// the stored log-odds and hit count where observed, `unseen` elsewhere (the matcher's
+    /// window reader).
     pub(crate) fn read_window<T: Copy>(
         &self,
         col0: i64,
@@ -428,7 +433,7 @@ impl LocalMap {
         width: usize,
         height: usize,
         unseen: T,
-        f: impl Fn(i16) -> T,
+        f: impl Fn(i16, u16) -> T,
     ) -> Vec<T> {
         if width == 0 || height == 0 {
             return Vec::new();
@@ -439,10 +444,10 @@ impl LocalMap {
             c1: col0 + width as i64 - 1,
             r1: row0 + height as i64 - 1,
         };
-        self.window(b, unseen, f)
+        self.window(b, unseen, |c| f(c.logodds, c.hits))
     }
 
-    fn window<T: Copy>(&self, b: Bounds, unseen: T, f: impl Fn(i16) -> T) -> Vec<T> {
+    fn window<T: Copy>(&self, b: Bounds, unseen: T, f: impl Fn(&Cell) -> T) -> Vec<T> {
         let (w, h) = (b.width() as usize, b.height() as usize);
         let mut out = vec![unseen; w * h];
         let Some(table) = self.table else {
@@ -474,7 +479,7 @@ impl LocalMap {
                     };
                     for (d, s) in dst.iter_mut().zip(src) {
                         if s.logodds != UNSEEN {
-                            *d = f(s.logodds);
+                            *d = f(s);
                         }
                     }
                 }
@@ -501,7 +506,7 @@ impl LocalMap {
 
     /// Adds `delta` to a cell unless this scan already updated it.
     #[inline]
-    fn touch(&mut self, col: i64, row: i64, delta: i32) -> Touch {
+    fn touch(&mut self, col: i64, row: i64, delta: i32, hit: bool) -> Touch {
         let (tx, ty) = (col >> TILE_SHIFT, row >> TILE_SHIFT);
         let slot = match self.slot(tx, ty) {
             Some(s) if matches!(self.tiles.get(s), Some(Some(_))) => s,
@@ -523,6 +528,9 @@ impl LocalMap {
             return Touch::Again;
         }
         cell.stamp = stamp;
+        if hit {
+            cell.hits = cell.hits.saturating_add(1);
+        }
         let first = cell.logodds == UNSEEN;
         let before = if first { 0 } else { i32::from(cell.logodds) };
         // Clamped into [min, max], well inside i16 (checked in `new`).

@@ -8,8 +8,18 @@
 //! the bounding box of the predicted hit points, grown by the window's translation, by the
 //! farthest point's swing under the window's rotation, and by the field's reach. Every cell
 //! there more likely occupied than free splats a Gaussian `exp(-d²/2σ²)` (exact Euclidean
-//! distance between cell centres, kept by maximum) out to `3σ`: a likelihood field, 1 on walls,
-//! 0 far from them and on unknown cells.
+//! distance between cell centres, kept by maximum) out to `3σ`: a likelihood field, up to 1 on
+//! walls, 0 far from them and on unknown cells.
+//!
+//! **Surface weights.** Each wall cell's Gaussian peaks at its hit count over the most hits of
+//! any wall cell within [`MatchOptions::surface_radius_cells`]. Range noise spreads the hits on
+//! a wall over a band two or three cells thick (hits land behind the surface as often as in
+//! front of it, and the cells behind are never crossed by a beam to clear them), and every cell
+//! of that band is "more likely occupied". With equal peaks the field is flat across the band
+//! and a match can slide across it: each scan's heading then wanders by a few tenths of a
+//! degree, and every insertion bakes that into the map. The hit counts peak where the surface
+//! really is, so the field does too. On twelve 120 s drives through generated offices (X4
+//! noise, typical odometry), the RMS pose error fell from 0.039 m / 0.26° to 0.010 m / 0.09°.
 //!
 //! **Search.** The score of a pose is the mean field value under the scan's hit points (a
 //! subsample, at most one point per cell and at most [`MatchOptions::max_points`]). Coarse: every
@@ -55,6 +65,9 @@ pub struct MatchOptions {
     pub min_score: f64,
     /// Coarse poses refined.
     pub candidates: usize,
+    /// A wall cell's peak in the field is its hit count over the most hits of any wall cell
+    /// within this many cells (a square); 0: every wall cell peaks at 1. See the module docs.
+    pub surface_radius_cells: u32,
     /// Cost of moving away from the prediction, per square metre, subtracted from the score.
     pub translation_weight_per_m2: f64,
     /// Cost of turning away from the prediction, per square radian.
@@ -64,8 +77,9 @@ pub struct MatchOptions {
 impl Default for MatchOptions {
     /// ±0.25 m and ±5° in 1° coarse steps; σ = 7.5 cm (1.5 cells of 5 cm); up to 360 points
     /// (a whole X4 scan: 200 left the demo's robots a few centimetres worse) within 12 m; at
-    /// least 30 hits, 50 wall cells and a mean score of 0.35; three candidates refined; a
-    /// prior of 0.5 per m² and per rad²: a tie-breaker towards odometry along a corridor with
+    /// least 30 hits, 50 wall cells and a mean score of 0.35; three candidates refined;
+    /// surface weights over the 3 x 3 cells around each wall cell (radius 1: radii 2 and 3
+    /// did worse on the drives of the module docs, 0.015 m and 0.078 m RMS); a prior of 0.5 per m² and per rad²: a tie-breaker towards odometry along a corridor with
     /// no cue, too weak to pull a well-constrained match (about 1 mm at 20 cm off).
     fn default() -> Self {
         Self {
@@ -79,6 +93,7 @@ impl Default for MatchOptions {
             min_map_walls: 50,
             min_score: 0.35,
             candidates: 3,
+            surface_radius_cells: 1,
             translation_weight_per_m2: 0.5,
             rotation_weight_per_rad2: 0.5,
         }
@@ -166,6 +181,7 @@ impl ScanMatcher {
             && o.max_points > 0
             && o.min_score.is_finite()
             && o.candidates > 0
+            && o.surface_radius_cells <= 8
             && o.translation_weight_per_m2.is_finite()
             && o.translation_weight_per_m2 >= 0.0
             && o.rotation_weight_per_rad2.is_finite()
@@ -289,7 +305,11 @@ impl ScanMatcher {
         // Points lie within max_range of the sensor, so the window is bounded by the options.
         let width = ((hi.x + margin).ceil() as i64 - col0).max(1) as usize;
         let height = ((hi.y + margin).ceil() as i64 - row0).max(1) as usize;
-        let walls_mask = map.read_window(col0, row0, width, height, false, |l| l > 0);
+        // Hits of the cells more likely occupied than free; 0 elsewhere.
+        let hits = map.read_window(col0, row0, width, height, 0u16, |l, h| {
+            if l > 0 { h.max(1) } else { 0 }
+        });
+        let weights = surface_weights(&hits, width, height, o.surface_radius_cells);
         let mut values = vec![0f32; width * height];
         let kernel: Vec<(i64, i64, f32)> = (-reach..=reach)
             .flat_map(|dr| (-reach..=reach).map(move |dc| (dc, dr)))
@@ -300,7 +320,7 @@ impl ScanMatcher {
             })
             .collect();
         let mut walls = 0;
-        for (i, _) in walls_mask.iter().enumerate().filter(|(_, w)| **w) {
+        for (i, &w) in weights.iter().enumerate().filter(|(_, w)| **w > 0.0) {
             walls += 1;
             let (c, r) = ((i % width) as i64, (i / width) as i64);
             for &(dc, dr, k) in &kernel {
@@ -309,7 +329,7 @@ impl ScanMatcher {
                     continue;
                 }
                 if let Some(v) = values.get_mut(rr as usize * width + cc as usize) {
-                    *v = v.max(k);
+                    *v = v.max(w * k);
                 }
             }
         }
@@ -459,6 +479,45 @@ impl Prior {
     }
 }
 
+/// Each cell's peak in the likelihood field: 0 off the walls (`hits` 0), else its hits over
+/// the most hits of any cell within `radius` cells (a square window, clipped to the grid); 1
+/// everywhere on the walls when `radius` is 0.
+fn surface_weights(hits: &[u16], width: usize, height: usize, radius: u32) -> Vec<f32> {
+    if radius == 0 {
+        return hits
+            .iter()
+            .map(|&h| if h > 0 { 1.0 } else { 0.0 })
+            .collect();
+    }
+    // A separable running maximum: along the rows, then along the columns.
+    let r = radius as usize;
+    let mut rows = vec![0u16; hits.len()];
+    for (src, dst) in hits.chunks_exact(width).zip(rows.chunks_exact_mut(width)) {
+        for (c, d) in dst.iter_mut().enumerate() {
+            let lo = c.saturating_sub(r);
+            let hi = (c + r + 1).min(width);
+            *d = src
+                .get(lo..hi)
+                .and_then(|w| w.iter().max())
+                .copied()
+                .unwrap_or(0);
+        }
+    }
+    let mut out = vec![0f32; hits.len()];
+    for (i, (o, &h)) in out.iter_mut().zip(hits).enumerate() {
+        if h == 0 {
+            continue;
+        }
+        let (c, row) = (i % width, i / width);
+        let most = (row.saturating_sub(r)..(row + r + 1).min(height))
+            .filter_map(|rr| rows.get(rr * width + c).copied())
+            .max()
+            .unwrap_or(h);
+        *o = f32::from(h) / f32::from(most.max(h));
+    }
+    out
+}
+
 /// Mean interpolated field value under the points at `pose`.
 fn score(field: &Field, points: &[Vector2<f64>], pose: Pose) -> f64 {
     let rot = nalgebra::Rotation2::new(pose.yaw);
@@ -492,4 +551,53 @@ fn scan_points(scan: &Scan, res: f64, max_range_m: f64, max_points: usize) -> Ve
             .collect();
     }
     points
+}
+
+#[cfg(test)]
+mod tests {
+    use super::surface_weights;
+
+    #[test]
+    fn surface_weights_peak_at_the_most_hit_cell_of_each_neighbourhood() {
+        // Two rows: a band across a wall (3, 9, 4 hits) and, four cells off, a lone wall cell
+        // with 2 hits that no busier cell is near.
+        #[rustfmt::skip]
+        let hits = [
+            0, 3, 9, 4, 0, 0, 0, 2,
+            0, 0, 1, 0, 0, 0, 0, 0,
+        ];
+        let w = surface_weights(&hits, 8, 2, 1);
+        let expect = [
+            0.0,
+            3.0 / 9.0,
+            1.0,
+            4.0 / 9.0,
+            0.0,
+            0.0,
+            0.0,
+            1.0,
+            0.0,
+            0.0,
+            1.0 / 9.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+        ];
+        for (i, (got, want)) in w.iter().zip(expect).enumerate() {
+            assert!((got - want).abs() < 1e-6, "cell {i}: {got} against {want}");
+        }
+        // Radius 0: every wall cell peaks at 1, as a field of equal walls.
+        let flat = surface_weights(&hits, 8, 2, 0);
+        let walls: Vec<bool> = hits.iter().map(|&h| h > 0).collect();
+        assert!(
+            flat.iter()
+                .zip(&walls)
+                .all(|(&v, &wall)| v == if wall { 1.0 } else { 0.0 })
+        );
+        // A radius past the grid's edges clips to it.
+        let wide = surface_weights(&hits, 8, 2, 8);
+        assert!((wide[7] - 2.0 / 9.0).abs() < 1e-6);
+    }
 }

@@ -363,6 +363,38 @@ fn scan_matching_keeps_drift_bounded_in_an_office() {
     ));
 }
 
+/// RMS position and heading errors (metres, degrees) along a drive mapped with `options`.
+fn rms_errors(d: &Drive, options: MapperOptions) -> (f64, f64) {
+    let mut mapper = Mapper::new(options).unwrap();
+    let (mut sum_m, mut sum_deg) = (0.0, 0.0);
+    for ((odom, scan), truth) in d.odom.iter().zip(&d.scans).zip(&d.truth_start_from_robot) {
+        let e = truth.inverse() * mapper.update(odom, scan, &Se2::identity());
+        sum_m += e.translation.vector.norm_squared();
+        sum_deg += e.rotation.angle().to_degrees().powi(2);
+    }
+    let n = d.scans.len().max(1) as f64;
+    ((sum_m / n).sqrt(), (sum_deg / n).sqrt())
+}
+
+#[test]
+fn surface_weights_keep_the_pose_closer_than_flat_walls() {
+    // X4 range noise and typical odometry: the range noise makes walls bands of cells, and
+    // a field with equal peaks lets each match slide across them.
+    let d = drive(3, OdometryNoise::typical(), 90.0);
+    let weighted = rms_errors(&d, MapperOptions::default());
+    let mut flat = MapperOptions::default();
+    flat.matching.surface_radius_cells = 0;
+    let flat = rms_errors(&d, flat);
+    assert!(
+        weighted.0 < 0.03 && weighted.1 < 0.2,
+        "surface weights: {weighted:?} (flat walls {flat:?})"
+    );
+    assert!(
+        weighted.1 < 0.7 * flat.1,
+        "surface weights {weighted:?}, flat walls {flat:?}"
+    );
+}
+
 /// A room mapped from exact poses, for matcher tests.
 fn mapped_room() -> (World, LocalMap, Se2) {
     let world = furnished_room();
