@@ -489,29 +489,20 @@ fn surface_weights(hits: &[u16], width: usize, height: usize, radius: u32) -> Ve
             .map(|&h| if h > 0 { 1.0 } else { 0.0 })
             .collect();
     }
-    // A separable running maximum: along the rows, then along the columns.
+    // Only wall cells need a weight, and they are a small share of the window: each reads its
+    // neighbourhood directly instead of running a maximum filter over the whole window.
     let r = radius as usize;
-    let mut rows = vec![0u16; hits.len()];
-    for (src, dst) in hits.chunks_exact(width).zip(rows.chunks_exact_mut(width)) {
-        for (c, d) in dst.iter_mut().enumerate() {
-            let lo = c.saturating_sub(r);
-            let hi = (c + r + 1).min(width);
-            *d = src
-                .get(lo..hi)
-                .and_then(|w| w.iter().max())
-                .copied()
-                .unwrap_or(0);
-        }
-    }
     let mut out = vec![0f32; hits.len()];
     for (i, (o, &h)) in out.iter_mut().zip(hits).enumerate() {
         if h == 0 {
             continue;
         }
         let (c, row) = (i % width, i / width);
+        let (c0, c1) = (c.saturating_sub(r), (c + r + 1).min(width));
         let most = (row.saturating_sub(r)..(row + r + 1).min(height))
-            .filter_map(|rr| rows.get(rr * width + c).copied())
+            .filter_map(|rr| hits.get(rr * width + c0..rr * width + c1)?.iter().max())
             .max()
+            .copied()
             .unwrap_or(h);
         *o = f32::from(h) / f32::from(most.max(h));
     }
