@@ -8,6 +8,8 @@
 //! still explores on its own.
 //!
 //! The stages, each in its own module and usable alone:
+//! - [`coarse`]: the merged map pooled into blocks of about 0.1 m, which the others work on
+//!   (a quarter of the cells to plan over, for a robot 0.3 m across);
 //! - [`frontier`]: free cells next to unknown ones, clustered, small clusters dropped, each
 //!   with a goal cell where the robot fits;
 //! - [`plan`]: an obstacle-inflated traversability grid and one Dijkstra from the robot that
@@ -23,6 +25,7 @@
 //! unsure of is neither a place to drive nor a wall to keep away from, but something to look at.
 
 pub mod allocate;
+pub mod coarse;
 pub mod follow;
 pub mod frontier;
 pub mod plan;
@@ -92,6 +95,10 @@ pub struct ExplorerOptions {
     pub allocate: AllocateOptions,
     /// Path following.
     pub follow: FollowOptions,
+    /// Size of the blocks exploration plans on, metres (default 0.1 m; see [`coarse`]). The
+    /// map is pooled to the nearest whole number of cells, so a map coarser than this is
+    /// planned on as it is.
+    pub plan_cell_m: f64,
     /// Seconds between replans while following a path (default 1 s).
     pub replan_period_s: f64,
     /// Shortest time between replans when the goal stopped being a frontier cell (default
@@ -120,6 +127,7 @@ impl ExplorerOptions {
                 ..FrontierOptions::default()
             },
             plan,
+            plan_cell_m: 0.1,
             allocate: AllocateOptions::default(),
             follow: FollowOptions::for_robot(robot),
             replan_period_s: 1.0,
@@ -275,7 +283,9 @@ impl Explorer {
         }
         since >= self.options.min_replan_period_s
             && self.goal.is_some_and(|g| {
-                !frontier::is_frontier_cell_at(merged, g, &self.options.frontier.thresholds)
+                let factor =
+                    coarse::factor(self.options.plan_cell_m, merged.geometry().res_m_per_cell());
+                !coarse::is_frontier_block_at(merged, factor, g, &self.options.frontier.thresholds)
             })
     }
 
@@ -315,13 +325,15 @@ impl Explorer {
     ) {
         self.last_plan_s = Some(now_s);
         let o = &self.options;
-        let found = frontiers(merged, &o.frontier);
+        let factor = coarse::factor(o.plan_cell_m, merged.geometry().res_m_per_cell());
+        let blocks = coarse::pooled(merged, factor, &o.frontier.thresholds);
+        let found = frontiers(&blocks, &o.frontier);
         let blacklisted = |p: Point2<f64>, live_only: bool| {
             self.blacklist.iter().any(|b| {
                 (b.at_m - p).norm() <= o.blacklist_radius_m && (!live_only || b.until_s > now_s)
             })
         };
-        let Ok(plan) = Plan::new(merged, me, &o.plan) else {
+        let Ok(plan) = Plan::new(&blocks, me, &o.plan) else {
             // The robot is off its own map: nothing to plan on.
             self.goal = None;
             self.follower = None;
