@@ -357,6 +357,7 @@ impl ScanMatcher {
         let span = window_cells.floor() as i64;
         let mut per_angle: Vec<(Pose, f64)> = Vec::new();
         let mut rotated = Vec::with_capacity(points.len());
+        let mut linear: Vec<usize> = Vec::with_capacity(points.len());
         for k in -steps..=steps {
             let yaw = start.yaw + (k as f64 * o.coarse_step_rad).clamp(-o.window_rad, o.window_rad);
             let rot = nalgebra::Rotation2::new(yaw);
@@ -367,14 +368,35 @@ impl ScanMatcher {
                 let q = rot * p + Vector2::new(start.x, start.y);
                 (floor_i64(q.x), floor_i64(q.y))
             }));
+            // The field's margin keeps every shifted point on it, so each point's cell is a
+            // linear index plus the shift's; a point that could leave it (only with a window
+            // wider than the margin allows) sends the whole angle down the checked path.
+            let (w, h) = (field.width as i64, field.height as i64);
+            let on_field =
+                |&(c, r): &(i64, i64)| c >= span && r >= span && c < w - span && r < h - span;
+            linear.clear();
+            if rotated.iter().all(on_field) {
+                linear.extend(rotated.iter().map(|&(c, r)| (r * w + c) as usize));
+            }
             let mut best: Option<(Pose, f64)> = None;
             for dy in -span..=span {
                 for dx in -span..=span {
                     let (ox, oy) = (dx as f64, dy as f64);
-                    let sum: f32 = rotated
-                        .iter()
-                        .map(|&(c, r)| field.cell(c.saturating_add(dx), r.saturating_add(dy)))
-                        .sum();
+                    let sum: f32 = if linear.is_empty() {
+                        rotated
+                            .iter()
+                            .map(|&(c, r)| field.cell(c.saturating_add(dx), r.saturating_add(dy)))
+                            .sum()
+                    } else {
+                        let shift = dy * w + dx;
+                        linear
+                            .iter()
+                            .map(|&i| {
+                                let k = (i as i64 + shift) as usize;
+                                field.values.get(k).copied().unwrap_or(0.0)
+                            })
+                            .sum()
+                    };
                     let pose = Pose {
                         x: start.x + ox,
                         y: start.y + oy,
