@@ -79,8 +79,9 @@ impl Default for MatchOptions {
     /// (a whole X4 scan: 200 left the demo's robots a few centimetres worse) within 12 m; at
     /// least 30 hits, 50 wall cells and a mean score of 0.35; three candidates refined;
     /// surface weights over the 3 x 3 cells around each wall cell (radius 1: radii 2 and 3
-    /// did worse on the drives of the module docs, 0.015 m and 0.078 m RMS); a prior of 0.5 per m² and per rad²: a tie-breaker towards odometry along a corridor with
-    /// no cue, too weak to pull a well-constrained match (about 1 mm at 20 cm off).
+    /// did worse on the drives of the module docs, 0.015 m and 0.078 m RMS); a prior of 0.5
+    /// per m² and per rad²: a tie-breaker towards odometry along a corridor with no cue, too
+    /// weak to pull a well-constrained match (about 1 mm at 20 cm off).
     fn default() -> Self {
         Self {
             window_m: 0.25,
