@@ -268,9 +268,13 @@ struct Drive {
 
 /// Drives `seconds` through office `seed`, turning away from whatever is close ahead.
 fn drive(seed: u64, noise: OdometryNoise, seconds: f64) -> Drive {
+    drive_with(seed, noise, LidarSpec::ydlidar_x4(), seconds)
+}
+
+/// [`drive`] with another lidar.
+fn drive_with(seed: u64, noise: OdometryNoise, spec: LidarSpec, seconds: f64) -> Drive {
     let world = generate(&WorldSpec::office(seed)).unwrap();
     let robot = DiffDrive::default();
-    let spec = LidarSpec::ydlidar_x4();
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let start = se2(world.start_m().x, world.start_m().y, 0.0);
     let mut pose = start;
@@ -393,6 +397,31 @@ fn surface_weights_keep_the_pose_closer_than_flat_walls() {
         weighted.1 < 0.7 * flat.1,
         "surface weights {weighted:?}, flat walls {flat:?}"
     );
+}
+
+#[test]
+fn with_an_exact_lidar_matching_removes_odometry_drift_to_millimetres() {
+    // What is left of the drift in the test above comes from the lidar's range noise, not
+    // from the matcher: with exact ranges, typical odometry is corrected almost entirely.
+    let d = drive_with(
+        3,
+        OdometryNoise::typical(),
+        LidarSpec::ydlidar_x4().noise_free(),
+        90.0,
+    );
+    let matched = rms_errors(&d, MapperOptions::default());
+    let odometry = rms_errors(
+        &d,
+        MapperOptions {
+            scan_matching: false,
+            ..MapperOptions::default()
+        },
+    );
+    assert!(
+        matched.0 < 0.005 && matched.1 < 0.05,
+        "matched {matched:?}, odometry alone {odometry:?}"
+    );
+    assert!(odometry.0 > 10.0 * matched.0, "odometry alone {odometry:?}");
 }
 
 /// A room mapped from exact poses, for matcher tests.
