@@ -440,6 +440,8 @@ impl ScanMatcher {
         let mut best = score(field, points, pose) - prior.cost(pose);
         // Half a cell, and the rotation that moves a point at 5 m (100 cells) by half a cell.
         let (mut step_xy, mut step_yaw) = (0.5, 0.5 / 100.0);
+        let mut rotated: Vec<Vector2<f64>> = Vec::with_capacity(points.len());
+        let mut rotated_yaw: Option<f64> = None;
         for _ in 0..200 {
             if step_xy < 1.0 / 16.0 {
                 break;
@@ -470,9 +472,21 @@ impl ScanMatcher {
                     ..pose
                 },
             ];
+            // The four translations share the current heading: rotate the points once.
+            if rotated_yaw != Some(pose.yaw) {
+                let rot = nalgebra::Rotation2::new(pose.yaw);
+                rotated.clear();
+                rotated.extend(points.iter().map(|p| rot * p));
+                rotated_yaw = Some(pose.yaw);
+            }
             let mut moved = false;
             for p in tries.iter().filter(|p| inside(p)) {
-                let s = score(field, points, *p) - prior.cost(*p);
+                let fit = if rotated_yaw == Some(p.yaw) {
+                    score_rotated(field, &rotated, p.x, p.y)
+                } else {
+                    score(field, points, *p)
+                };
+                let s = fit - prior.cost(*p);
                 if s > best {
                     (pose, best, moved) = (*p, s, true);
                 }
@@ -543,6 +557,16 @@ fn score(field: &Field, points: &[Vector2<f64>], pose: Pose) -> f64 {
         })
         .sum();
     sum / points.len().max(1) as f64
+}
+
+/// [`score`] of points already rotated to the pose's heading, at sensor position `(x, y)`: the
+/// same sums in the same order, so the same value.
+fn score_rotated(field: &Field, rotated: &[Vector2<f64>], x: f64, y: f64) -> f64 {
+    let sum: f64 = rotated
+        .iter()
+        .map(|q| field.interpolate(x + q.x, y + q.y))
+        .sum();
+    sum / rotated.len().max(1) as f64
 }
 
 /// The scan's usable hits in the sensor frame, in cells: finite, within range, at most one per
