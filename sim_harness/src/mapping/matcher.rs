@@ -39,7 +39,7 @@ use super::LocalMap;
 use super::MappingError;
 use crate::lidar::Scan;
 use engine::geometry::{Se2, floor_i64, wrap_angle};
-use nalgebra::{Point2, Vector2};
+use nalgebra::Vector2;
 
 /// Search window, field shape and acceptance thresholds.
 #[derive(Clone, Debug, PartialEq)]
@@ -482,7 +482,7 @@ impl ScanMatcher {
             let mut moved = false;
             for p in tries.iter().filter(|p| inside(p)) {
                 let fit = if rotated_yaw == Some(p.yaw) {
-                    score_rotated(field, &rotated, p.x, p.y)
+                    score_rotated(field, rotated.iter().copied(), p.x, p.y)
                 } else {
                     score(field, points, *p)
                 };
@@ -549,24 +549,21 @@ fn surface_weights(hits: &[u16], width: usize, height: usize, radius: u32) -> Ve
 /// Mean interpolated field value under the points at `pose`.
 fn score(field: &Field, points: &[Vector2<f64>], pose: Pose) -> f64 {
     let rot = nalgebra::Rotation2::new(pose.yaw);
-    let sum: f64 = points
-        .iter()
-        .map(|p| {
-            let q = Point2::new(pose.x, pose.y) + rot * p;
-            field.interpolate(q.x, q.y)
-        })
-        .sum();
-    sum / points.len().max(1) as f64
+    score_rotated(field, points.iter().map(|p| rot * p), pose.x, pose.y)
 }
 
-/// [`score`] of points already rotated to the pose's heading, at sensor position `(x, y)`: the
-/// same sums in the same order, so the same value.
-fn score_rotated(field: &Field, rotated: &[Vector2<f64>], x: f64, y: f64) -> f64 {
-    let sum: f64 = rotated
-        .iter()
-        .map(|q| field.interpolate(x + q.x, y + q.y))
-        .sum();
-    sum / rotated.len().max(1) as f64
+/// Mean interpolated field value under points already rotated to the pose's heading, with the
+/// sensor at `(x, y)`: what [`score`] computes, for points rotated once and scored at several
+/// translations.
+fn score_rotated(
+    field: &Field,
+    rotated: impl ExactSizeIterator<Item = Vector2<f64>>,
+    x: f64,
+    y: f64,
+) -> f64 {
+    let n = rotated.len().max(1) as f64;
+    let sum: f64 = rotated.map(|q| field.interpolate(x + q.x, y + q.y)).sum();
+    sum / n
 }
 
 /// The scan's usable hits in the sensor frame, in cells: finite, within range, at most one per
@@ -605,23 +602,10 @@ mod tests {
             0, 0, 1, 0, 0, 0, 0, 0,
         ];
         let w = surface_weights(&hits, 8, 2, 1);
+        #[rustfmt::skip]
         let expect = [
-            0.0,
-            3.0 / 9.0,
-            1.0,
-            4.0 / 9.0,
-            0.0,
-            0.0,
-            0.0,
-            1.0,
-            0.0,
-            0.0,
-            1.0 / 9.0,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
+            0.0, 3.0 / 9.0, 1.0, 4.0 / 9.0, 0.0, 0.0, 0.0, 1.0,
+            0.0, 0.0, 1.0 / 9.0, 0.0, 0.0, 0.0, 0.0, 0.0,
         ];
         for (i, (got, want)) in w.iter().zip(expect).enumerate() {
             assert!((got - want).abs() < 1e-6, "cell {i}: {got} against {want}");
