@@ -316,21 +316,30 @@ fn drive_with(seed: u64, noise: OdometryNoise, spec: LidarSpec, seconds: f64) ->
     d
 }
 
+/// The mapper's error against the truth at every scan of a drive mapped with `options`, and
+/// the mapper at the end.
+fn errors_along(d: &Drive, options: MapperOptions) -> (Vec<Se2>, Mapper) {
+    let mut mapper = Mapper::new(options).unwrap();
+    let errors = d
+        .odom
+        .iter()
+        .zip(&d.scans)
+        .zip(&d.truth_start_from_robot)
+        .map(|((odom, scan), truth)| truth.inverse() * mapper.update(odom, scan, &Se2::identity()))
+        .collect();
+    (errors, mapper)
+}
+
 /// Final position error and the largest along the way.
 fn run(d: &Drive, scan_matching: bool) -> (f64, f64, Mapper) {
-    let mut mapper = Mapper::new(MapperOptions {
+    let options = MapperOptions {
         scan_matching,
         ..MapperOptions::default()
-    })
-    .unwrap();
-    let mut worst: f64 = 0.0;
-    let mut last = 0.0;
-    for ((odom, scan), truth) in d.odom.iter().zip(&d.scans).zip(&d.truth_start_from_robot) {
-        let est = mapper.update(odom, scan, &Se2::identity());
-        last = (est.translation.vector - truth.translation.vector).norm();
-        worst = worst.max(last);
-    }
-    (last, worst, mapper)
+    };
+    let (errors, mapper) = errors_along(d, options);
+    let norms: Vec<f64> = errors.iter().map(|e| e.translation.vector.norm()).collect();
+    let last = norms.last().copied().unwrap_or(0.0);
+    (last, norms.iter().copied().fold(0.0, f64::max), mapper)
 }
 
 #[test]
@@ -369,15 +378,13 @@ fn scan_matching_keeps_drift_bounded_in_an_office() {
 
 /// RMS position and heading errors (metres, degrees) along a drive mapped with `options`.
 fn rms_errors(d: &Drive, options: MapperOptions) -> (f64, f64) {
-    let mut mapper = Mapper::new(options).unwrap();
-    let (mut sum_m, mut sum_deg) = (0.0, 0.0);
-    for ((odom, scan), truth) in d.odom.iter().zip(&d.scans).zip(&d.truth_start_from_robot) {
-        let e = truth.inverse() * mapper.update(odom, scan, &Se2::identity());
-        sum_m += e.translation.vector.norm_squared();
-        sum_deg += e.rotation.angle().to_degrees().powi(2);
-    }
-    let n = d.scans.len().max(1) as f64;
-    ((sum_m / n).sqrt(), (sum_deg / n).sqrt())
+    let (errors, _) = errors_along(d, options);
+    let n = errors.len().max(1) as f64;
+    let rms = |f: fn(&Se2) -> f64| (errors.iter().map(|e| f(e).powi(2)).sum::<f64>() / n).sqrt();
+    (
+        rms(|e| e.translation.vector.norm()),
+        rms(|e| e.rotation.angle().to_degrees()),
+    )
 }
 
 #[test]
