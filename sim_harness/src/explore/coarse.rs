@@ -108,8 +108,8 @@ pub fn is_frontier_block_at(
         return false;
     }
     let (bw, bh) = (
-        i64::from(grid.width()).div_euclid(f) + i64::from(i64::from(grid.width()) % f != 0),
-        i64::from(grid.height()).div_euclid(f) + i64::from(i64::from(grid.height()) % f != 0),
+        i64::from(grid.width().div_ceil(factor.max(1))),
+        i64::from(grid.height().div_ceil(factor.max(1))),
     );
     super::frontier::NEIGHBOURS_4.iter().any(|(dc, dr)| {
         let (nc, nr) = (bc + dc, br + dr);
