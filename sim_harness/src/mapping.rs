@@ -6,8 +6,9 @@
 //! already aligned. So each simulated robot runs a [`Mapper`]:
 //! - [`LocalMap`]: a growing log-odds grid in the robot's map frame (the pose of its first
 //!   scan), exported as a ROS [`OccupancyGrid`](engine::grid::OccupancyGrid);
-//! - [`ScanMatcher`]: each scan matched against the map near the odometry's prediction, so the
-//!   pose (and the map) drift only while exploring new ground, not with every metre driven;
+//! - [`ScanMatcher`]: each scan due for insertion matched against the map near the odometry's
+//!   prediction, so the pose (and the map) drift only while exploring new ground, not with
+//!   every metre driven;
 //! - [`Mapper`]: keeps `map_from_odom`, the correction that makes
 //!   `map_from_robot = map_from_odom · odom_from_robot`, as ROS's `map → odom` transform does.
 //!
@@ -42,8 +43,12 @@ pub struct MapperOptions {
     pub mapping: MappingOptions,
     /// The scan matcher.
     pub matching: MatchOptions,
-    /// Match each scan against the map before inserting it (off: trust odometry).
+    /// Match scans against the map (off: trust odometry).
     pub scan_matching: bool,
+    /// Match every scan, not only those due for insertion. Off by default: between
+    /// insertions odometry alone drifts by about a millimetre (see the mapping tests), and
+    /// a match that is not inserted changes nothing in the map.
+    pub match_every_scan: bool,
     /// A scan is inserted only once the robot has moved this far since the last insertion...
     pub insert_after_m: f64,
     /// ... or turned this much (the first scan is always inserted).
@@ -60,6 +65,7 @@ impl Default for MapperOptions {
             mapping: MappingOptions::default(),
             matching: MatchOptions::default(),
             scan_matching: true,
+            match_every_scan: false,
             insert_after_m: 0.2,
             insert_after_rad: 6f64.to_radians(),
         }
@@ -72,6 +78,7 @@ pub struct Mapper {
     map: LocalMap,
     matcher: ScanMatcher,
     scan_matching: bool,
+    match_every_scan: bool,
     insert_after_m: f64,
     insert_after_rad: f64,
     /// Where the last scan was inserted.
@@ -80,6 +87,7 @@ pub struct Mapper {
     map_from_odom: Option<Se2>,
     map_from_robot: Se2,
     last_match: Option<MatchResult>,
+    scans_matched: u64,
     updates_rejected: u64,
 }
 
@@ -90,12 +98,14 @@ impl Mapper {
             map: LocalMap::new(options.mapping)?,
             matcher: ScanMatcher::new(options.matching)?,
             scan_matching: options.scan_matching,
+            match_every_scan: options.match_every_scan,
             insert_after_m: options.insert_after_m,
             insert_after_rad: options.insert_after_rad,
             last_insert: None,
             map_from_odom: None,
             map_from_robot: Se2::identity(),
             last_match: None,
+            scans_matched: 0,
             updates_rejected: 0,
         })
     }
@@ -109,15 +119,23 @@ impl Mapper {
             self.updates_rejected += 1;
             return self.map_from_robot;
         }
+        let due = |pose: &Se2| {
+            self.last_insert.is_none_or(|last| {
+                let d = last.inverse() * pose;
+                !(d.translation.vector.norm() < self.insert_after_m
+                    && d.rotation.angle().abs() < self.insert_after_rad)
+            })
+        };
         let map_from_robot = match self.map_from_odom {
             None => Se2::identity(),
             Some(map_from_odom) => {
                 let predicted = map_from_odom * odom_from_robot;
-                if self.scan_matching {
+                if self.scan_matching && (self.match_every_scan || due(&predicted)) {
                     let m =
                         self.matcher
                             .match_scan(&self.map, &(predicted * robot_from_sensor), scan);
                     self.last_match = Some(m);
+                    self.scans_matched += 1;
                     m.map_from_sensor * robot_from_sensor.inverse()
                 } else {
                     predicted
@@ -126,12 +144,7 @@ impl Mapper {
         };
         self.map_from_odom = Some(map_from_robot * odom_from_robot.inverse());
         self.map_from_robot = map_from_robot;
-        let moved = self.last_insert.is_none_or(|last| {
-            let d = last.inverse() * map_from_robot;
-            !(d.translation.vector.norm() < self.insert_after_m
-                && d.rotation.angle().abs() < self.insert_after_rad)
-        });
-        if moved {
+        if due(&map_from_robot) {
             self.map
                 .insert_scan(&(map_from_robot * robot_from_sensor), scan);
             self.last_insert = Some(map_from_robot);
@@ -157,6 +170,11 @@ impl Mapper {
     /// The last scan match, if matching is on and a scan has been matched.
     pub fn last_match(&self) -> Option<&MatchResult> {
         self.last_match.as_ref()
+    }
+
+    /// Scans matched against the map so far.
+    pub fn scans_matched(&self) -> u64 {
+        self.scans_matched
     }
 
     /// Updates refused for a non-finite pose.

@@ -618,3 +618,58 @@ proptest! {
         let _ = matcher.match_scan(&m, &se2(x, y, th), &scan);
     }
 }
+
+/// RMS position and heading errors (metres, degrees) at the scans a drive's mapper inserted
+/// (the poses its map is built from), and the scans it matched.
+fn inserted_rms_errors(d: &Drive, options: MapperOptions) -> (f64, f64, u64) {
+    let mut mapper = Mapper::new(options).unwrap();
+    let mut errors = Vec::new();
+    for ((odom, scan), truth) in d.odom.iter().zip(&d.scans).zip(&d.truth_start_from_robot) {
+        let before = mapper.last_insert;
+        let error = truth.inverse() * mapper.update(odom, scan, &Se2::identity());
+        if mapper.last_insert != before {
+            errors.push(error);
+        }
+    }
+    let n = errors.len().max(1) as f64;
+    let rms = |f: fn(&Se2) -> f64| (errors.iter().map(|e| f(e).powi(2)).sum::<f64>() / n).sqrt();
+    (
+        rms(|e| e.translation.vector.norm()),
+        rms(|e| e.rotation.angle().to_degrees()),
+        mapper.scans_matched(),
+    )
+}
+
+#[test]
+fn matching_only_the_scans_due_for_insertion_keeps_the_map_as_good() {
+    // A scan that is not inserted changes nothing in the map, and odometry between two
+    // insertions drifts by about a millimetre, so matching it buys nothing.
+    let d = drive(3, OdometryNoise::typical(), 90.0);
+    let every = inserted_rms_errors(
+        &d,
+        MapperOptions {
+            match_every_scan: true,
+            ..MapperOptions::default()
+        },
+    );
+    let due = inserted_rms_errors(&d, MapperOptions::default());
+    assert!(
+        due.0 < 0.02 && due.1 < 0.2,
+        "due scans only: {due:?}, every scan: {every:?}"
+    );
+    assert!(
+        due.0 < 1.5 * every.0 + 0.002 && due.1 < 1.5 * every.1 + 0.02,
+        "due scans only: {due:?}, every scan: {every:?}"
+    );
+    assert_eq!(
+        every.2 + 1,
+        d.scans.len() as u64,
+        "the first scan is not matched"
+    );
+    assert!(
+        2 * due.2 < every.2,
+        "matched {} of {} scans",
+        due.2,
+        every.2
+    );
+}
