@@ -1,17 +1,26 @@
 //! Incremental composition: a canvas of log-odds sums kept between calls, and per input the
-//! cells it added, so that an update subtracts what changed, adds it again and re-reads only
-//! the cells it touched. A live agent recomposes at 20 Hz while one peer's map grows; redoing
-//! the other maps each time would cost them all.
+//! value it gave each canvas cell, so that an update takes out what changed, adds it again and
+//! re-reads only the cells it touched. A live agent recomposes at 20 Hz while its peers' maps
+//! grow; redoing the other maps each time would cost them all.
+//!
+//! A new revision of a map at the same place is patched rather than resampled: the compositor
+//! keeps the cells it last sampled, compares them with the new ones tile by tile (a robot's
+//! map changes only around the robot) and resamples only the tiles that differ. That holds
+//! when the map grew, too, as long as its cells stayed on the same lattice (the origin moved by
+//! whole cells, as a growing SLAM map's does). Sampling a rectangle visits each output cell
+//! exactly as sampling the whole map does (see [`super::sample`]), so a patched canvas is the
+//! canvas a full resample would give.
 //!
 //! The canvas is the output lattice (see the [module docs](super)) over the inputs' known
 //! extent plus some slack, so growing maps rarely force a rebuild. It is rebuilt, with every
-//! input, when the reference input moves, the resolution changes or the extent outgrows it.
+//! input, when the reference input moves off its lattice (a move by whole cells is the same
+//! lattice), the resolution changes or the extent outgrows it.
 
 use super::sample::sample;
 use super::{ComposeError, ComposeInput, ComposeOptions, LogOdds, known_rect};
 use crate::geometry::Se2;
 use crate::grid::{CellRect, GridGeometry, OccupancyGrid, UNKNOWN};
-use nalgebra::Point2;
+use nalgebra::{Point2, Vector2};
 use std::collections::BTreeMap;
 
 /// One input of [`Compositor::update`]: an input, its stable id, and its revision. An input
@@ -26,15 +35,48 @@ pub struct ComposeItem<'a> {
     pub input: ComposeInput<'a>,
 }
 
+/// Input cells per side of the tiles a new revision is compared in.
+const PATCH_TILE: u32 = 32;
+
+/// A rectangle of canvas cells, half-open.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Area {
+    c0: usize,
+    r0: usize,
+    c1: usize,
+    r1: usize,
+}
+
+impl Area {
+    fn width(&self) -> usize {
+        self.c1 - self.c0
+    }
+
+    fn contains(&self, other: &Area) -> bool {
+        other.c0 >= self.c0 && other.r0 >= self.r0 && other.c1 <= self.c1 && other.r1 <= self.r1
+    }
+
+    fn union(&self, other: &Area) -> Area {
+        Area {
+            c0: self.c0.min(other.c0),
+            r0: self.r0.min(other.r0),
+            c1: self.c1.max(other.c1),
+            r1: self.r1.max(other.r1),
+        }
+    }
+}
+
 /// What one input added to the canvas.
 struct Layer {
     revision: u64,
     geometry: GridGeometry,
     merged_from_map: Se2,
     known: Option<CellRect>,
-    /// Canvas indices and the value sampled there.
-    index: Vec<u32>,
-    value: Vec<i8>,
+    /// The cells sampled, to find what a later revision changed.
+    source: Vec<i8>,
+    /// The canvas cells this input can reach, and the value it gave each (unknown: none).
+    area: Area,
+    values: Vec<i8>,
 }
 
 impl Layer {
@@ -44,6 +86,239 @@ impl Layer {
     fn holds(&self, item: &ComposeItem<'_>) -> bool {
         self.revision == item.revision && self.geometry == *item.input.grid.geometry()
     }
+
+    /// Samples `item` onto the canvas afresh.
+    fn sample(
+        item: &ComposeItem<'_>,
+        known: Option<CellRect>,
+        canvas: &mut Canvas,
+        table: &LogOdds,
+    ) -> Layer {
+        let area = known.map_or(Area::default_empty(), |k| canvas.reach(&item.input, k));
+        let mut layer = Layer {
+            revision: item.revision,
+            geometry: *item.input.grid.geometry(),
+            merged_from_map: item.input.merged_from_map,
+            known,
+            source: item.input.grid.cells().to_vec(),
+            area,
+            values: vec![UNKNOWN; area.width() * (area.r1 - area.r0)],
+        };
+        if let Some(rect) = known {
+            layer.resample(&item.input, rect, canvas, table, None);
+        }
+        canvas.refresh(&layer.area, table);
+        layer
+    }
+
+    /// Takes this layer's cells out of the canvas.
+    fn remove(&self, canvas: &mut Canvas, table: &LogOdds) {
+        let w = canvas.geometry.width() as usize;
+        for (k, row) in (self.area.r0..self.area.r1).enumerate() {
+            let values = &self.values[k * self.area.width()..(k + 1) * self.area.width()];
+            for (&v, c) in values.iter().zip(self.area.c0..) {
+                if v != UNKNOWN {
+                    canvas.take(row * w + c, v, table);
+                }
+            }
+        }
+        canvas.refresh(&self.area, table);
+    }
+
+    /// Samples `rect` of `input` again, recording each canvas cell whose value changed in
+    /// `changed` (when given).
+    fn resample(
+        &mut self,
+        input: &ComposeInput<'_>,
+        rect: CellRect,
+        canvas: &mut Canvas,
+        table: &LogOdds,
+        mut changed: Option<&mut Vec<u32>>,
+    ) {
+        let w = canvas.geometry.width() as usize;
+        let area = self.area;
+        let (values, geometry) = (&mut self.values, canvas.geometry);
+        sample(input, rect, &geometry, |r, c, v| {
+            // `reach` has a cell of slack on every side, so every sample lands in the area;
+            // the check keeps a rounding surprise from writing elsewhere.
+            if r < area.r0 || r >= area.r1 || c < area.c0 || c >= area.c1 {
+                return;
+            }
+            let slot = &mut values[(r - area.r0) * area.width() + (c - area.c0)];
+            let old = *slot;
+            if old == v {
+                return;
+            }
+            let i = r * w + c;
+            if old != UNKNOWN {
+                canvas.take(i, old, table);
+            }
+            if v != UNKNOWN {
+                canvas.add(i, v, table);
+            }
+            *slot = v;
+            if let Some(changed) = changed.as_deref_mut() {
+                // Canvas indices fit u32: the canvas is at most `max_cells` (checked).
+                changed.push(i as u32);
+            }
+        });
+    }
+
+    /// Brings the layer to `item`'s new revision by resampling only the tiles that changed;
+    /// `false` (and nothing done) when the new grid is not on the old one's lattice at the
+    /// same place, and must be sampled afresh.
+    fn patch(
+        &mut self,
+        item: &ComposeItem<'_>,
+        known: Option<CellRect>,
+        canvas: &mut Canvas,
+        table: &LogOdds,
+    ) -> bool {
+        let grid = item.input.grid;
+        let g = grid.geometry();
+        if !same(&self.merged_from_map, &item.input.merged_from_map) {
+            return false;
+        }
+        let Some((dc, dr)) = cell_offset(&self.geometry, g) else {
+            return false;
+        };
+        // The cells to compare, in new-grid cells: the new known bounds and the old ones
+        // (cells known before may be unknown now). Both must lie in the new grid.
+        let (w1, h1) = (i64::from(g.width()), i64::from(g.height()));
+        let rect_of = |k: &CellRect, dc: i64, dr: i64| {
+            let (c, r) = (i64::from(k.col) - dc, i64::from(k.row) - dr);
+            (c, r, c + i64::from(k.width), r + i64::from(k.height))
+        };
+        let mut region: Option<(i64, i64, i64, i64)> = None;
+        for r in [
+            known.map(|k| rect_of(&k, 0, 0)),
+            self.known.map(|k| rect_of(&k, dc, dr)),
+        ]
+        .into_iter()
+        .flatten()
+        {
+            region = Some(region.map_or(r, |q| {
+                (q.0.min(r.0), q.1.min(r.1), q.2.max(r.2), q.3.max(r.3))
+            }));
+        }
+        let Some((x0, y0, x1, y1)) = region else {
+            // Nothing known, before or now.
+            self.advance(item, known);
+            return true;
+        };
+        if x0 < 0 || y0 < 0 || x1 > w1 || y1 > h1 {
+            return false;
+        }
+        let region = CellRect {
+            col: x0 as u32,
+            row: y0 as u32,
+            width: (x1 - x0) as u32,
+            height: (y1 - y0) as u32,
+        };
+        let need = canvas.reach(&item.input, region);
+        if !self.area.contains(&need) {
+            self.grow(self.area.union(&need));
+        }
+        let (old, w0, h0) = (
+            &self.source,
+            i64::from(self.geometry.width()),
+            i64::from(self.geometry.height()),
+        );
+        let new = grid.cells();
+        let mut dirty = Vec::new();
+        for ty in (region.row..region.row + region.height).step_by(PATCH_TILE as usize) {
+            for tx in (region.col..region.col + region.width).step_by(PATCH_TILE as usize) {
+                let tile = CellRect {
+                    col: tx,
+                    row: ty,
+                    width: PATCH_TILE.min(region.col + region.width - tx),
+                    height: PATCH_TILE.min(region.row + region.height - ty),
+                };
+                let differs = (tile.row..tile.row + tile.height).any(|r| {
+                    let (c0, c1) = (tile.col as usize, (tile.col + tile.width) as usize);
+                    let now = &new[r as usize * w1 as usize..][c0..c1];
+                    let (or, oc0) = (i64::from(r) + dr, c0 as i64 + dc);
+                    let oc1 = oc0 + (c1 - c0) as i64;
+                    if or >= 0 && or < h0 && oc0 >= 0 && oc1 <= w0 {
+                        let base = (or * w0) as usize;
+                        now != &old[base + oc0 as usize..base + oc1 as usize]
+                    } else {
+                        now.iter().zip(oc0..).any(|(&v, oc)| {
+                            let was = if or >= 0 && or < h0 && oc >= 0 && oc < w0 {
+                                old[(or * w0 + oc) as usize]
+                            } else {
+                                UNKNOWN
+                            };
+                            v != was
+                        })
+                    }
+                });
+                if differs {
+                    dirty.push(tile);
+                }
+            }
+        }
+        let mut changed = Vec::new();
+        for tile in dirty {
+            self.resample(&item.input, tile, canvas, table, Some(&mut changed));
+        }
+        canvas.refresh_cells(&changed, table);
+        self.advance(item, known);
+        true
+    }
+
+    /// Records that the layer now holds `item`'s revision.
+    fn advance(&mut self, item: &ComposeItem<'_>, known: Option<CellRect>) {
+        self.revision = item.revision;
+        self.geometry = *item.input.grid.geometry();
+        self.known = known;
+        self.source.clear();
+        self.source.extend_from_slice(item.input.grid.cells());
+    }
+
+    /// Widens the area to `area` (which contains it), keeping the values.
+    fn grow(&mut self, area: Area) {
+        let mut values = vec![UNKNOWN; area.width() * (area.r1 - area.r0)];
+        let (old, w) = (self.area, self.area.width());
+        for (k, row) in (old.r0..old.r1).enumerate() {
+            let at = (row - area.r0) * area.width() + (old.c0 - area.c0);
+            values[at..at + w].copy_from_slice(&self.values[k * w..(k + 1) * w]);
+        }
+        self.area = area;
+        self.values = values;
+    }
+}
+
+impl Area {
+    fn default_empty() -> Area {
+        Area {
+            c0: 0,
+            r0: 0,
+            c1: 0,
+            r1: 0,
+        }
+    }
+}
+
+/// `(dc, dr)` such that cell `(c, r)` of `new` is cell `(c + dc, r + dr)` of `old`, when both
+/// grids lie on the same lattice (same resolution and axes, origins whole cells apart).
+fn cell_offset(old: &GridGeometry, new: &GridGeometry) -> Option<(i64, i64)> {
+    let res = old.res_m_per_cell();
+    if new.res_m_per_cell() != res {
+        return None;
+    }
+    let (a, b) = (old.map_from_grid(), new.map_from_grid());
+    if a.rotation != b.rotation {
+        return None;
+    }
+    // The new origin in old-grid cells.
+    let d: Vector2<f64> = a
+        .inverse_transform_point(&Point2::from(b.translation.vector))
+        .coords
+        / res;
+    let (dc, dr) = (d.x.round(), d.y.round());
+    let whole = (d.x - dc).abs() < 1e-6 && (d.y - dr).abs() < 1e-6;
+    (whole && dc.abs() < 1e9 && dr.abs() < 1e9).then_some((dc as i64, dr as i64))
 }
 
 /// Sums over the canvas.
@@ -66,6 +341,8 @@ pub struct Compositor {
     slack_cells: u32,
     canvas: Option<Canvas>,
     layers: BTreeMap<u64, Layer>,
+    /// New revisions patched in place, for tests.
+    patched: u64,
 }
 
 impl std::fmt::Debug for Compositor {
@@ -94,7 +371,14 @@ impl Compositor {
             slack_cells,
             canvas: None,
             layers: BTreeMap::new(),
+            patched: 0,
         })
+    }
+
+    /// New revisions patched in place so far.
+    #[cfg(test)]
+    pub(super) fn patched(&self) -> u64 {
+        self.patched
     }
 
     /// The merged grid of `items` (the first is the reference; see [`super::compose`]).
@@ -113,13 +397,11 @@ impl Compositor {
             .fold(f64::INFINITY, f64::min);
         let merged_from_lattice =
             reference.input.merged_from_map * reference.input.grid.geometry().map_from_grid();
-        let lattice_moved = self
-            .canvas
-            .as_ref()
-            .is_some_and(|c| c.res != res || !same(&c.merged_from_lattice, &merged_from_lattice));
-        if lattice_moved {
-            self.canvas = None;
-            self.layers.clear();
+        if let Some(c) = &mut self.canvas {
+            if !c.move_lattice(res, merged_from_lattice) {
+                self.canvas = None;
+                self.layers.clear();
+            }
         }
         // Known bounds: scanning costs as much as sampling, so unchanged inputs reuse theirs.
         let known: Vec<Option<CellRect>> = items
@@ -164,11 +446,11 @@ impl Compositor {
             .collect();
         for id in gone {
             if let Some(layer) = self.layers.remove(&id) {
-                canvas.remove(&layer, &self.table);
-                canvas.refresh(&layer.index, &self.table);
+                layer.remove(canvas, &self.table);
             }
         }
-        // Inputs that changed: out with the old cells, in with the new.
+        // Inputs that changed: patched where only their cells changed, else out with the
+        // old cells and in with the new.
         for (item, known) in items.iter().zip(known) {
             let unchanged = self.layers.get(&item.id).is_some_and(|l| {
                 l.holds(item) && same(&l.merged_from_map, &item.input.merged_from_map)
@@ -176,37 +458,18 @@ impl Compositor {
             if unchanged {
                 continue;
             }
-            if let Some(old) = self.layers.remove(&item.id) {
-                canvas.remove(&old, &self.table);
-                canvas.refresh(&old.index, &self.table);
-            }
-            let mut layer = Layer {
-                revision: item.revision,
-                geometry: *item.input.grid.geometry(),
-                merged_from_map: item.input.merged_from_map,
-                known,
-                index: Vec::new(),
-                value: Vec::new(),
-            };
-            if let Some(rect) = known {
-                // About one sample per known-rect cell at the output resolution.
-                let scale = item.input.grid.geometry().res_m_per_cell() / res;
-                let area = f64::from(rect.width) * f64::from(rect.height) * scale * scale;
-                let capacity = (area * 1.05) as usize + 16;
-                layer.index.reserve(capacity.min(canvas.sums.len()));
-                layer.value.reserve(capacity.min(canvas.sums.len()));
-                let (sums, counts, table) = (&mut canvas.sums, &mut canvas.counts, &self.table);
-                sample(&item.input, rect, &canvas.geometry, |i, v| {
-                    if let (Some(sum), Some(count)) = (sums.get_mut(i), counts.get_mut(i)) {
-                        *sum += table.of(v);
-                        *count += 1;
-                        // Canvas indices fit u32: the canvas is at most `max_cells` (checked).
-                        layer.index.push(i as u32);
-                        layer.value.push(v);
+            let layer = match self.layers.remove(&item.id) {
+                Some(mut layer) => {
+                    if layer.patch(item, known, canvas, &self.table) {
+                        self.patched += 1;
+                    } else {
+                        layer.remove(canvas, &self.table);
+                        layer = Layer::sample(item, known, canvas, &self.table);
                     }
-                });
-            }
-            canvas.refresh(&layer.index, &self.table);
+                    layer
+                }
+                None => Layer::sample(item, known, canvas, &self.table),
+            };
             self.layers.insert(item.id, layer);
         }
         canvas.crop(c0 as i64, r0 as i64, c1 as i64, r1 as i64)
@@ -305,30 +568,116 @@ fn check_size(width_cells: f64, height_cells: f64, max_cells: u64) -> Result<(),
 }
 
 impl Canvas {
-    fn remove(&mut self, layer: &Layer, table: &LogOdds) {
-        for (&i, &v) in layer.index.iter().zip(&layer.value) {
-            let i = i as usize;
-            if let (Some(sum), Some(count)) = (self.sums.get_mut(i), self.counts.get_mut(i)) {
-                *sum -= table.of(v);
-                *count = count.saturating_sub(1);
+    fn add(&mut self, i: usize, v: i8, table: &LogOdds) {
+        if let (Some(sum), Some(count)) = (self.sums.get_mut(i), self.counts.get_mut(i)) {
+            *sum += table.of(v);
+            *count += 1;
+        }
+    }
+
+    fn take(&mut self, i: usize, v: i8, table: &LogOdds) {
+        if let (Some(sum), Some(count)) = (self.sums.get_mut(i), self.counts.get_mut(i)) {
+            *sum -= table.of(v);
+            *count = count.saturating_sub(1);
+        }
+    }
+
+    fn cell_of(&self, i: usize, table: &LogOdds) -> Option<i8> {
+        let (&sum, &count) = (self.sums.get(i)?, self.counts.get(i)?);
+        Some(if count == 0 {
+            UNKNOWN
+        } else {
+            table.value(sum)
+        })
+    }
+
+    /// Re-reads the cells of `area` from their sums.
+    fn refresh(&mut self, area: &Area, table: &LogOdds) {
+        let w = self.geometry.width() as usize;
+        for row in area.r0..area.r1 {
+            for i in row * w + area.c0..row * w + area.c1 {
+                if let Some(v) = self.cell_of(i, table) {
+                    self.cells[i] = v;
+                }
             }
         }
     }
 
     /// Re-reads the cells at `index` from their sums.
-    fn refresh(&mut self, index: &[u32], table: &LogOdds) {
+    fn refresh_cells(&mut self, index: &[u32], table: &LogOdds) {
         for &i in index {
             let i = i as usize;
-            if let (Some(cell), Some(&sum), Some(&count)) =
-                (self.cells.get_mut(i), self.sums.get(i), self.counts.get(i))
-            {
-                *cell = if count == 0 {
-                    UNKNOWN
-                } else {
-                    table.value(sum)
-                };
+            if let Some(v) = self.cell_of(i, table) {
+                self.cells[i] = v;
             }
         }
+    }
+
+    /// The canvas cells that samples of `rect` (input cells of `input`) can land on: the
+    /// bounding box of its corners, a cell of slack on every side, within the canvas.
+    fn reach(&self, input: &ComposeInput<'_>, rect: CellRect) -> Area {
+        let g = input.grid.geometry();
+        let canvas_from_grid =
+            self.geometry.map_from_grid().inverse() * input.merged_from_map * g.map_from_grid();
+        let (r_in, r_out) = (g.res_m_per_cell(), self.geometry.res_m_per_cell());
+        let (mut lo, mut hi) = (
+            Point2::new(f64::INFINITY, f64::INFINITY),
+            Point2::new(f64::NEG_INFINITY, f64::NEG_INFINITY),
+        );
+        for (c, r) in [
+            (rect.col, rect.row),
+            (rect.col + rect.width, rect.row),
+            (rect.col, rect.row + rect.height),
+            (rect.col + rect.width, rect.row + rect.height),
+        ] {
+            let p =
+                canvas_from_grid * Point2::new(f64::from(c) * r_in, f64::from(r) * r_in) / r_out;
+            lo = lo.inf(&p);
+            hi = hi.sup(&p);
+        }
+        let (w, h) = (
+            f64::from(self.geometry.width()),
+            f64::from(self.geometry.height()),
+        );
+        // `max`/`min` rather than `clamp`: they cannot panic, even on NaN.
+        let clip = |v: f64, len: f64| v.max(0.0).min(len) as usize;
+        let (c0, r0) = (clip(lo.x.floor() - 1.0, w), clip(lo.y.floor() - 1.0, h));
+        let (c1, r1) = (clip(hi.x.ceil() + 1.0, w), clip(hi.y.ceil() + 1.0, h));
+        Area {
+            c0,
+            r0,
+            c1: c1.max(c0),
+            r1: r1.max(r0),
+        }
+    }
+
+    /// Follows the reference to `merged_from_lattice` at resolution `res`; `false` when that
+    /// is not this canvas's lattice (another resolution, axes, or a move by part of a cell).
+    fn move_lattice(&mut self, res: f64, merged_from_lattice: Se2) -> bool {
+        if self.res != res {
+            return false;
+        }
+        if same(&self.merged_from_lattice, &merged_from_lattice) {
+            return true;
+        }
+        let (a, b) = (self.merged_from_lattice, merged_from_lattice);
+        // The rotations must agree to rounding, as composing the same lattice gives.
+        if a.rotation.angle_to(&b.rotation).abs() > 1e-12 {
+            return false;
+        }
+        let d = a
+            .inverse_transform_point(&Point2::from(b.translation.vector))
+            .coords
+            / res;
+        let (dc, dr) = (d.x.round(), d.y.round());
+        if (d.x - dc).abs() > 1e-6 || (d.y - dr).abs() > 1e-6 || dc.abs() > 1e9 || dr.abs() > 1e9 {
+            return false;
+        }
+        // The canvas stays where it is; only its address in the new lattice changes.
+        self.col0 -= dc as i64;
+        self.row0 -= dr as i64;
+        self.merged_from_lattice = merged_from_lattice;
+        true
     }
 
     /// The cells of lattice rectangle `c0..c1 × r0..r1` (inside the canvas) as a grid.

@@ -200,7 +200,12 @@ pub fn compose(
     let mut sums = vec![0i32; geometry.len()];
     for (input, rect) in inputs.iter().zip(&known) {
         if let Some(rect) = *rect {
-            sample::sample(input, rect, &geometry, |i, v| {
+            let w = geometry.width() as usize;
+            sample::sample(input, rect, &geometry, |r, c, v| {
+                let i = r * w + c;
+                if v == UNKNOWN {
+                    return;
+                }
                 if let (Some(cell), Some(sum)) = (cells.get_mut(i), sums.get_mut(i)) {
                     if *cell == UNKNOWN {
                         *cell = v;

@@ -2,19 +2,27 @@
 //!
 //! Each output cell centre is mapped into the input grid and read by nearest neighbour. Input
 //! cell coordinates are affine in the output `(col, row)`, so rows are walked incrementally in
-//! fixed point, and only over the part of each row that falls inside the input's known bounds.
+//! fixed point, and only over the part of each row that falls inside a rectangle of input
+//! cells (the input's known bounds, or a part of them that changed).
+//!
+//! Which input cell an output cell reads depends only on the two geometries and the transform,
+//! never on the rectangle: the fixed-point walk restarts at columns that are multiples of
+//! [`BLOCK`], wherever the rectangle's span begins. So sampling a grid's rectangles one by one
+//! visits each output cell exactly as sampling the whole grid would, which is what lets a
+//! compositor redo only the part of a map that changed.
 
 use super::ComposeInput;
-use crate::grid::{CellRect, GridGeometry, UNKNOWN};
+use crate::grid::{CellRect, GridGeometry};
 use nalgebra::{Point2, Vector2};
 
-/// Visits every cell of `out` whose centre falls on a known cell of `input` (inside `known`,
-/// its known bounds), with the index of the output cell and the input's value there.
+/// Visits every cell of `out` whose centre falls on a cell of `input` inside `known` (a
+/// rectangle of input cells), with the output cell's row and column and the input's value
+/// there, unknown values included.
 pub(super) fn sample(
     input: &ComposeInput<'_>,
     known: CellRect,
     out: &GridGeometry,
-    mut visit: impl FnMut(usize, i8),
+    mut visit: impl FnMut(usize, usize, i8),
 ) {
     let g = input.grid.geometry();
     let (res_in, res_out) = (g.res_m_per_cell(), out.res_m_per_cell());
@@ -43,7 +51,6 @@ pub(super) fn sample(
     let (w_out, h_out) = (f64::from(out.width()), f64::from(out.height()));
     let rows = clamp_range(row_lo.floor() - 1.0, row_hi.ceil() + 1.0, h_out);
     let (src, src_w) = (input.grid.cells(), g.width() as usize);
-    let out_w = out.width() as usize;
     let one = f64::from(1u32 << FRAC_BITS);
     let (dx, dy) = (
         (d_col.x * one).round() as i64,
@@ -51,6 +58,10 @@ pub(super) fn sample(
     );
     let kw = u64::from(known.width) << FRAC_BITS;
     let kh = u64::from(known.height) << FRAC_BITS;
+    let (k_x0, k_y0) = (
+        i64::from(known.col) << FRAC_BITS,
+        i64::from(known.row) << FRAC_BITS,
+    );
     // Walk the output in bands of rows and, within a band, in blocks of columns, so that the
     // input cells one block reads stay in cache (a rotated row alone touches a new input row
     // every few cells).
@@ -68,23 +79,25 @@ pub(super) fn sample(
             .collect();
         let lo = spans.iter().map(|s| s.start).min().unwrap_or(0);
         let hi = spans.iter().map(|s| s.end).max().unwrap_or(0);
-        for block_start in (lo..hi).step_by(BLOCK) {
+        // Blocks on multiples of BLOCK, wherever the span starts (see the module docs).
+        for block_start in (lo / BLOCK * BLOCK..hi).step_by(BLOCK) {
             let block_end = (block_start + BLOCK).min(hi);
             for (r, cols) in band.clone().zip(&spans) {
                 let cols = cols.start.max(block_start)..cols.end.min(block_end);
+                if cols.is_empty() {
+                    continue;
+                }
                 // Fixed point from each block's exact start: integer steps, one unsigned
                 // compare per axis (negative wraps high), no float-to-int conversions.
-                let p = start + d_row * r as f64 + d_col * cols.start as f64;
-                let mut ux = ((p.x - k_c0) * one).floor() as i64;
-                let mut uy = ((p.y - k_r0) * one).floor() as i64;
-                let base = r * out_w;
+                let p = start + d_row * r as f64 + d_col * block_start as f64;
+                let skip = (cols.start - block_start) as i64;
+                let mut ux = (p.x * one).floor() as i64 + dx * skip - k_x0;
+                let mut uy = (p.y * one).floor() as i64 + dy * skip - k_y0;
                 for c in cols {
                     if (ux as u64) < kw && (uy as u64) < kh {
                         let row = (uy >> FRAC_BITS) as usize + known.row as usize;
-                        let v = src[row * src_w + (ux >> FRAC_BITS) as usize + known.col as usize];
-                        if v != UNKNOWN {
-                            visit(base + c, v);
-                        }
+                        let col = (ux >> FRAC_BITS) as usize + known.col as usize;
+                        visit(r, c, src[row * src_w + col]);
                     }
                     ux += dx;
                     uy += dy;

@@ -430,3 +430,113 @@ fn one_changed_map_among_nine_is_recomposed_quickly() {
     );
     assert!(out.census().occupied > base.census().occupied);
 }
+
+/// `grid` with unknown cells added on each side (`[left, bottom, right, top]`): the same cells
+/// on the same lattice, as a growing SLAM map is exported.
+fn extended(grid: &OccupancyGrid, [left, bottom, right, top]: [u32; 4]) -> OccupancyGrid {
+    let g = grid.geometry();
+    let res = g.res_m_per_cell();
+    let (w, h) = (g.width() + left + right, g.height() + bottom + top);
+    let origin =
+        g.map_from_grid() * Se2::translation(-f64::from(left) * res, -f64::from(bottom) * res);
+    let mut out = OccupancyGrid::filled(GridGeometry::new(w, h, res, origin).unwrap(), UNKNOWN);
+    for r in 0..g.height() {
+        for c in 0..g.width() {
+            out.set(c + left, r + bottom, grid.get(c, r).unwrap());
+        }
+    }
+    out
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(64))]
+    #[test]
+    fn patched_revisions_match_fresh_compositions(
+        edits in prop::collection::vec(
+            (0usize..3, prop::array::uniform4(0u32..4), (0u32..40, 0u32..40, 1u32..14, 1u32..14), -1i8..=100, any::<bool>()),
+            1..10,
+        ),
+        peer_at in (-1.5f64..1.5, -1.5f64..1.5, -3.2f64..3.2),
+        slack in 0u32..24,
+    ) {
+        // A rotated reference, a peer on its own lattice and a coarser one, all growing and
+        // changing in patches, as robots' maps do between revisions.
+        let mut maps = vec![
+            room(30, 24, 0.05, se2(0.1, -0.2, 0.3)),
+            room(26, 20, 0.05, se2(0.2, 0.1, -0.4)),
+            room(14, 12, 0.1, se2(-0.6, 0.3, 1.1)),
+        ];
+        let mut revisions = [0u64; 3];
+        let mut places = [Se2::identity(), se2(peer_at.0, peer_at.1, peer_at.2), se2(0.4, -0.3, 2.0)];
+        let options = ComposeOptions::default();
+        let mut compositor = Compositor::new(options, slack).unwrap();
+        let steps = edits.into_iter().map(Some).chain([None]);
+        for (step, edit) in steps.enumerate() {
+            let items: Vec<ComposeItem<'_>> = (0..3)
+                .map(|k| ComposeItem { id: k as u64, revision: revisions[k], input: input(&maps[k], places[k]) })
+                .collect();
+            let plain: Vec<ComposeInput<'_>> = items.iter().map(|i| i.input).collect();
+            let fresh = compose(&plain, &options).unwrap();
+            let again = compositor.update(&items).unwrap();
+            prop_assert_eq!(again.geometry(), fresh.geometry(), "step {}", step);
+            prop_assert_eq!(again.cells(), fresh.cells(), "step {}", step);
+            let Some((m, grow, (c, r, w, h), v, moved)) = edit else {
+                break;
+            };
+            // The next revision of map `m`: grown, then a rectangle set to `v`.
+            let mut next = extended(&maps[m], grow);
+            for rr in r..(r + h).min(next.height()) {
+                for cc in c..(c + w).min(next.width()) {
+                    next.set(cc, rr, v);
+                }
+            }
+            maps[m] = next;
+            revisions[m] += 1;
+            // Now and then a peer is placed anew (resampled afresh).
+            if moved && m != 0 {
+                places[m] = places[m] * se2(0.01, 0.0, 0.002);
+            }
+        }
+    }
+}
+
+#[test]
+fn a_grown_map_at_the_same_place_is_patched_not_resampled() {
+    let mut maps = vec![
+        room(40, 30, 0.05, se2(0.1, -0.2, 0.3)),
+        room(36, 28, 0.05, se2(0.2, 0.1, -0.4)),
+    ];
+    let places = [Se2::identity(), se2(0.7, -0.4, 1.9)];
+    let options = ComposeOptions::default();
+    let mut compositor = Compositor::new(options, 64).unwrap();
+    let mut check = |maps: &[OccupancyGrid], revision: u64| {
+        let items: Vec<ComposeItem<'_>> = (0..2)
+            .map(|k| ComposeItem {
+                id: k as u64,
+                revision,
+                input: input(&maps[k], places[k]),
+            })
+            .collect();
+        let plain: Vec<ComposeInput<'_>> = items.iter().map(|i| i.input).collect();
+        let fresh = compose(&plain, &options).unwrap();
+        let again = compositor.update(&items).unwrap();
+        assert_eq!(again.geometry(), fresh.geometry(), "revision {revision}");
+        assert_eq!(again.cells(), fresh.cells(), "revision {revision}");
+        compositor.patched()
+    };
+    assert_eq!(check(&maps, 0), 0);
+    // Both maps grow by a few cells to the lower left (their origins move by whole cells,
+    // the reference's lattice with it) and see a new wall in a corner.
+    for map in &mut maps {
+        *map = extended(map, [3, 2, 1, 0]);
+        for c in 0..6 {
+            map.set(c, 1, OCCUPIED);
+        }
+    }
+    assert_eq!(check(&maps, 1), 2, "both maps patched in place");
+    // Cells known before and unknown now are taken out too.
+    for c in 10..20 {
+        maps[1].set(c, 10, UNKNOWN);
+    }
+    assert_eq!(check(&maps, 2), 4);
+}
