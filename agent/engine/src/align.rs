@@ -438,6 +438,15 @@ impl<'a> Refiner<'a> {
         self.refine_within(c, self.window, self.angle_steps)
     }
 
+    /// Like `refine_and_verify` for a placement that passed verification last round: the maps
+    /// have moved since only by their robots' drift (millimetres to centimetres, a fraction of
+    /// a degree), so a window of two fine cells and two fine angle steps each way, then the
+    /// sub-cell climb, which may go further. A fifth of the window's work, and if it no longer
+    /// verifies the search runs as for a new pair.
+    fn reverify(&self, c: &Se2) -> (Se2, Agreement, f64) {
+        self.refine_within(c, 2, self.angle_steps.min(2))
+    }
+
     /// Like `refine_and_verify` for a candidate already at the right angle and within a cell
     /// or two across (the winner slid along its weak direction): a much smaller window.
     fn touch_up_and_verify(&self, c: &Se2) -> (Se2, Agreement, f64) {
@@ -560,7 +569,7 @@ fn align_directed(
 
     // Re-verify last round's estimate: if it still holds, there is nothing to search for.
     if let Some(PairPrior::Previous(p) | PairPrior::Implied(p)) = prior {
-        let (t, agr, _) = refiner.refine_and_verify(&cells_from_map(&a.grid, &b.grid, p, res));
+        let (t, agr, _) = refiner.reverify(&cells_from_map(&a.grid, &b.grid, p, res));
         let verdict = absolute_verdict(&agr, res, options);
         let apart = agr.overlap_share() < options.min_overlap_share;
         if verdict.is_ok() || apart {
