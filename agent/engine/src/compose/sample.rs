@@ -1,15 +1,18 @@
 //! The sampling walk of composition: which output cell reads which input cell.
 //!
 //! Each output cell centre is mapped into the input grid and read by nearest neighbour. Input
-//! cell coordinates are affine in the output `(col, row)`, so rows are walked incrementally in
-//! fixed point, and only over the part of each row that falls inside a rectangle of input
-//! cells (the input's known bounds, or a part of them that changed).
+//! cell coordinates are affine in the output `(col, row)`, and only the part of each row that
+//! falls inside a rectangle of input cells (the input's known bounds, or a part of them that
+//! changed) is walked.
 //!
 //! Which input cell an output cell reads depends only on the two geometries and the transform,
-//! never on the rectangle: the fixed-point walk restarts at columns that are multiples of
-//! [`BLOCK`], wherever the rectangle's span begins. So sampling a grid's rectangles one by one
-//! visits each output cell exactly as sampling the whole grid would, which is what lets a
-//! compositor redo only the part of a map that changed.
+//! never on the rectangle: each cell's position is computed from its row and column by the
+//! same float operations, not stepped from wherever the rectangle's span begins (a fixed-point
+//! walk drifts by up to 1e-4 cell, so a cell that close to an input boundary could fall to
+//! either side depending on where the walk started). So sampling a grid's rectangles one by
+//! one visits each output cell exactly as sampling the whole grid does, which is what lets a
+//! compositor redo only the part of a map that changed; and two output grids on one lattice
+//! read the same input cell for the same output cell up to rounding of 1e-12 cell.
 
 use super::ComposeInput;
 use crate::grid::{CellRect, GridGeometry};
@@ -51,17 +54,6 @@ pub(super) fn sample(
     let (w_out, h_out) = (f64::from(out.width()), f64::from(out.height()));
     let rows = clamp_range(row_lo.floor() - 1.0, row_hi.ceil() + 1.0, h_out);
     let (src, src_w) = (input.grid.cells(), g.width() as usize);
-    let one = f64::from(1u32 << FRAC_BITS);
-    let (dx, dy) = (
-        (d_col.x * one).round() as i64,
-        (d_col.y * one).round() as i64,
-    );
-    let kw = u64::from(known.width) << FRAC_BITS;
-    let kh = u64::from(known.height) << FRAC_BITS;
-    let (k_x0, k_y0) = (
-        i64::from(known.col) << FRAC_BITS,
-        i64::from(known.row) << FRAC_BITS,
-    );
     // Walk the output in bands of rows and, within a band, in blocks of columns, so that the
     // input cells one block reads stay in cache (a rotated row alone touches a new input row
     // every few cells).
@@ -79,28 +71,18 @@ pub(super) fn sample(
             .collect();
         let lo = spans.iter().map(|s| s.start).min().unwrap_or(0);
         let hi = spans.iter().map(|s| s.end).max().unwrap_or(0);
-        // Blocks on multiples of BLOCK, wherever the span starts (see the module docs).
-        for block_start in (lo / BLOCK * BLOCK..hi).step_by(BLOCK) {
+        for block_start in (lo..hi).step_by(BLOCK) {
             let block_end = (block_start + BLOCK).min(hi);
             for (r, cols) in band.clone().zip(&spans) {
-                let cols = cols.start.max(block_start)..cols.end.min(block_end);
-                if cols.is_empty() {
-                    continue;
-                }
-                // Fixed point from each block's exact start: integer steps, one unsigned
-                // compare per axis (negative wraps high), no float-to-int conversions.
-                let p = start + d_row * r as f64 + d_col * block_start as f64;
-                let skip = (cols.start - block_start) as i64;
-                let mut ux = (p.x * one).floor() as i64 + dx * skip - k_x0;
-                let mut uy = (p.y * one).floor() as i64 + dy * skip - k_y0;
-                for c in cols {
-                    if (ux as u64) < kw && (uy as u64) < kh {
-                        let row = (uy >> FRAC_BITS) as usize + known.row as usize;
-                        let col = (ux >> FRAC_BITS) as usize + known.col as usize;
-                        visit(r, c, src[row * src_w + col]);
+                // Each cell's input position from its row and column alone: the same float
+                // operations whatever the rectangle (see the module docs).
+                let a = start + d_row * r as f64;
+                for c in cols.start.max(block_start)..cols.end.min(block_end) {
+                    let (x, y) = (a.x + d_col.x * c as f64, a.y + d_col.y * c as f64);
+                    // Inside, both are non-negative, so the casts are floors.
+                    if x >= k_c0 && y >= k_r0 && x < k_c1 && y < k_r1 {
+                        visit(r, c, src[y as usize * src_w + x as usize]);
                     }
-                    ux += dx;
-                    uy += dy;
                 }
             }
         }
@@ -110,9 +92,6 @@ pub(super) fn sample(
 /// Output rows and columns per block of the sampling walk (see [`sample`]).
 const BLOCK: usize = 64;
 
-/// Fractional bits of the fixed-point input coordinates: steps are exact to 1e-6 cell, and
-/// since each block restarts from floating point, drift stays below 1e-4 cell.
-const FRAC_BITS: u32 = 20;
 
 /// The `t` interval where `a + t·d` lies in `[lo, hi)` (all of it, or none, when `d` is ~0).
 fn span(a: f64, d: f64, lo: f64, hi: f64) -> (f64, f64) {
