@@ -429,8 +429,37 @@ impl Compositor {
                 && r1 as i64 <= c.row0 + h
         });
         if !fits {
-            self.layers.clear();
-            self.canvas = Some(self.canvas_for(res, merged_from_lattice, (c0, r0, c1, r1))?);
+            // Grown around the old canvas where the limit allows, keeping every layer: maps
+            // that grow past the slack, as exploring robots' do, cost a copy, not a resample.
+            let slack = f64::from(self.slack_cells);
+            let max_cells = self.options.max_cells as f64;
+            let layers = &mut self.layers;
+            let grown = self.canvas.take().and_then(|old| {
+                let (w, h) = (
+                    f64::from(old.geometry.width()),
+                    f64::from(old.geometry.height()),
+                );
+                let (oc0, or0) = (old.col0 as f64, old.row0 as f64);
+                let rect = (
+                    (c0 - slack).min(oc0),
+                    (r0 - slack).min(or0),
+                    (c1 + slack).max(oc0 + w),
+                    (r1 + slack).max(or0 + h),
+                );
+                if (rect.2 - rect.0) * (rect.3 - rect.1) > max_cells {
+                    return None;
+                }
+                let mut new = Canvas::blank(res, merged_from_lattice, rect).ok()?;
+                new.take_over(&old, layers);
+                Some(new)
+            });
+            self.canvas = match grown {
+                Some(canvas) => Some(canvas),
+                None => {
+                    self.layers.clear();
+                    Some(self.canvas_for(res, merged_from_lattice, (c0, r0, c1, r1))?)
+                }
+            };
         }
         let Some(canvas) = self.canvas.as_mut() else {
             return Err(ComposeError::NoInputs);
@@ -487,25 +516,11 @@ impl Compositor {
         if !within(slack) {
             slack = 0.0;
         }
-        let (c0, r0, c1, r1) = (c0 - slack, r0 - slack, c1 + slack, r1 + slack);
-        let (width, height) = ((c1 - c0) as u32, (r1 - r0) as u32);
-        let geometry = GridGeometry::new(
-            width,
-            height,
-            res,
-            merged_from_lattice * Se2::translation(c0 * res, r0 * res),
-        )?;
-        let len = geometry.len();
-        Ok(Canvas {
+        Canvas::blank(
             res,
             merged_from_lattice,
-            col0: c0 as i64,
-            row0: r0 as i64,
-            geometry,
-            sums: vec![0; len],
-            counts: vec![0; len],
-            cells: vec![UNKNOWN; len],
-        })
+            (c0 - slack, r0 - slack, c1 + slack, r1 + slack),
+        )
     }
 }
 
@@ -568,6 +583,54 @@ fn check_size(width_cells: f64, height_cells: f64, max_cells: u64) -> Result<(),
 }
 
 impl Canvas {
+    /// An empty canvas over lattice cells `c0..c1 × r0..r1` (whole numbers).
+    fn blank(
+        res: f64,
+        merged_from_lattice: Se2,
+        (c0, r0, c1, r1): (f64, f64, f64, f64),
+    ) -> Result<Canvas, ComposeError> {
+        let (width, height) = ((c1 - c0) as u32, (r1 - r0) as u32);
+        let geometry = GridGeometry::new(
+            width,
+            height,
+            res,
+            merged_from_lattice * Se2::translation(c0 * res, r0 * res),
+        )?;
+        let len = geometry.len();
+        Ok(Canvas {
+            res,
+            merged_from_lattice,
+            col0: c0 as i64,
+            row0: r0 as i64,
+            geometry,
+            sums: vec![0; len],
+            counts: vec![0; len],
+            cells: vec![UNKNOWN; len],
+        })
+    }
+
+    /// Copies `old` (on the same lattice, inside this canvas) in, and moves the layers'
+    /// areas to this canvas's cells.
+    fn take_over(&mut self, old: &Canvas, layers: &mut BTreeMap<u64, Layer>) {
+        // Both are non-negative: this canvas contains the old one.
+        let dc = usize::try_from(old.col0 - self.col0).unwrap_or(0);
+        let dr = usize::try_from(old.row0 - self.row0).unwrap_or(0);
+        let (ow, w) = (
+            old.geometry.width() as usize,
+            self.geometry.width() as usize,
+        );
+        for r in 0..old.geometry.height() as usize {
+            let (from, to) = (r * ow, (r + dr) * w + dc);
+            self.sums[to..to + ow].copy_from_slice(&old.sums[from..from + ow]);
+            self.counts[to..to + ow].copy_from_slice(&old.counts[from..from + ow]);
+            self.cells[to..to + ow].copy_from_slice(&old.cells[from..from + ow]);
+        }
+        for layer in layers.values_mut() {
+            let a = &mut layer.area;
+            (a.c0, a.c1, a.r0, a.r1) = (a.c0 + dc, a.c1 + dc, a.r0 + dr, a.r1 + dr);
+        }
+    }
+
     fn add(&mut self, i: usize, v: i8, table: &LogOdds) {
         if let (Some(sum), Some(count)) = (self.sums.get_mut(i), self.counts.get_mut(i)) {
             *sum += table.of(v);

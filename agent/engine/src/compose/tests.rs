@@ -539,4 +539,10 @@ fn a_grown_map_at_the_same_place_is_patched_not_resampled() {
         maps[1].set(c, 10, UNKNOWN);
     }
     assert_eq!(check(&maps, 2), 4);
+    // Growing past the canvas's slack (64 cells) widens the canvas and keeps the layers.
+    for map in &mut maps {
+        *map = extended(map, [70, 0, 0, 80]);
+        map.set(1, 1, OCCUPIED);
+    }
+    assert_eq!(check(&maps, 3), 6, "both maps patched on a wider canvas");
 }
