@@ -194,6 +194,32 @@ fn three_agents_merge_each_other_and_agree_with_the_truth() {
 }
 
 #[test]
+fn when_one_map_grows_the_pairs_of_the_others_are_settled_not_reverified() {
+    let mut swarm = Swarm::new(Faults::default());
+    swarm.join(0, 100, map_of_robot(0));
+    swarm.join(1, 101, map_of_robot(1));
+    swarm.join(2, 102, partial(&map_of_robot(2), 0.75));
+    swarm.run_until(Duration::from_secs(30), "all merged", |s| {
+        s.merged_all(0, &[1, 2])
+    });
+    swarm.run_for(Duration::from_secs(1));
+    let before = swarm.agents[0].node.stats().estimates;
+    // Robot 2 maps the rest of its part: a fifth more known cells starts an estimate in
+    // which only the pairs with map 2 need work; maps 0 and 1 did not change.
+    swarm.agents[2].node.set_local_grid(map_of_robot(2));
+    swarm.run_until(
+        Duration::from_secs(10),
+        "an estimate after the growth",
+        |s| s.agents[0].node.stats().estimates > before,
+    );
+    let stats = swarm.agents[0].node.stats();
+    assert_eq!(stats.last_pairs.0, 3, "{stats:?}");
+    assert_eq!(stats.last_settled_pairs, 1, "{stats:?}");
+    swarm.assert_correct(0, 1);
+    swarm.assert_correct(0, 2);
+}
+
+#[test]
 fn an_estimate_that_never_comes_back_does_not_stop_merging() {
     let mut swarm = Swarm::new(Faults::default());
     for i in 0..2 {

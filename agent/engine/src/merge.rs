@@ -149,6 +149,12 @@ pub struct Priors<'a> {
     /// not searched again (a prior for them is still re-verified). The caller decides when a
     /// map has grown enough to be worth another search.
     pub skip_search: &'a [(usize, usize)],
+    /// Pairs `(i, j)`, `i < j`, that this caller verified in an earlier round on nearly the
+    /// same maps (the caller decides how near, and how long that holds): their accepted
+    /// alignment is taken as it stands, neither searched nor re-verified. Re-verifying every
+    /// pair of placed maps at every round is most of a swarm's merging work, and a pair whose
+    /// maps hardly grew would be re-verified to the same place.
+    pub settled: &'a [PairReport],
 }
 
 /// Aligns every pair and solves for every map's pose in map 0's frame, from `priors`.
@@ -162,6 +168,7 @@ pub fn estimate(
         previous,
         pair_hints,
         skip_search,
+        settled,
     } = *priors;
     let n = maps.len();
     if n == 0 {
@@ -196,6 +203,12 @@ pub fn estimate(
         .flat_map(|i| (i + 1..n).map(move |j| (i, j)))
         .collect();
     let align_with = |i: usize, j: usize, prior: Option<PairPrior>, threads: usize| {
+        let settled = settled
+            .iter()
+            .find(|r| (r.i, r.j) == (i, j) && r.alignment.accepted());
+        if let Some(report) = settled {
+            return Ok(report.clone());
+        }
         let mut align_options = options.align;
         align_options.search.threads = threads;
         align::align_pair(maps[i], maps[j], prior.as_ref(), &align_options)

@@ -2,11 +2,11 @@
 //! can run on any thread, and composition of the merged map from the current placements.
 
 use super::peers::MapKey;
-use engine::align::{AlignOptions, PreparedMap};
+use engine::align::{AlignOptions, PairAlignment, PreparedMap};
 use engine::features::FeatureSet;
 use engine::geometry::Se2;
 use engine::grid::OccupancyGrid;
-use engine::merge::{self, Estimate, MergeError, MergeOptions, PairHint, Priors};
+use engine::merge::{self, Estimate, MergeError, MergeOptions, PairHint, PairReport, Priors};
 use nalgebra::Vector3;
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
@@ -89,6 +89,7 @@ pub struct EstimateJob {
     previous: Vec<Option<Se2>>,
     hints: Vec<PairHint>,
     skip: Vec<(usize, usize)>,
+    settled: Vec<PairReport>,
     options: MergeOptions,
     pool: Option<PreparationPool>,
 }
@@ -128,19 +129,26 @@ pub struct EstimateOutcome {
     pub failed_pairs: Vec<(MapKey, MapKey)>,
     /// Pairs that aligned.
     pub aligned_pairs: Vec<(MapKey, MapKey)>,
+    /// Pairs aligned and accepted by this estimate (not taken as settled), as (the first
+    /// map, the second, the alignment of the second in the first's frame).
+    pub verified: Vec<(MapKey, MapKey, PairAlignment)>,
+    /// Pairs taken as settled, without any alignment work.
+    pub settled_pairs: usize,
     /// Wall time it took.
     pub elapsed: Duration,
 }
 
 impl EstimateJob {
     /// A job over `inputs` (own map first), reusing `cache` where revisions match; the pairs
-    /// of input indices in `skip` are not searched without a prior.
+    /// of input indices in `skip` are not searched without a prior, and those in `settled`
+    /// (input indices too, `i < j`) are taken as they stand.
     pub fn new(
         inputs: Vec<MergeInput>,
         cache: &BTreeMap<MapKey, Prepared>,
         previous_of: impl Fn(&MapKey) -> Option<Se2>,
         hints: Vec<PairHint>,
         skip: Vec<(usize, usize)>,
+        settled: Vec<PairReport>,
         options: MergeOptions,
     ) -> Self {
         let res = inputs
@@ -167,6 +175,7 @@ impl EstimateJob {
             previous,
             hints,
             skip,
+            settled,
             options,
             pool: None,
         }
@@ -239,6 +248,7 @@ impl EstimateJob {
             .collect();
         let (mut pairs, mut reverified_pairs) = (0, 0);
         let (mut failed_pairs, mut aligned_pairs) = (Vec::new(), Vec::new());
+        let (mut verified, mut settled_pairs) = (Vec::new(), 0);
         let placed = if slots.first() != Some(&0) {
             Err("this agent's own map could not be prepared".to_owned())
         } else {
@@ -270,10 +280,24 @@ impl EstimateJob {
                     Some((a.min(b), a.max(b)))
                 })
                 .collect();
+            // Settled pairs keep their orientation: both maps must keep their order.
+            let settled: Vec<PairReport> = self
+                .settled
+                .iter()
+                .filter_map(|r| {
+                    let (i, j) = (index_of(r.i)?, index_of(r.j)?);
+                    (i < j).then(|| PairReport {
+                        i,
+                        j,
+                        alignment: r.alignment.clone(),
+                    })
+                })
+                .collect();
             let priors = Priors {
                 previous: &previous,
                 pair_hints: &hints,
                 skip_search: &skip,
+                settled: &settled,
                 ..Priors::default()
             };
             let key_of = |k: usize| {
@@ -288,6 +312,11 @@ impl EstimateJob {
                     for p in &estimate.pairs {
                         if let (Some(a), Some(b)) = (key_of(p.i), key_of(p.j)) {
                             if p.alignment.accepted() {
+                                if settled.iter().any(|s| (s.i, s.j) == (p.i, p.j)) {
+                                    settled_pairs += 1;
+                                } else {
+                                    verified.push((a.clone(), b.clone(), p.alignment.clone()));
+                                }
                                 aligned_pairs.push((a, b));
                             } else {
                                 failed_pairs.push((a, b));
@@ -299,7 +328,11 @@ impl EstimateJob {
                         .iter()
                         .filter(|p| {
                             let a = &p.alignment;
-                            a.matches == 0 && a.candidates == 1 && a.a_map_from_b_map.is_some()
+                            let settled = settled.iter().any(|s| (s.i, s.j) == (p.i, p.j));
+                            !settled
+                                && a.matches == 0
+                                && a.candidates == 1
+                                && a.a_map_from_b_map.is_some()
                         })
                         .count();
                     placements(&estimate, &slots, &keys)
@@ -318,6 +351,8 @@ impl EstimateJob {
             reverified_pairs,
             failed_pairs,
             aligned_pairs,
+            verified,
+            settled_pairs,
             elapsed: clock.elapsed(),
         }
     }
@@ -402,6 +437,7 @@ mod tests {
             vec![input],
             &BTreeMap::new(),
             |_| None,
+            Vec::new(),
             Vec::new(),
             Vec::new(),
             MergeOptions::default(),

@@ -14,11 +14,12 @@ pub mod peers;
 
 use crate::convert;
 use crate::mesh::MeshEvent;
+use engine::align::PairAlignment;
 use engine::compose::{ComposeInput, ComposeItem, Compositor};
 use engine::features::FeatureSet;
 use engine::geometry::{Se2, xytheta};
 use engine::grid::OccupancyGrid;
-use engine::merge::{MergeOptions, PairHint};
+use engine::merge::{MergeOptions, PairHint, PairReport};
 use merger::{EstimateJob, EstimateOutcome, MergeInput, Placed, PreparationPool, Prepared};
 use nalgebra::Point2;
 use peers::{GridOutcome, MapKey, PeerGoal, PeerPose, PeerTable};
@@ -132,6 +133,9 @@ pub struct NodeStats {
     pub last_estimate: Duration,
     /// Pairs in the last estimate, and how many of them were re-verified rather than searched.
     pub last_pairs: (usize, usize),
+    /// Pairs of the last estimate taken as settled: verified lately on nearly the same maps,
+    /// neither searched nor re-verified.
+    pub last_settled_pairs: usize,
     /// Compositions of the merged map.
     pub compositions: u64,
     /// Duration of the last composition.
@@ -221,9 +225,27 @@ struct MergeState {
     started_known: BTreeMap<MapKey, usize>,
     /// Pairs whose last try failed: (known cells of both maps, when); see [`search_again`].
     failed: BTreeMap<(MapKey, MapKey), (usize, usize, Duration)>,
+    /// Pairs this node's last estimates verified, in the order they were aligned in; see
+    /// [`Verified`].
+    verified: BTreeMap<(MapKey, MapKey), Verified>,
     /// Preparations shared with the other nodes of this process, if any.
     pool: Option<PreparationPool>,
 }
+
+/// A pair this node verified: the known cells of both maps then, when, and the alignment.
+/// Until either map grows by [`SETTLED_GROWTH`] or [`SETTLED_FOR`] has passed, the pair is
+/// taken as settled: re-verifying it would put it where it is, at the cost of most of an
+/// estimate (with N maps there are N(N-1)/2 pairs to re-verify, at every agent).
+struct Verified {
+    known: (usize, usize),
+    at: Duration,
+    alignment: PairAlignment,
+}
+
+/// A verified pair stays settled until one of its maps has this factor of known cells...
+const SETTLED_GROWTH: f64 = 1.1;
+/// ...or for this long.
+const SETTLED_FOR: Duration = ESTIMATE_REFRESH;
 
 /// An input that grew by this factor of known cells since the last estimate is worth a new
 /// one...
@@ -834,6 +856,7 @@ impl Node {
         self.merge.hints_seen = self.merge.hints_version;
         let hints = self.hints(&inputs);
         let skip = self.skipped_pairs(&inputs, now);
+        let settled = self.settled_pairs(&inputs, now);
         let placed = &self.merge.placed;
         Some(
             EstimateJob::new(
@@ -842,6 +865,7 @@ impl Node {
                 |k| placed.get(k).map(|p| p.my_from_map),
                 hints,
                 skip,
+                settled,
                 self.config.merge,
             )
             .sharing(self.merge.pool.clone()),
@@ -852,6 +876,48 @@ impl Node {
     /// (a simulated swarm): see [`PreparationPool`]. Results are the same either way.
     pub fn share_preparations(&mut self, pool: PreparationPool) {
         self.merge.pool = Some(pool);
+    }
+
+    /// Pairs of inputs (by index, `i < j`) verified lately on nearly the same maps; see
+    /// [`Verified`].
+    fn settled_pairs(&self, inputs: &[MergeInput], now: Now) -> Vec<PairReport> {
+        let hints = self.hints(inputs);
+        // What the peers that own both maps of a pair last verified for it, if anything.
+        let hinted = |i: usize, j: usize| {
+            hints.iter().find_map(|h| match (h.i, h.j) {
+                (a, b) if (a, b) == (i, j) => Some(h.i_from_j),
+                (a, b) if (a, b) == (j, i) => Some(h.i_from_j.inverse()),
+                _ => None,
+            })
+        };
+        let mut settled = Vec::new();
+        for (i, a) in inputs.iter().enumerate() {
+            for (j, b) in inputs.iter().enumerate().skip(i + 1) {
+                let Some(v) = self.merge.verified.get(&(a.key.clone(), b.key.clone())) else {
+                    continue;
+                };
+                let small = |now: usize, then: usize| (now as f64) < then as f64 * SETTLED_GROWTH;
+                let grew = !(small(a.known_cells, v.known.0) && small(b.known_cells, v.known.1));
+                // Two peers' maps: their owners re-verify the pair as the maps grow, and while
+                // they find it where this node did, so would this node.
+                let confirmed = i > 0
+                    && hinted(i, j)
+                        .zip(v.alignment.a_map_from_b_map)
+                        .is_some_and(|(h, t)| {
+                            let (dx, dy, dt) = xytheta(&(t.inverse() * h));
+                            dx.hypot(dy) < LINK_NEWS_M
+                                && engine::geometry::wrap_angle(dt).abs() < LINK_NEWS_RAD
+                        });
+                if (!grew || confirmed) && now.mono.saturating_sub(v.at) < SETTLED_FOR {
+                    settled.push(PairReport {
+                        i,
+                        j,
+                        alignment: v.alignment.clone(),
+                    });
+                }
+            }
+        }
+        settled
     }
 
     /// Known cells of a map's revision (counted once per revision).
@@ -940,9 +1006,24 @@ impl Node {
             self.merge.failed.remove(&(a.clone(), b.clone()));
             self.merge.failed.remove(&(b.clone(), a.clone()));
         }
+        for (a, b) in &outcome.failed_pairs {
+            self.merge.verified.remove(&(a.clone(), b.clone()));
+            self.merge.verified.remove(&(b.clone(), a.clone()));
+        }
+        for (a, b, alignment) in outcome.verified {
+            let known = |k: &MapKey| self.merge.started_known.get(k).copied().unwrap_or(0);
+            let entry = Verified {
+                known: (known(&a), known(&b)),
+                at: started,
+                alignment,
+            };
+            self.merge.verified.remove(&(b.clone(), a.clone()));
+            self.merge.verified.insert((a, b), entry);
+        }
         self.stats.estimates += 1;
         self.stats.last_estimate = outcome.elapsed;
         self.stats.last_pairs = (outcome.pairs, outcome.reverified_pairs);
+        self.stats.last_settled_pairs = outcome.settled_pairs;
         for (k, p) in outcome.prepared {
             if k == self.me && self.local.revision == p.revision {
                 self.local.features = Some((p.revision, Arc::new(p.map.features().clone())));
@@ -953,6 +1034,9 @@ impl Node {
         self.merge.cache.retain(|k, _| present.contains(k));
         self.merge
             .failed
+            .retain(|(a, b), _| present.contains(a) && present.contains(b));
+        self.merge
+            .verified
             .retain(|(a, b), _| present.contains(a) && present.contains(b));
         self.merge.estimated = outcome.inputs;
         match outcome.placed {
@@ -983,6 +1067,7 @@ impl Node {
             ms = merger::ms(self.stats.last_estimate),
             pairs = self.stats.last_pairs.0,
             reverified = self.stats.last_pairs.1,
+            settled = self.stats.last_settled_pairs,
             placed = self.merge.placed.len(),
             "estimate done"
         );

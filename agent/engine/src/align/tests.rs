@@ -342,3 +342,60 @@ fn maps_of_a_few_square_metres_are_not_merged() {
     assert!(r.accepted(), "{r:?}");
     check_placed(&r.a_map_from_b_map.unwrap(), &wb, &b);
 }
+
+#[test]
+fn an_estimate_takes_settled_pairs_as_they_stand_and_aligns_the_rest() {
+    use crate::merge::{MergeOptions, PairReport, Priors, estimate};
+    let world = floor(600, 420, 13);
+    let opts = MergeOptions::default();
+    let truths = [
+        se2(0.0, 0.0, 0.0),
+        se2(-2.0, 4.0, 0.9),
+        se2(1.5, -0.5, -2.0),
+    ];
+    let rects = [
+        rect(0, 0, 400, 320),
+        rect(150, 80, 420, 320),
+        rect(100, 40, 400, 330),
+    ];
+    let maps: Vec<PreparedMap> = truths
+        .iter()
+        .zip(rects)
+        .enumerate()
+        .map(|(k, (t, r))| PreparedMap::new(piece(&world, r, t, k as u64), &opts.align).unwrap())
+        .collect();
+    let refs: Vec<&PreparedMap> = maps.iter().collect();
+    let first = estimate(&refs, &Priors::default(), &opts).unwrap();
+    assert_eq!(first.pairs.len(), 3, "{:?}", first.pairs);
+    assert!(first.pairs.iter().all(|p| p.alignment.accepted()));
+    // Pair (1, 2) settled, with a transform a little off: it must come back as given, not
+    // re-verified onto the walls, while (0, 1) and (0, 2) are aligned again.
+    let mut settled = first
+        .pairs
+        .iter()
+        .find(|p| (p.i, p.j) == (1, 2))
+        .unwrap()
+        .clone();
+    let nudged = settled.alignment.a_map_from_b_map.unwrap() * se2(0.03, 0.0, 0.0);
+    settled.alignment.a_map_from_b_map = Some(nudged);
+    let reports = [settled.clone()];
+    let previous: Vec<Option<Se2>> = first.placements.iter().map(|p| p.map0_from_map).collect();
+    let priors = Priors {
+        previous: &previous,
+        settled: &reports,
+        ..Priors::default()
+    };
+    let second = estimate(&refs, &priors, &opts).unwrap();
+    let pair = |e: &crate::merge::Estimate, i, j| -> PairReport {
+        e.pairs
+            .iter()
+            .find(|p| (p.i, p.j) == (i, j))
+            .unwrap()
+            .clone()
+    };
+    assert_eq!(pair(&second, 1, 2), settled);
+    for j in [1, 2] {
+        let again = pair(&second, 0, j).alignment.a_map_from_b_map.unwrap();
+        check_placed(&again, &truths[j], maps[j].grid());
+    }
+}

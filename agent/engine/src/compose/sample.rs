@@ -92,7 +92,6 @@ pub(super) fn sample(
 /// Output rows and columns per block of the sampling walk (see [`sample`]).
 const BLOCK: usize = 64;
 
-
 /// The `t` interval where `a + t·d` lies in `[lo, hi)` (all of it, or none, when `d` is ~0).
 fn span(a: f64, d: f64, lo: f64, hi: f64) -> (f64, f64) {
     if d.abs() < 1e-12 {
