@@ -209,12 +209,22 @@ impl OccupancyGrid {
                 actual: cells.len(),
             });
         }
-        if let Some((index, &value)) = cells
-            .iter()
-            .enumerate()
-            .find(|(_, v)| !(UNKNOWN..=OCCUPIED).contains(*v))
-        {
-            return Err(GridError::BadCell { index, value });
+        // Every grid built passes here (each composition of the merged map, each robot map
+        // exported), so the usual case is a branch-free pass over chunks, which the compiler
+        // vectorises: `v + 1` as a byte is at most 101 exactly for -1..=100.
+        let valid = |chunk: &[i8]| {
+            chunk
+                .iter()
+                .fold(true, |ok, &v| ok & ((v as u8).wrapping_add(1) <= 101))
+        };
+        if !cells.chunks(4096).all(valid) {
+            if let Some((index, &value)) = cells
+                .iter()
+                .enumerate()
+                .find(|(_, v)| !(UNKNOWN..=OCCUPIED).contains(*v))
+            {
+                return Err(GridError::BadCell { index, value });
+            }
         }
         Ok(Self { geometry, cells })
     }
@@ -662,6 +672,34 @@ mod tests {
     }
 
     proptest! {
+        #[test]
+        fn cells_are_accepted_exactly_when_all_are_unknown_or_0_to_100(
+            cells in prop::collection::vec(UNKNOWN..=OCCUPIED, 1..9000),
+            bad in prop::option::of((
+                any::<prop::sample::Index>(),
+                prop::sample::select(vec![-128i8, -3, -2, 101, 102, 127]),
+            )),
+        ) {
+            // Valid cells, and maybe one bad value just outside the range or at an extreme.
+            let mut cells = cells;
+            let first_bad = bad.map(|(at, v)| {
+                let k = at.index(cells.len());
+                cells[k] = v;
+                k
+            });
+            let g = GridGeometry::new(cells.len() as u32, 1, 0.05, Se2::identity()).unwrap();
+            match (OccupancyGrid::new(g, cells.clone()), first_bad) {
+                (Ok(grid), None) => prop_assert_eq!(grid.cells(), &cells[..]),
+                (Err(GridError::BadCell { index, value }), Some(k)) => {
+                    prop_assert_eq!(index, k);
+                    prop_assert_eq!(value, cells[k]);
+                }
+                (got, want) => {
+                    prop_assert!(false, "{:?} for the bad cell at {:?}", got.map(|_| ()), want)
+                }
+            }
+        }
+
         #[test]
         fn resample_identity_is_exact(w in 1u32..20, h in 1u32..20, seed in any::<u64>(),
                                       x in -10.0..10.0f64, y in -10.0..10.0f64, th in -3.0..3.0f64) {
