@@ -376,26 +376,16 @@ fn scan_matching_keeps_drift_bounded_in_an_office() {
     ));
 }
 
-/// RMS position and heading errors (metres, degrees) along a drive mapped with `options`.
-fn rms_errors(d: &Drive, options: MapperOptions) -> (f64, f64) {
-    let (errors, _) = errors_along(d, options);
-    let n = errors.len().max(1) as f64;
-    let rms = |f: fn(&Se2) -> f64| (errors.iter().map(|e| f(e).powi(2)).sum::<f64>() / n).sqrt();
-    (
-        rms(|e| e.translation.vector.norm()),
-        rms(|e| e.rotation.angle().to_degrees()),
-    )
-}
-
 #[test]
 fn surface_weights_keep_the_pose_closer_than_flat_walls() {
     // X4 range noise and typical odometry: the range noise makes walls bands of cells, and
-    // a field with equal peaks lets each match slide across them.
+    // a field with equal peaks lets each match slide across them. Measured where scans were
+    // inserted, the poses the map is built from (between them the pose is odometry's).
     let d = drive(3, OdometryNoise::typical(), 90.0);
-    let weighted = rms_errors(&d, MapperOptions::default());
+    let weighted = inserted_rms_errors(&d, MapperOptions::default());
     let mut flat = MapperOptions::default();
     flat.matching.surface_radius_cells = 0;
-    let flat = rms_errors(&d, flat);
+    let flat = inserted_rms_errors(&d, flat);
     assert!(
         weighted.0 < 0.03 && weighted.1 < 0.2,
         "surface weights: {weighted:?} (flat walls {flat:?})"
@@ -409,15 +399,16 @@ fn surface_weights_keep_the_pose_closer_than_flat_walls() {
 #[test]
 fn with_an_exact_lidar_matching_removes_odometry_drift_to_millimetres() {
     // What is left of the drift in the test above comes from the lidar's range noise, not
-    // from the matcher: with exact ranges, typical odometry is corrected almost entirely.
+    // from the matcher: with exact ranges, typical odometry is corrected almost entirely
+    // (at the inserted scans, as above).
     let d = drive_with(
         3,
         OdometryNoise::typical(),
         LidarSpec::ydlidar_x4().noise_free(),
         90.0,
     );
-    let matched = rms_errors(&d, MapperOptions::default());
-    let odometry = rms_errors(
+    let matched = inserted_rms_errors(&d, MapperOptions::default());
+    let odometry = inserted_rms_errors(
         &d,
         MapperOptions {
             scan_matching: false,

@@ -461,7 +461,7 @@ proptest! {
     ) {
         // A rotated reference, a peer on its own lattice and a coarser one, all growing and
         // changing in patches, as robots' maps do between revisions.
-        let mut maps = vec![
+        let mut maps = [
             room(30, 24, 0.05, se2(0.1, -0.2, 0.3)),
             room(26, 20, 0.05, se2(0.2, 0.1, -0.4)),
             room(14, 12, 0.1, se2(-0.6, 0.3, 1.1)),
@@ -494,7 +494,7 @@ proptest! {
             revisions[m] += 1;
             // Now and then a peer is placed anew (resampled afresh).
             if moved && m != 0 {
-                places[m] = places[m] * se2(0.01, 0.0, 0.002);
+                places[m] *= se2(0.01, 0.0, 0.002);
             }
         }
     }
