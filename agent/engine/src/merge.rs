@@ -136,6 +136,15 @@ pub struct PairHint {
     pub i_from_j: Se2,
 }
 
+/// `mapi_from_mapj` from the first hint between `i` and `j`, in either order.
+pub fn hinted(hints: &[PairHint], i: usize, j: usize) -> Option<Se2> {
+    hints.iter().find_map(|h| match (h.i, h.j) {
+        (a, b) if (a, b) == (i, j) => Some(h.i_from_j),
+        (a, b) if (a, b) == (j, i) => Some(h.i_from_j.inverse()),
+        _ => None,
+    })
+}
+
 /// What is already believed about the inputs' poses; all of it is checked, none of it trusted.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Priors<'a> {
@@ -189,13 +198,8 @@ pub fn estimate(
                 .zip(pose(poses, j))
                 .map(|(pi, pj)| pi.inverse() * pj)
         };
-        let hinted = pair_hints.iter().find_map(|h| match (h.i, h.j) {
-            (a, b) if (a, b) == (i, j) => Some(h.i_from_j),
-            (a, b) if (a, b) == (j, i) => Some(h.i_from_j.inverse()),
-            _ => None,
-        });
         between(previous)
-            .or(hinted)
+            .or(hinted(pair_hints, i, j))
             .map(PairPrior::Previous)
             .or_else(|| between(known).map(PairPrior::Guess))
     };

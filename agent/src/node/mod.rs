@@ -827,10 +827,7 @@ impl Node {
                 let placed = |k: usize| inputs.get(k).and_then(|i| self.merge.placed.get(&i.key));
                 match (placed(h.i), placed(h.j)) {
                     (Some(a), Some(b)) => {
-                        let mine = a.my_from_map.inverse() * b.my_from_map;
-                        let (dx, dy, dt) = xytheta(&(mine.inverse() * h.i_from_j));
-                        dx.hypot(dy) >= LINK_NEWS_M
-                            || engine::geometry::wrap_angle(dt).abs() >= LINK_NEWS_RAD
+                        !same_link(&(a.my_from_map.inverse() * b.my_from_map), &h.i_from_j)
                     }
                     (Some(_), None) | (None, Some(_)) => true,
                     (None, None) => false,
@@ -856,7 +853,7 @@ impl Node {
         self.merge.hints_seen = self.merge.hints_version;
         let hints = self.hints(&inputs);
         let skip = self.skipped_pairs(&inputs, now);
-        let settled = self.settled_pairs(&inputs, now);
+        let settled = self.settled_pairs(&inputs, &hints, now);
         let placed = &self.merge.placed;
         Some(
             EstimateJob::new(
@@ -880,16 +877,12 @@ impl Node {
 
     /// Pairs of inputs (by index, `i < j`) verified lately on nearly the same maps; see
     /// [`Verified`].
-    fn settled_pairs(&self, inputs: &[MergeInput], now: Now) -> Vec<PairReport> {
-        let hints = self.hints(inputs);
-        // What the peers that own both maps of a pair last verified for it, if anything.
-        let hinted = |i: usize, j: usize| {
-            hints.iter().find_map(|h| match (h.i, h.j) {
-                (a, b) if (a, b) == (i, j) => Some(h.i_from_j),
-                (a, b) if (a, b) == (j, i) => Some(h.i_from_j.inverse()),
-                _ => None,
-            })
-        };
+    fn settled_pairs(
+        &self,
+        inputs: &[MergeInput],
+        hints: &[PairHint],
+        now: Now,
+    ) -> Vec<PairReport> {
         let mut settled = Vec::new();
         for (i, a) in inputs.iter().enumerate() {
             for (j, b) in inputs.iter().enumerate().skip(i + 1) {
@@ -901,13 +894,9 @@ impl Node {
                 // Two peers' maps: their owners re-verify the pair as the maps grow, and while
                 // they find it where this node did, so would this node.
                 let confirmed = i > 0
-                    && hinted(i, j)
+                    && engine::merge::hinted(hints, i, j)
                         .zip(v.alignment.a_map_from_b_map)
-                        .is_some_and(|(h, t)| {
-                            let (dx, dy, dt) = xytheta(&(t.inverse() * h));
-                            dx.hypot(dy) < LINK_NEWS_M
-                                && engine::geometry::wrap_angle(dt).abs() < LINK_NEWS_RAD
-                        });
+                        .is_some_and(|(h, t)| same_link(&t, &h));
                 if (!grew || confirmed) && now.mono.saturating_sub(v.at) < SETTLED_FOR {
                     settled.push(PairReport {
                         i,
@@ -992,8 +981,9 @@ impl Node {
     pub fn finish_estimate(&mut self, outcome: EstimateOutcome) {
         self.merge.in_flight = false;
         let started = self.merge.started_at.unwrap_or_default();
+        let started_known = &self.merge.started_known;
+        let known = |k: &MapKey| started_known.get(k).copied().unwrap_or(0);
         for (a, b) in &outcome.failed_pairs {
-            let known = |k: &MapKey| self.merge.started_known.get(k).copied().unwrap_or(0);
             let entry = (known(a), known(b), started);
             let pair = if a <= b {
                 (a.clone(), b.clone())
@@ -1011,7 +1001,6 @@ impl Node {
             self.merge.verified.remove(&(b.clone(), a.clone()));
         }
         for (a, b, alignment) in outcome.verified {
-            let known = |k: &MapKey| self.merge.started_known.get(k).copied().unwrap_or(0);
             let entry = Verified {
                 known: (known(&a), known(&b)),
                 at: started,
@@ -1266,6 +1255,12 @@ fn same_pose(a: &Se2, b: &Se2) -> bool {
     let (bx, by, bt) = xytheta(b);
     (ax - bx).hypot(ay - by) < SAME_POSE_M
         && engine::geometry::wrap_angle(at - bt).abs() < SAME_POSE_RAD
+}
+
+/// Whether two estimates of one pair's `i_from_j` are the same link (no news).
+fn same_link(a: &Se2, b: &Se2) -> bool {
+    let (dx, dy, dt) = xytheta(&(a.inverse() * b));
+    dx.hypot(dy) < LINK_NEWS_M && engine::geometry::wrap_angle(dt).abs() < LINK_NEWS_RAD
 }
 
 /// Links that moved less than this are no news (a prior within it is re-verified to the same
