@@ -38,8 +38,8 @@ pub struct ComposeItem<'a> {
 /// Input cells per side of the tiles a new revision is compared in.
 const PATCH_TILE: u32 = 32;
 
-/// A rectangle of canvas cells, half-open.
-#[derive(Clone, Copy, Debug, PartialEq)]
+/// A rectangle of canvas cells, half-open (the default is empty).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
 struct Area {
     c0: usize,
     r0: usize,
@@ -52,11 +52,26 @@ impl Area {
         self.c1 - self.c0
     }
 
-    fn contains(&self, other: &Area) -> bool {
-        other.c0 >= self.c0 && other.r0 >= self.r0 && other.c1 <= self.c1 && other.r1 <= self.r1
+    fn is_empty(&self) -> bool {
+        self.c1 <= self.c0 || self.r1 <= self.r0
     }
 
+    fn contains(&self, other: &Area) -> bool {
+        other.is_empty()
+            || (other.c0 >= self.c0
+                && other.r0 >= self.r0
+                && other.c1 <= self.c1
+                && other.r1 <= self.r1)
+    }
+
+    /// The smallest area holding both (an empty one adds nothing).
     fn union(&self, other: &Area) -> Area {
+        if self.is_empty() {
+            return *other;
+        }
+        if other.is_empty() {
+            return *self;
+        }
         Area {
             c0: self.c0.min(other.c0),
             r0: self.r0.min(other.r0),
@@ -94,7 +109,7 @@ impl Layer {
         canvas: &mut Canvas,
         table: &LogOdds,
     ) -> Layer {
-        let area = known.map_or(Area::default_empty(), |k| canvas.reach(&item.input, k));
+        let area = known.map_or(Area::default(), |k| canvas.reach(&item.input, k));
         let mut layer = Layer {
             revision: item.revision,
             geometry: *item.input.grid.geometry(),
@@ -276,27 +291,17 @@ impl Layer {
         self.source.extend_from_slice(item.input.grid.cells());
     }
 
-    /// Widens the area to `area` (which contains it), keeping the values.
+    /// Widens the area to `area` (which contains it, unless it is empty), keeping the values.
     fn grow(&mut self, area: Area) {
         let mut values = vec![UNKNOWN; area.width() * (area.r1 - area.r0)];
         let (old, w) = (self.area, self.area.width());
-        for (k, row) in (old.r0..old.r1).enumerate() {
+        let rows = if old.is_empty() { 0..0 } else { old.r0..old.r1 };
+        for (k, row) in rows.enumerate() {
             let at = (row - area.r0) * area.width() + (old.c0 - area.c0);
             values[at..at + w].copy_from_slice(&self.values[k * w..(k + 1) * w]);
         }
         self.area = area;
         self.values = values;
-    }
-}
-
-impl Area {
-    fn default_empty() -> Area {
-        Area {
-            c0: 0,
-            r0: 0,
-            c1: 0,
-            r1: 0,
-        }
     }
 }
 

@@ -546,3 +546,40 @@ fn a_grown_map_at_the_same_place_is_patched_not_resampled() {
     }
     assert_eq!(check(&maps, 3), 6, "both maps patched on a wider canvas");
 }
+
+#[test]
+fn a_map_that_knew_nothing_is_patched_when_it_learns_something() {
+    let reference = room(30, 24, 0.05, se2(0.1, -0.2, 0.3));
+    let blank = OccupancyGrid::filled(
+        GridGeometry::new(20, 20, 0.05, se2(0.5, 0.3, -0.4)).unwrap(),
+        UNKNOWN,
+    );
+    let mut later = blank.clone();
+    for c in 12..18 {
+        later.set(c, 15, OCCUPIED);
+        later.set(c, 14, FREE);
+    }
+    let place = se2(0.3, -0.2, 0.7);
+    let options = ComposeOptions::default();
+    let mut compositor = Compositor::new(options, 16).unwrap();
+    for (revision, peer) in [(0, &blank), (1, &later)] {
+        let items = [
+            ComposeItem {
+                id: 0,
+                revision: 0,
+                input: input(&reference, Se2::identity()),
+            },
+            ComposeItem {
+                id: 1,
+                revision,
+                input: input(peer, place),
+            },
+        ];
+        let plain: Vec<ComposeInput<'_>> = items.iter().map(|i| i.input).collect();
+        let fresh = compose(&plain, &options).unwrap();
+        let again = compositor.update(&items).unwrap();
+        assert_eq!(again.geometry(), fresh.geometry(), "revision {revision}");
+        assert_eq!(again.cells(), fresh.cells(), "revision {revision}");
+    }
+    assert_eq!(compositor.patched(), 1);
+}
