@@ -45,9 +45,10 @@ pub struct MapperOptions {
     pub matching: MatchOptions,
     /// Match scans against the map (off: trust odometry).
     pub scan_matching: bool,
-    /// Match every scan, not only those due for insertion. Off by default: between
-    /// insertions odometry alone drifts by about a millimetre (see the mapping tests), and
-    /// a match that is not inserted changes nothing in the map.
+    /// Match every scan, not only those due for insertion. Off by default: a match that is
+    /// not inserted changes nothing in the map, and the inserted poses come out as good
+    /// without them (see the mapping tests); between insertions the pose is odometry's,
+    /// about 0.3 degrees RMS off in heading where matching every scan gives 0.1.
     pub match_every_scan: bool,
     /// A scan is inserted only once the robot has moved this far since the last insertion...
     pub insert_after_m: f64,

@@ -633,8 +633,8 @@ fn inserted_rms_errors(d: &Drive, options: MapperOptions) -> (f64, f64, u64) {
 
 #[test]
 fn matching_only_the_scans_due_for_insertion_keeps_the_map_as_good() {
-    // A scan that is not inserted changes nothing in the map, and odometry between two
-    // insertions drifts by about a millimetre, so matching it buys nothing.
+    // A scan that is not inserted changes nothing in the map, and the next insertion's
+    // match corrects what odometry drifted in between, so matching it buys the map nothing.
     let d = drive(3, OdometryNoise::typical(), 90.0);
     let every = inserted_rms_errors(
         &d,
