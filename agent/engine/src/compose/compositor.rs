@@ -17,7 +17,7 @@
 //! lattice), the resolution changes or the extent outgrows it.
 
 use super::sample::sample;
-use super::{ComposeError, ComposeInput, ComposeOptions, LogOdds, known_rect};
+use super::{ComposeError, ComposeInput, ComposeOptions, LogOdds, known_rect, lattice_rect};
 use crate::geometry::Se2;
 use crate::grid::{CellRect, GridGeometry, OccupancyGrid, UNKNOWN};
 use nalgebra::{Point2, Vector2};
@@ -594,13 +594,8 @@ impl Canvas {
         merged_from_lattice: Se2,
         (c0, r0, c1, r1): (f64, f64, f64, f64),
     ) -> Result<Canvas, ComposeError> {
-        let (width, height) = ((c1 - c0) as u32, (r1 - r0) as u32);
-        let geometry = GridGeometry::new(
-            width,
-            height,
-            res,
-            merged_from_lattice * Se2::translation(c0 * res, r0 * res),
-        )?;
+        let size = ((c1 - c0) as u32, (r1 - r0) as u32);
+        let geometry = lattice_rect(&merged_from_lattice, res, (c0, r0), size)?;
         let len = geometry.len();
         Ok(Canvas {
             res,
@@ -751,12 +746,11 @@ impl Canvas {
     /// The cells of lattice rectangle `c0..c1 × r0..r1` (inside the canvas) as a grid.
     fn crop(&self, c0: i64, r0: i64, c1: i64, r1: i64) -> Result<OccupancyGrid, ComposeError> {
         let (width, height) = ((c1 - c0) as u32, (r1 - r0) as u32);
-        let res = self.res;
-        let geometry = GridGeometry::new(
-            width,
-            height,
-            res,
-            self.merged_from_lattice * Se2::translation(c0 as f64 * res, r0 as f64 * res),
+        let geometry = lattice_rect(
+            &self.merged_from_lattice,
+            self.res,
+            (c0 as f64, r0 as f64),
+            (width, height),
         )?;
         let canvas_w = self.geometry.width() as usize;
         let (dc, dr) = ((c0 - self.col0) as usize, (r0 - self.row0) as usize);

@@ -188,13 +188,8 @@ pub fn compose(
     if !fits {
         return Err(too_large);
     }
-    let (width, height) = (width_cells as u32, height_cells as u32);
-    let geometry = GridGeometry::new(
-        width,
-        height,
-        res,
-        merged_from_lattice * Se2::translation(c0 * res, r0 * res),
-    )?;
+    let size = (width_cells as u32, height_cells as u32);
+    let geometry = lattice_rect(&merged_from_lattice, res, (c0, r0), size)?;
 
     let mut cells = vec![UNKNOWN; geometry.len()];
     let mut sums = vec![0i32; geometry.len()];
@@ -224,6 +219,18 @@ pub fn compose(
         }
     }
     Ok(OccupancyGrid::new(geometry, cells)?)
+}
+
+/// The geometry of the lattice cells `c0..c0 + width` x `r0..r0 + height` (whole numbers),
+/// at `res`: the output's, a compositor's canvas and its crops are all laid out this way.
+fn lattice_rect(
+    merged_from_lattice: &Se2,
+    res: f64,
+    (c0, r0): (f64, f64),
+    (width, height): (u32, u32),
+) -> Result<GridGeometry, GridError> {
+    let origin = merged_from_lattice * Se2::translation(c0 * res, r0 * res);
+    GridGeometry::new(width, height, res, origin)
 }
 
 /// The same rectangle as [`OccupancyGrid::known_bounds`], found by scanning each row from both

@@ -295,6 +295,16 @@ struct Present {
     inputs: Vec<(u64, u64, usize, Se2)>,
 }
 
+/// Updates `compositor` with `items` and checks the result against a fresh composition
+/// (`what` names the step in a failure).
+fn update_like_fresh(compositor: &mut Compositor, items: &[ComposeItem<'_>], what: &str) {
+    let plain: Vec<ComposeInput<'_>> = items.iter().map(|i| i.input).collect();
+    let fresh = compose(&plain, &ComposeOptions::default()).unwrap();
+    let again = compositor.update(items).unwrap();
+    assert_eq!(again.geometry(), fresh.geometry(), "{what}");
+    assert_eq!(again.cells(), fresh.cells(), "{what}");
+}
+
 fn check_incremental(maps: &[OccupancyGrid], steps: &[Present], slack: u32) {
     let options = ComposeOptions::default();
     let mut compositor = Compositor::new(options, slack).unwrap();
@@ -308,11 +318,7 @@ fn check_incremental(maps: &[OccupancyGrid], steps: &[Present], slack: u32) {
                 input: input(&maps[m], t),
             })
             .collect();
-        let plain: Vec<ComposeInput<'_>> = items.iter().map(|i| i.input).collect();
-        let fresh = compose(&plain, &options).unwrap();
-        let again = compositor.update(&items).unwrap();
-        assert_eq!(again.geometry(), fresh.geometry(), "step {k}");
-        assert_eq!(again.cells(), fresh.cells(), "step {k}");
+        update_like_fresh(&mut compositor, &items, &format!("step {k}"));
     }
 }
 
@@ -517,11 +523,7 @@ fn a_grown_map_at_the_same_place_is_patched_not_resampled() {
                 input: input(&maps[k], places[k]),
             })
             .collect();
-        let plain: Vec<ComposeInput<'_>> = items.iter().map(|i| i.input).collect();
-        let fresh = compose(&plain, &options).unwrap();
-        let again = compositor.update(&items).unwrap();
-        assert_eq!(again.geometry(), fresh.geometry(), "revision {revision}");
-        assert_eq!(again.cells(), fresh.cells(), "revision {revision}");
+        update_like_fresh(&mut compositor, &items, &format!("revision {revision}"));
         compositor.patched()
     };
     assert_eq!(check(&maps, 0), 0);
@@ -575,11 +577,7 @@ fn a_map_that_knew_nothing_is_patched_when_it_learns_something() {
                 input: input(peer, place),
             },
         ];
-        let plain: Vec<ComposeInput<'_>> = items.iter().map(|i| i.input).collect();
-        let fresh = compose(&plain, &options).unwrap();
-        let again = compositor.update(&items).unwrap();
-        assert_eq!(again.geometry(), fresh.geometry(), "revision {revision}");
-        assert_eq!(again.cells(), fresh.cells(), "revision {revision}");
+        update_like_fresh(&mut compositor, &items, &format!("revision {revision}"));
     }
     assert_eq!(compositor.patched(), 1);
 }
