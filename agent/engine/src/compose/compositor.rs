@@ -17,7 +17,10 @@
 //! lattice), the resolution changes or the extent outgrows it.
 
 use super::sample::sample;
-use super::{ComposeError, ComposeInput, ComposeOptions, LogOdds, known_rect, lattice_rect};
+use super::{
+    ComposeError, ComposeInput, ComposeOptions, LogOdds, cell_box, check_size, extent, known_rect,
+    lattice_rect,
+};
 use crate::geometry::Se2;
 use crate::grid::{CellRect, GridGeometry, OccupancyGrid, UNKNOWN};
 use nalgebra::{Point2, Vector2};
@@ -316,7 +319,12 @@ fn cell_offset(old: &GridGeometry, new: &GridGeometry) -> Option<(i64, i64)> {
     if a.rotation != b.rotation {
         return None;
     }
-    // The new origin in old-grid cells.
+    whole_cells(&a, &b, res)
+}
+
+/// Where `b`'s origin lies in `a`'s frame, in cells of `res`, when that is whole cells (to
+/// 1e-6 cell, and within a billion); the caller checks that the axes agree.
+fn whole_cells(a: &Se2, b: &Se2, res: f64) -> Option<(i64, i64)> {
     let d: Vector2<f64> = a
         .inverse_transform_point(&Point2::from(b.translation.vector))
         .coords
@@ -416,7 +424,8 @@ impl Compositor {
                 _ => known_rect(item.input.grid),
             })
             .collect();
-        let Some((c0, r0, c1, r1)) = extent(items, &known, &merged_from_lattice, res) else {
+        let inputs = items.iter().map(|i| i.input).zip(known.iter().copied());
+        let Some((c0, r0, c1, r1)) = extent(inputs, &merged_from_lattice, res) else {
             let empty = GridGeometry::new(0, 0, res, merged_from_lattice)?;
             return Ok(OccupancyGrid::filled(empty, UNKNOWN));
         };
@@ -529,64 +538,6 @@ impl Compositor {
     }
 }
 
-/// The inputs' known extent in lattice cells, snapped to whole cells: `(c0, r0, c1, r1)`.
-fn extent(
-    items: &[ComposeItem<'_>],
-    known: &[Option<CellRect>],
-    merged_from_lattice: &Se2,
-    res: f64,
-) -> Option<(f64, f64, f64, f64)> {
-    let (mut lo, mut hi) = (
-        Point2::new(f64::INFINITY, f64::INFINITY),
-        Point2::new(f64::NEG_INFINITY, f64::NEG_INFINITY),
-    );
-    for (item, rect) in items.iter().zip(known) {
-        let Some(rect) = *rect else {
-            continue;
-        };
-        let g = item.input.grid.geometry();
-        let lattice_from_grid =
-            merged_from_lattice.inverse() * item.input.merged_from_map * g.map_from_grid();
-        let r = g.res_m_per_cell();
-        for (c, rr) in [
-            (rect.col, rect.row),
-            (rect.col + rect.width, rect.row),
-            (rect.col, rect.row + rect.height),
-            (rect.col + rect.width, rect.row + rect.height),
-        ] {
-            let p = lattice_from_grid * Point2::new(f64::from(c) * r, f64::from(rr) * r) / res;
-            lo = lo.inf(&p);
-            hi = hi.sup(&p);
-        }
-    }
-    if lo.x > hi.x {
-        return None;
-    }
-    // Snap to whole cells, forgiving rounding noise on exact lattice corners.
-    Some((
-        (lo.x + 1e-9).floor(),
-        (lo.y + 1e-9).floor(),
-        (hi.x - 1e-9).ceil(),
-        (hi.y - 1e-9).ceil(),
-    ))
-}
-
-fn check_size(width_cells: f64, height_cells: f64, max_cells: u64) -> Result<(), ComposeError> {
-    // Written so that NaN fails too.
-    let fits = width_cells * height_cells <= max_cells as f64
-        && width_cells <= f64::from(u32::MAX)
-        && height_cells <= f64::from(u32::MAX);
-    if fits {
-        Ok(())
-    } else {
-        Err(ComposeError::TooLarge {
-            width_cells,
-            height_cells,
-            max_cells,
-        })
-    }
-}
-
 impl Canvas {
     /// An empty canvas over lattice cells `c0..c1 × r0..r1` (whole numbers).
     fn blank(
@@ -682,22 +633,12 @@ impl Canvas {
         let g = input.grid.geometry();
         let canvas_from_grid =
             self.geometry.map_from_grid().inverse() * input.merged_from_map * g.map_from_grid();
-        let (r_in, r_out) = (g.res_m_per_cell(), self.geometry.res_m_per_cell());
-        let (mut lo, mut hi) = (
-            Point2::new(f64::INFINITY, f64::INFINITY),
-            Point2::new(f64::NEG_INFINITY, f64::NEG_INFINITY),
+        let (lo, hi) = cell_box(
+            &rect,
+            g.res_m_per_cell(),
+            &canvas_from_grid,
+            self.geometry.res_m_per_cell(),
         );
-        for (c, r) in [
-            (rect.col, rect.row),
-            (rect.col + rect.width, rect.row),
-            (rect.col, rect.row + rect.height),
-            (rect.col + rect.width, rect.row + rect.height),
-        ] {
-            let p =
-                canvas_from_grid * Point2::new(f64::from(c) * r_in, f64::from(r) * r_in) / r_out;
-            lo = lo.inf(&p);
-            hi = hi.sup(&p);
-        }
         let (w, h) = (
             f64::from(self.geometry.width()),
             f64::from(self.geometry.height()),
@@ -728,17 +669,12 @@ impl Canvas {
         if a.rotation.angle_to(&b.rotation).abs() > 1e-12 {
             return false;
         }
-        let d = a
-            .inverse_transform_point(&Point2::from(b.translation.vector))
-            .coords
-            / res;
-        let (dc, dr) = (d.x.round(), d.y.round());
-        if (d.x - dc).abs() > 1e-6 || (d.y - dr).abs() > 1e-6 || dc.abs() > 1e9 || dr.abs() > 1e9 {
+        let Some((dc, dr)) = whole_cells(&a, &b, res) else {
             return false;
-        }
+        };
         // The canvas stays where it is; only its address in the new lattice changes.
-        self.col0 -= dc as i64;
-        self.row0 -= dr as i64;
+        self.col0 -= dc;
+        self.row0 -= dr;
         self.merged_from_lattice = merged_from_lattice;
         true
     }

@@ -139,55 +139,19 @@ pub fn compose(
     let merged_from_lattice = reference.merged_from_map * reference.grid.geometry().map_from_grid();
     let empty = || GridGeometry::new(0, 0, res, merged_from_lattice);
 
-    // Extent in lattice cells (reference grid frame divided by the output resolution).
-    let (mut lo, mut hi) = (
-        Point2::new(f64::INFINITY, f64::INFINITY),
-        Point2::new(f64::NEG_INFINITY, f64::NEG_INFINITY),
-    );
     // Scanning for known cells costs as much as sampling them: do it once per input.
     let known: Vec<Option<CellRect>> = inputs.iter().map(|i| known_rect(i.grid)).collect();
-    for (input, rect) in inputs.iter().zip(&known) {
-        let Some(rect) = *rect else {
-            continue;
-        };
-        let g = input.grid.geometry();
-        let lattice_from_grid =
-            merged_from_lattice.inverse() * input.merged_from_map * g.map_from_grid();
-        let r = g.res_m_per_cell();
-        for (c, rr) in [
-            (rect.col, rect.row),
-            (rect.col + rect.width, rect.row),
-            (rect.col, rect.row + rect.height),
-            (rect.col + rect.width, rect.row + rect.height),
-        ] {
-            let p = lattice_from_grid * Point2::new(f64::from(c) * r, f64::from(rr) * r) / res;
-            lo = lo.inf(&p);
-            hi = hi.sup(&p);
-        }
-    }
-    if lo.x > hi.x {
+    let Some((c0, r0, c1, r1)) = extent(
+        inputs.iter().copied().zip(known.iter().copied()),
+        &merged_from_lattice,
+        res,
+    ) else {
         return Ok(OccupancyGrid::filled(empty()?, UNKNOWN));
-    }
-    // Snap to whole cells, forgiving rounding noise on exact lattice corners.
-    let margin = f64::from(options.margin_cells);
-    let (c0, r0) = (
-        (lo.x + 1e-9).floor() - margin,
-        (lo.y + 1e-9).floor() - margin,
-    );
-    let (c1, r1) = ((hi.x - 1e-9).ceil() + margin, (hi.y - 1e-9).ceil() + margin);
-    let (width_cells, height_cells) = (c1 - c0, r1 - r0);
-    let too_large = ComposeError::TooLarge {
-        width_cells,
-        height_cells,
-        max_cells: options.max_cells,
     };
-    // Written so that NaN fails too.
-    let fits = width_cells * height_cells <= options.max_cells as f64
-        && width_cells <= f64::from(u32::MAX)
-        && height_cells <= f64::from(u32::MAX);
-    if !fits {
-        return Err(too_large);
-    }
+    let margin = f64::from(options.margin_cells);
+    let (c0, r0, c1, r1) = (c0 - margin, r0 - margin, c1 + margin, r1 + margin);
+    let (width_cells, height_cells) = (c1 - c0, r1 - r0);
+    check_size(width_cells, height_cells, options.max_cells)?;
     let size = (width_cells as u32, height_cells as u32);
     let geometry = lattice_rect(&merged_from_lattice, res, (c0, r0), size)?;
 
@@ -219,6 +183,84 @@ pub fn compose(
         }
     }
     Ok(OccupancyGrid::new(geometry, cells)?)
+}
+
+/// The bounding box, in output cells, of the input cells `rect` of a grid at `res_in` cells,
+/// where `out_from_grid` takes the grid's frame to the output's (both in metres) and the
+/// output has `res_out` cells: the corners are mapped, so the box holds every cell centre.
+fn cell_box(
+    rect: &CellRect,
+    res_in: f64,
+    out_from_grid: &Se2,
+    res_out: f64,
+) -> (Point2<f64>, Point2<f64>) {
+    let (mut lo, mut hi) = (
+        Point2::new(f64::INFINITY, f64::INFINITY),
+        Point2::new(f64::NEG_INFINITY, f64::NEG_INFINITY),
+    );
+    for (c, r) in [
+        (rect.col, rect.row),
+        (rect.col + rect.width, rect.row),
+        (rect.col, rect.row + rect.height),
+        (rect.col + rect.width, rect.row + rect.height),
+    ] {
+        let p = out_from_grid * Point2::new(f64::from(c) * res_in, f64::from(r) * res_in) / res_out;
+        lo = lo.inf(&p);
+        hi = hi.sup(&p);
+    }
+    (lo, hi)
+}
+
+/// The known extent of `inputs` (each with its known cells, if any) in lattice cells, snapped
+/// to whole cells: `(c0, r0, c1, r1)`; `None` when nothing is known.
+fn extent<'a>(
+    inputs: impl IntoIterator<Item = (ComposeInput<'a>, Option<CellRect>)>,
+    merged_from_lattice: &Se2,
+    res: f64,
+) -> Option<(f64, f64, f64, f64)> {
+    let (mut lo, mut hi) = (
+        Point2::new(f64::INFINITY, f64::INFINITY),
+        Point2::new(f64::NEG_INFINITY, f64::NEG_INFINITY),
+    );
+    for (input, rect) in inputs {
+        let Some(rect) = rect else {
+            continue;
+        };
+        let g = input.grid.geometry();
+        let lattice_from_grid =
+            merged_from_lattice.inverse() * input.merged_from_map * g.map_from_grid();
+        let (a, b) = cell_box(&rect, g.res_m_per_cell(), &lattice_from_grid, res);
+        lo = lo.inf(&a);
+        hi = hi.sup(&b);
+    }
+    if lo.x > hi.x {
+        return None;
+    }
+    // Snap to whole cells, forgiving rounding noise on exact lattice corners.
+    Some((
+        (lo.x + 1e-9).floor(),
+        (lo.y + 1e-9).floor(),
+        (hi.x - 1e-9).ceil(),
+        (hi.y - 1e-9).ceil(),
+    ))
+}
+
+/// An extent of `width_cells` x `height_cells` within `max_cells` (a wrong transform gives
+/// an error here, not a huge allocation).
+fn check_size(width_cells: f64, height_cells: f64, max_cells: u64) -> Result<(), ComposeError> {
+    // Written so that NaN fails too.
+    let fits = width_cells * height_cells <= max_cells as f64
+        && width_cells <= f64::from(u32::MAX)
+        && height_cells <= f64::from(u32::MAX);
+    if fits {
+        Ok(())
+    } else {
+        Err(ComposeError::TooLarge {
+            width_cells,
+            height_cells,
+            max_cells,
+        })
+    }
 }
 
 /// The geometry of the lattice cells `c0..c0 + width` x `r0..r0 + height` (whole numbers),
