@@ -156,6 +156,8 @@ pub struct AgentOutcome {
     pub world_from_map: Se2,
     /// Its merged map (its own map when nothing merged), in its map frame.
     pub merged: Option<Arc<OccupancyGrid>>,
+    /// Its robot's own map as its agent last had it, in its map frame.
+    pub local: Option<Arc<OccupancyGrid>>,
     /// Where it believes each robot is, in its map frame (itself included; `None` if unknown).
     pub believed_positions: Vec<Option<Point2<f64>>>,
     /// Its view of each other robot, by robot index (its own entry is empty).
@@ -960,6 +962,7 @@ impl<'w, M: Mesh> Sim<'w, M> {
                 robot: robot_id(k),
                 world_from_map: robot.world_from_start,
                 merged: node.merged().or(node.local_grid()).cloned(),
+                local: node.local_grid().cloned(),
                 believed_positions,
                 pairs,
                 stats: node.stats(),

@@ -270,9 +270,30 @@ fn map_from_cells(a: &OccupancyGrid, b: &OccupancyGrid, a_from_b_cells: &Se2, re
     a.geometry().map_from_grid() * m * b.geometry().map_from_grid().inverse()
 }
 
-fn subsample(points: &[Point2<f64>], max: usize) -> Vec<Point2<f64>> {
+fn subsample<T: Copy>(points: &[T], max: usize) -> Vec<T> {
     let stride = points.len().div_ceil(max.max(1)).max(1);
     points.iter().step_by(stride).copied().collect()
+}
+
+/// Fewest facing points a refinement runs on; with fewer, all points are used.
+const MIN_FACING: usize = 20;
+
+/// The wall points of B (with their free sides) that, under `t`, face cells A knows: the ones
+/// that can be A's walls seen from the same side. A partition mapped from both its rooms is
+/// two surfaces a wall's thickness apart, and on the blurred field each pulls the other's
+/// map by that thickness; refining on facing points only keeps the pull of the right ones.
+fn facing(a: &Fields, points: &[Point2<f64>], sides: &[Vector2<f64>], t: &Se2) -> Vec<Point2<f64>> {
+    let kept: Vec<Point2<f64>> = points
+        .iter()
+        .zip(sides)
+        .filter(|(p, s)| a.faces(t * *p, t.rotation * *s))
+        .map(|(p, _)| *p)
+        .collect();
+    if kept.len() < MIN_FACING.min(points.len()) {
+        points.to_vec()
+    } else {
+        kept
+    }
 }
 
 fn hit_to_se2(h: &Hit, scale: f64) -> Se2 {
@@ -399,7 +420,9 @@ struct Refiner<'a> {
     b: &'a PreparedMap,
     options: &'a AlignOptions,
     fine_points: Vec<Point2<f64>>,
+    fine_sides: Vec<Vector2<f64>>,
     refine_points: Vec<Point2<f64>>,
+    refine_sides: Vec<Vector2<f64>>,
     fine_step: f64,
     angle_steps: i32,
     window: i32,
@@ -408,6 +431,7 @@ struct Refiner<'a> {
 impl<'a> Refiner<'a> {
     fn new(a: &'a PreparedMap, b: &'a PreparedMap, options: &'a AlignOptions) -> Self {
         let fine_points = subsample(&b.fine.walls, options.fine_max_points);
+        let fine_sides = subsample(&b.fine.free_sides, options.fine_max_points);
         let radius = {
             let n = fine_points.len().max(1) as f64;
             let c = fine_points.iter().map(|p| p.coords).sum::<Vector2<f64>>() / n;
@@ -424,7 +448,9 @@ impl<'a> Refiner<'a> {
             b,
             options,
             refine_points: subsample(&fine_points, 300),
+            refine_sides: subsample(&fine_sides, 300),
             fine_points,
+            fine_sides,
             fine_step,
             // The coarse search is good to a coarse cell and a coarse angle step.
             angle_steps: ((coarse_step / fine_step).ceil() as i32).clamp(1, 12),
@@ -459,13 +485,14 @@ impl<'a> Refiner<'a> {
         let field = &self.a.fine.score;
         let near = refine(
             field,
-            &self.refine_points,
+            &facing(&self.a.fine, &self.refine_points, &self.refine_sides, c),
             c,
             window,
             angle_steps,
             self.fine_step,
         );
-        let t = refine(field, &self.fine_points, &near, 1, 1, self.fine_step * 0.5);
+        let points = facing(&self.a.fine, &self.fine_points, &self.fine_sides, &near);
+        let t = refine(field, &points, &near, 1, 1, self.fine_step * 0.5);
         let agr = verify::agreement(&self.a.fine, &self.b.fine, &t, &self.options.verify);
         let rank = agr.rank(&self.options.verify);
         (t, agr, rank)
@@ -660,7 +687,12 @@ fn align_directed(
     let (mut best, mut agr, best_rank) = verified[winner];
     // Polish the winner against every wall it has (up to the verification budget): sub-cell
     // accuracy over the whole map, where a small overlap leaves the rotation least pinned.
-    let all_walls = subsample(&b.fine.walls, options.verify.max_points);
+    let all_walls = facing(
+        &a.fine,
+        &subsample(&b.fine.walls, options.verify.max_points),
+        &subsample(&b.fine.free_sides, options.verify.max_points),
+        &best,
+    );
     let polished = refine(&a.fine.score, &all_walls, &best, 0, 0, refiner.fine_step);
     let polished_agr = verify::agreement(&a.fine, &b.fine, &polished, &options.verify);
     if polished_agr.rank(&options.verify) >= agr.rank(&options.verify) {

@@ -3,8 +3,9 @@
 
 use crate::correlative::ScoreField;
 use crate::features::{FeatureError, WALL_THRESHOLD};
+use crate::geometry::floor_i64;
 use crate::grid::{OccupancyGrid, UNKNOWN};
-use nalgebra::Point2;
+use nalgebra::{Point2, Vector2};
 use opencv::core::Mat;
 use opencv::imgproc;
 use opencv::prelude::*;
@@ -86,6 +87,11 @@ pub struct Fields {
     pub score: ScoreField,
     /// Centres of wall cells that touch another wall cell (speckle left out), in cells.
     pub walls: Vec<Point2<f64>>,
+    /// For each of `walls`, the side it was seen from: the unit vector towards the free cells
+    /// around it (zero when none are near). A wall is a surface seen from one side; the same
+    /// 15 cm partition mapped from its two rooms is two surfaces three cells apart, and only
+    /// walls seen from the same side should be laid onto each other (see [`FREE_SIDE_CELLS`]).
+    pub free_sides: Vec<Vector2<f64>>,
     /// What the coarse search needs besides `score` (coarse fields only).
     pub search: Option<SearchLayer>,
     /// Centres of known cells, evenly subsampled to at most `MAX_KNOWN_SAMPLES`.
@@ -96,6 +102,16 @@ pub struct Fields {
 
 /// Known cells kept for measuring overlap.
 pub const MAX_KNOWN_SAMPLES: usize = 6_000;
+
+/// Half-width of the window whose free cells give a wall cell's free side (cells).
+const SIDE_RADIUS: i64 = 2;
+
+/// How far in front of a wall point, towards its free side, the other map must know the cell
+/// for the point to face that map's walls (cells). On the true placement the other map saw
+/// the same surface from the same room, so it knows the free cells in front of it; a wall of
+/// the room next door, seen from the other side, has in front of it cells the other map never
+/// saw. Two cells keeps the test right for placements a cell or two off.
+pub const FREE_SIDE_CELLS: f64 = 2.0;
 
 impl Fields {
     /// Builds the fields of a grid.
@@ -149,6 +165,28 @@ impl Fields {
                     })
             })
             .map(|(i, _)| centre(i))
+            .collect::<Vec<_>>();
+        let free_sides = walls
+            .iter()
+            .map(|p: &Point2<f64>| {
+                let (c, r) = (p.x as i64, p.y as i64);
+                let mut side = Vector2::zeros();
+                for dr in -SIDE_RADIUS..=SIDE_RADIUS {
+                    for dc in -SIDE_RADIUS..=SIDE_RADIUS {
+                        let inside = c + dc >= 0
+                            && r + dr >= 0
+                            && c + dc < i64::from(width)
+                            && r + dr < i64::from(height);
+                        if inside
+                            && kinds[((r + dr) * i64::from(width) + c + dc) as usize]
+                                == CellKind::Free
+                        {
+                            side += Vector2::new(dc as f64, dr as f64);
+                        }
+                    }
+                }
+                side.try_normalize(1e-9).unwrap_or_else(Vector2::zeros)
+            })
             .collect();
         let known = kinds.iter().filter(|k| **k != CellKind::Unknown).count();
         let stride = known.div_ceil(MAX_KNOWN_SAMPLES).max(1);
@@ -204,6 +242,7 @@ impl Fields {
             kinds,
             score,
             walls,
+            free_sides,
             known_samples,
             known_cells: known,
             search,
@@ -258,6 +297,15 @@ impl Fields {
                 d => f32::from(d) / 10.0,
             }
         }
+    }
+
+    /// True unless wall point `p` of another map, whose free side is `side` (both already in
+    /// this map's cells), faces a part of this map that never saw that side: then it cannot be
+    /// one of this map's walls seen from the same room (see [`FREE_SIDE_CELLS`]).
+    #[inline]
+    pub fn faces(&self, p: Point2<f64>, side: Vector2<f64>) -> bool {
+        let q = p + FREE_SIDE_CELLS * side;
+        side == Vector2::zeros() || self.kind(floor_i64(q.x), floor_i64(q.y)) != CellKind::Unknown
     }
 }
 

@@ -166,7 +166,7 @@ fn count(
     let (sin, cos) = to_common.sin_cos();
     let walls = &from.walls;
     let stride = walls.len().div_ceil(options.max_points.max(1)).max(1);
-    for p in walls.iter().step_by(stride) {
+    for (p, side) in walls.iter().zip(&from.free_sides).step_by(stride) {
         let q = onto_from_walls * p;
         let (c, r) = (floor_i64(q.x), floor_i64(q.y));
         out.checked += 1;
@@ -177,6 +177,11 @@ fn count(
         out.overlap += 1;
         let d = onto.distance(c, r);
         if d <= options.agree_cells {
+            if !onto.faces(q, onto_from_walls.rotation * side) {
+                // Near a wall, but one seen from the other side (a partition's far surface):
+                // it says nothing about this placement, as a wall landing on unknown.
+                continue;
+            }
             out.agree += 1;
             let (pc, pr) = (floor_i64(p.x), floor_i64(p.y));
             if let Some((nx, ny)) = wall_normal(from, pc, pr, options.normal_radius) {

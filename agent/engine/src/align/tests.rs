@@ -399,3 +399,148 @@ fn an_estimate_takes_settled_pairs_as_they_stand_and_aligns_the_rest() {
         check_placed(&again, &truths[j], maps[j].grid());
     }
 }
+
+/// What a lidar at each of `observers` (cells) would map of `world`: the cells its rays cross
+/// are free, the first wall cell each ray meets is a wall, and the rest is unknown. A thick
+/// wall is then seen as its near surface only, as a robot sees it.
+fn seen_from(world: &OccupancyGrid, observers: &[(f64, f64)]) -> OccupancyGrid {
+    let (w, h) = (world.width(), world.height());
+    let mut seen = OccupancyGrid::filled(*world.geometry(), UNKNOWN);
+    for &(x, y) in observers {
+        for k in 0..2880 {
+            let (sin, cos) = (f64::from(k) * std::f64::consts::TAU / 2880.0).sin_cos();
+            let mut d = 0.0;
+            while d < 400.0 {
+                let (c, r) = ((x + d * cos).floor(), (y + d * sin).floor());
+                if c < 0.0 || r < 0.0 || c >= f64::from(w) || r >= f64::from(h) {
+                    break;
+                }
+                let (c, r) = (c as u32, r as u32);
+                if world.get(c, r) == Some(OCCUPIED) {
+                    seen.set(c, r, OCCUPIED);
+                    break;
+                }
+                seen.set(c, r, FREE);
+                d += 0.25;
+            }
+        }
+    }
+    seen
+}
+
+/// Two rooms either side of a partition three cells thick (15 cm) in columns 118..121, with a
+/// door in rows 112..122 if `door`, and some furniture in each room.
+fn two_rooms(door: bool) -> OccupancyGrid {
+    let (w, h) = (240, 140);
+    let geometry = GridGeometry::new(w, h, 0.05, Se2::identity()).unwrap();
+    let mut world = OccupancyGrid::filled(geometry, FREE);
+    let mut block = |c0: u32, r0: u32, c1: u32, r1: u32| {
+        for r in r0..r1 {
+            for c in c0..c1 {
+                world.set(c, r, OCCUPIED);
+            }
+        }
+    };
+    block(0, 0, w, 3);
+    block(0, h - 3, w, h);
+    block(0, 0, 3, h);
+    block(w - 3, 0, w, h);
+    block(118, 0, 121, 112);
+    block(118, 122, 121, h);
+    if !door {
+        block(118, 112, 121, 122);
+    }
+    for (c0, r0, c1, r1) in [
+        (30, 30, 45, 40),
+        (70, 90, 78, 110),
+        (85, 20, 90, 45),
+        (20, 75, 40, 80),
+        (95, 60, 105, 64),
+        (160, 25, 170, 50),
+        (200, 95, 215, 102),
+    ] {
+        block(c0, r0, c1, r1);
+    }
+    world
+}
+
+/// The left room as a robot inside it maps it.
+fn left_room_seen(world: &OccupancyGrid) -> OccupancyGrid {
+    seen_from(world, &[(60.0, 70.0), (90.0, 40.0), (40.0, 110.0)])
+}
+
+#[test]
+fn walls_know_the_side_they_were_seen_from() {
+    let world = two_rooms(true);
+    let f = Fields::new(&left_room_seen(&world), &FieldOptions::default()).unwrap();
+    assert_eq!(f.free_sides.len(), f.walls.len());
+    // The partition's surface in the left room (column 118) was seen from the left.
+    let on_partition: Vec<_> = f
+        .walls
+        .iter()
+        .zip(&f.free_sides)
+        .filter(|(p, _)| p.x == 118.5 && p.y > 10.0 && p.y < 100.0)
+        .collect();
+    assert!(on_partition.len() > 50, "{}", on_partition.len());
+    for (p, side) in on_partition {
+        assert!(side.x < -0.9, "{p:?}: {side:?}");
+    }
+}
+
+#[test]
+fn only_walls_seen_from_the_same_side_agree() {
+    // A maps the left room, B the right one: each sees the partition from its own side, two
+    // cells apart. Shifted two cells left, B's surface lies exactly on A's, but it is the
+    // other face of the wall, and agrees with nothing (the door is shut: neither map sees
+    // into the other room).
+    let world = two_rooms(false);
+    let a = Fields::new(&left_room_seen(&world), &FieldOptions::default()).unwrap();
+    let b_grid = seen_from(&world, &[(180.0, 70.0), (150.0, 110.0), (205.0, 40.0)]);
+    let b = Fields::new(&b_grid, &FieldOptions::default()).unwrap();
+    let shifted = se2(-2.0, 0.0, 0.0);
+    let on_a_surface = b
+        .walls
+        .iter()
+        .filter(|p| p.x == 120.5 && p.y > 10.0 && p.y < 100.0)
+        .count();
+    assert!(on_a_surface > 50, "{on_a_surface}");
+    let options = VerifyOptions::default();
+    let agr = verify::agreement(&a, &b, &shifted, &options);
+    assert_eq!(agr.agree, 0, "{agr:?}");
+    // Refinement likewise leaves them out: none of B's partition points faces A there.
+    let facing_a = b
+        .walls
+        .iter()
+        .zip(&b.free_sides)
+        .filter(|(p, side)| p.x == 120.5 && a.faces(shifted * **p, **side))
+        .count();
+    assert_eq!(facing_a, 0);
+}
+
+#[test]
+fn a_partition_seen_from_its_two_rooms_does_not_pull_the_maps_apart() {
+    // B maps the right room and, through the door, some of the left one, in a frame of its
+    // own turned off A's lattice. Only its walls seen from the left room are laid onto A's.
+    let world = two_rooms(true);
+    let a = left_room_seen(&world);
+    let b = seen_from(
+        &world,
+        &[(180.0, 70.0), (150.0, 110.0), (205.0, 40.0), (112.0, 125.0)],
+    );
+    let wb = se2(0.3, -0.2, 0.5);
+    let b = piece(&b, rect(0, 0, world.width(), world.height()), &wb, 4);
+    let opts = AlignOptions::default();
+    let (pa, pb) = prepare(a, b, &opts);
+    let r = align_pair(&pa, &pb, None, &opts).unwrap();
+    assert!(r.accepted(), "{r:?}");
+    let t = r.a_map_from_b_map.unwrap();
+    // Measured at the far corners of both rooms.
+    let worst = [(0.2, 0.2), (11.8, 0.2), (0.2, 6.8), (11.8, 6.8)]
+        .iter()
+        .map(|&(x, y)| {
+            let p = wb.inverse() * Point2::new(x, y);
+            (t * p - wb * p).norm()
+        })
+        .fold(0.0f64, f64::max);
+    assert!(worst < 0.02, "worst error {worst:.3} m: {:?}", xytheta(&t));
+}
