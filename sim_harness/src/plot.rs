@@ -137,6 +137,7 @@ pub fn line_chart(
                 ctx.configure_mesh()
                     .x_desc(chart.x_label)
                     .y_desc(chart.y_label)
+                    .y_label_formatter(&|v: &f64| tick(*v))
                     .label_style((FAMILY, 14))
                     .draw()
                     .map_err(|e| draw_err(&e))?;
@@ -180,9 +181,31 @@ pub fn line_chart(
     })
 }
 
+/// A tick label: at most four decimals, trailing zeros dropped (a log axis's 0.6 is
+/// 0.6000000000000001 in floating point, which the default label prints in full).
+fn tick(v: f64) -> String {
+    let s = format!("{v:.4}");
+    let s = s.trim_end_matches('0').trim_end_matches('.');
+    if s.is_empty() || s == "-" || s == "-0" {
+        "0".to_string()
+    } else {
+        s.to_string()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn tick_labels_are_short() {
+        assert_eq!(tick(0.6000000000000001), "0.6");
+        assert_eq!(tick(0.01), "0.01");
+        assert_eq!(tick(100.0), "100");
+        assert_eq!(tick(0.0), "0");
+        assert_eq!(tick(-0.00001), "0");
+        assert_eq!(tick(2.5), "2.5");
+    }
 
     #[test]
     fn a_chart_is_a_png_with_the_lines_drawn() {

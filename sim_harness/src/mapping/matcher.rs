@@ -21,6 +21,16 @@
 //! really is, so the field does too. On twelve 120 s drives through generated offices (X4
 //! noise, typical odometry), the RMS pose error fell from 0.039 m / 0.26° to 0.010 m / 0.09°.
 //!
+//! **Facing walls.** A wall cell enters the field only if the map saw free the cell
+//! [`MatchOptions::facing_cells`] in front of it towards the sensor. A robot that mapped a
+//! 15 cm partition from one room and drives round into the next sees the partition's other
+//! surface, three cells from the mapped one; with the mapped surface in the field, the match is
+//! pulled by the wall's thickness until the new surface is mapped, and each room entered that
+//! way bakes a few centimetres into the map. It also thins a range-noise band to the cells the
+//! sensor sees first. Over demo seeds 1-12 (4 robots, 240 s) the robots' mean RMS pose error
+//! fell from 0.083 m to 0.073 m (0.078 m to 0.063 m leaving out seed 10, whose long drift
+//! along a corridor stays).
+//!
 //! **Search.** The score of a pose is the mean field value under the scan's hit points (a
 //! subsample, at most one point per cell and at most [`MatchOptions::max_points`]). Coarse: every
 //! rotation on a grid of [`MatchOptions::coarse_step_rad`] across the angular window, and for
@@ -68,6 +78,10 @@ pub struct MatchOptions {
     /// A wall cell's peak in the field is its hit count over the most hits of any wall cell
     /// within this many cells (a square); 0: every wall cell peaks at 1. See the module docs.
     pub surface_radius_cells: u32,
+    /// A wall cell is in the field only if the map saw free the cell this many cells in front
+    /// of it towards the sensor: walls seen from the other side (a partition's far surface)
+    /// are left out. 0: every wall cell. See the module docs.
+    pub facing_cells: f64,
     /// Cost of moving away from the prediction, per square metre, subtracted from the score.
     pub translation_weight_per_m2: f64,
     /// Cost of turning away from the prediction, per square radian.
@@ -95,6 +109,7 @@ impl Default for MatchOptions {
             min_score: 0.35,
             candidates: 3,
             surface_radius_cells: 1,
+            facing_cells: 2.0,
             translation_weight_per_m2: 0.5,
             rotation_weight_per_rad2: 0.5,
         }
@@ -306,10 +321,23 @@ impl ScanMatcher {
         // Points lie within max_range of the sensor, so the window is bounded by the options.
         let width = ((hi.x + margin).ceil() as i64 - col0).max(1) as usize;
         let height = ((hi.y + margin).ceil() as i64 - row0).max(1) as usize;
-        // Hits of the cells more likely occupied than free; 0 elsewhere.
-        let hits = map.read_window(col0, row0, width, height, 0u16, |l, h| {
-            if l > 0 { h.max(1) } else { 0 }
+        // Hits of the cells more likely occupied than free (0 elsewhere), and which cells are
+        // more likely free.
+        let cells = map.read_window(col0, row0, width, height, (0u16, false), |l, h| {
+            if l > 0 { (h.max(1), false) } else { (0, l < 0) }
         });
+        let free: Vec<bool> = cells.iter().map(|c| c.1).collect();
+        let mut hits: Vec<u16> = cells.iter().map(|c| c.0).collect();
+        drop(cells);
+        if o.facing_cells > 0.0 {
+            facing_the_sensor(
+                &mut hits,
+                &free,
+                width,
+                centre - Vector2::new(col0 as f64, row0 as f64),
+                o.facing_cells,
+            );
+        }
         let weights = surface_weights(&hits, width, height, o.surface_radius_cells);
         let mut values = vec![0f32; width * height];
         let kernel: Vec<(i64, i64, f32)> = (-reach..=reach)
@@ -546,6 +574,35 @@ fn surface_weights(hits: &[u16], width: usize, height: usize, radius: u32) -> Ve
     out
 }
 
+/// Leaves out (zeroes) the wall cells whose side towards the sensor at `sensor` (window cells)
+/// the map never saw free `cells` cells in front of them: the far surface of a partition the
+/// robot mapped from the room it has just left. A scan from the new room hits the near surface,
+/// three cells from the far one, and a field that also peaked on the far surface would pull
+/// the match by the wall's thickness until the near one is mapped.
+fn facing_the_sensor(
+    hits: &mut [u16],
+    free: &[bool],
+    width: usize,
+    sensor: Vector2<f64>,
+    cells: f64,
+) {
+    let height = hits.len() / width.max(1);
+    for (i, h) in hits.iter_mut().enumerate().filter(|(_, h)| **h > 0) {
+        let at = Vector2::new((i % width) as f64 + 0.5, (i / width) as f64 + 0.5);
+        let Some(towards) = (sensor - at).try_normalize(1e-9) else {
+            continue;
+        };
+        let q = at + cells * towards;
+        let (c, r) = (q.x.floor(), q.y.floor());
+        if c < 0.0 || r < 0.0 || c >= width as f64 || r >= height as f64 {
+            continue;
+        }
+        if !free[r as usize * width + c as usize] {
+            *h = 0;
+        }
+    }
+}
+
 /// Mean interpolated field value under the points at `pose`.
 fn score(field: &Field, points: &[Vector2<f64>], pose: Pose) -> f64 {
     let rot = nalgebra::Rotation2::new(pose.yaw);
@@ -590,7 +647,32 @@ fn scan_points(scan: &Scan, res: f64, max_range_m: f64, max_points: usize) -> Ve
 
 #[cfg(test)]
 mod tests {
-    use super::surface_weights;
+    use super::{facing_the_sensor, surface_weights};
+    use nalgebra::Vector2;
+
+    #[test]
+    fn a_wall_seen_from_the_other_side_is_left_out_of_the_field() {
+        // A 10 x 5 window: a wall three cells thick in columns 4..7, mapped from the right
+        // (hits on its surface in column 6, free cells right of it); the rest unknown.
+        let (w, h) = (10, 5);
+        let mut hits = vec![0u16; w * h];
+        let mut free = vec![false; w * h];
+        for r in 0..h {
+            hits[r * w + 6] = 3;
+            for c in 7..w {
+                free[r * w + c] = true;
+            }
+        }
+        // From the right, where it was seen from: every wall cell stays.
+        let mut seen = hits.clone();
+        facing_the_sensor(&mut seen, &free, w, Vector2::new(9.5, 2.5), 2.0);
+        assert_eq!(seen, hits);
+        // From the left (the robot went round into the room on the other side): the surface
+        // faces away from it, and the match must not be pulled onto it.
+        let mut other = hits.clone();
+        facing_the_sensor(&mut other, &free, w, Vector2::new(0.5, 2.5), 2.0);
+        assert!(other.iter().all(|&h| h == 0), "{other:?}");
+    }
 
     #[test]
     fn surface_weights_peak_at_the_most_hit_cell_of_each_neighbourhood() {

@@ -382,8 +382,12 @@ fn surface_weights_keep_the_pose_closer_than_flat_walls() {
     // a field with equal peaks lets each match slide across them. Measured where scans were
     // inserted, the poses the map is built from (between them the pose is odometry's).
     let d = drive(3, OdometryNoise::typical(), 90.0);
-    let weighted = inserted_rms_errors(&d, MapperOptions::default());
-    let mut flat = MapperOptions::default();
+    // Facing walls (which also thin a band to the cells the sensor sees first) left out, to
+    // measure the surface weights alone.
+    let mut weighted = MapperOptions::default();
+    weighted.matching.facing_cells = 0.0;
+    let mut flat = weighted.clone();
+    let weighted = inserted_rms_errors(&d, weighted);
     flat.matching.surface_radius_cells = 0;
     let flat = inserted_rms_errors(&d, flat);
     assert!(
