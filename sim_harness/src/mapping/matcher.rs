@@ -28,8 +28,8 @@
 //! pulled by the wall's thickness until the new surface is mapped, and each room entered that
 //! way bakes a few centimetres into the map. It also thins a range-noise band to the cells the
 //! sensor sees first. Over demo seeds 1-12 (4 robots, 240 s) the robots' mean RMS pose error
-//! fell from 0.083 m to 0.073 m (0.078 m to 0.063 m leaving out seed 10, whose long drift
-//! along a corridor stays).
+//! fell from 0.083 m to 0.073 m (0.078 m to 0.063 m leaving out seed 10, where two robots
+//! still drift 0.3-0.4 m).
 //!
 //! **Search.** The score of a pose is the mean field value under the scan's hit points (a
 //! subsample, at most one point per cell and at most [`MatchOptions::max_points`]). Coarse: every
