@@ -23,8 +23,8 @@ use crate::scenario::{MeshKind, Scenario, StartMode};
 use crate::world::World;
 use agent::clock::ManualClock;
 use agent::mesh::memory::MemoryMesh;
-use agent::mesh::{Mesh, MeshError};
-use agent::node::merger::{EstimateOutcome, PreparationPool};
+use agent::mesh::{Mesh, MeshError, MeshEvent};
+use agent::node::merger::{EstimateJob, EstimateOutcome, PreparationPool};
 use agent::node::peers::MapKey;
 use agent::node::{Node, NodeConfig, NodeStats, Now, Outgoing};
 use engine::geometry::{Se2, se2};
@@ -113,6 +113,18 @@ struct SimAgent<M> {
     mesh: Option<M>,
     bytes_sent: u64,
     pending: Option<PendingEstimate>,
+}
+
+/// What an agent's mesh endpoint delivered this step, and its estimate due back, if any.
+type Inbox = (Vec<MeshEvent>, Option<EstimateOutcome>);
+
+/// What an agent's step produced: messages to publish, an estimate to start on a worker
+/// thread, and the time an estimate run inline took.
+#[derive(Default)]
+struct Stepped {
+    out: Vec<Outgoing>,
+    job: Option<EstimateJob>,
+    inline_s: f64,
 }
 
 /// An estimate running on a worker thread, taken back at a fixed simulated step.
@@ -617,31 +629,14 @@ struct ExploreInput {
     claims: Vec<Point2<f64>>,
 }
 
-/// `f` over `items` on up to one thread per core, in order. Each item is independent work
-/// (one robot), so the result is the same for any number of threads.
+/// `f` over `items` on rayon's pool (one thread per core), results in item order. Each item
+/// is independent work (one robot, one agent), so the result is the same for any number of
+/// threads. Items are handed out one at a time as threads free up: a robot replanning or an
+/// agent composing takes milliseconds while the others take microseconds, and fixed shares
+/// left the other core idle while one waited on its heavy item.
 fn in_parallel<T: Send, R: Send>(items: Vec<T>, f: &(dyn Fn(T) -> R + Sync)) -> Vec<R> {
-    let threads = std::thread::available_parallelism()
-        .map_or(1, std::num::NonZero::get)
-        .min(items.len());
-    if threads <= 1 {
-        return items.into_iter().map(f).collect();
-    }
-    let chunk = items.len().div_ceil(threads);
-    let mut parts: Vec<Vec<T>> = Vec::new();
-    let mut items = items.into_iter().peekable();
-    while items.peek().is_some() {
-        parts.push(items.by_ref().take(chunk).collect());
-    }
-    std::thread::scope(|scope| {
-        let handles: Vec<_> = parts
-            .into_iter()
-            .map(|part| scope.spawn(move || part.into_iter().map(f).collect::<Vec<R>>()))
-            .collect();
-        handles
-            .into_iter()
-            .flat_map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
-            .collect()
-    })
+    use rayon::prelude::*;
+    items.into_par_iter().with_max_len(1).map(f).collect()
 }
 
 /// Feeds the mapper every logged scan due by `t_s` (piece time, from its first scan).
@@ -714,14 +709,68 @@ impl<'w, M: Mesh> Sim<'w, M> {
         let now = self.now();
         let latency_steps =
             (self.scenario.estimate_latency_s / self.scenario.dt_s()).round() as u64;
+        // In agent order: what each mesh endpoint delivered, and the estimates due back.
+        let mut inboxes = Vec::with_capacity(self.agents.len());
         for agent in &mut self.agents {
+            let Some(mesh) = agent.mesh.as_mut() else {
+                inboxes.push(None);
+                continue;
+            };
+            let mut events = Vec::new();
+            while let Some(event) = mesh.try_recv() {
+                events.push(event);
+            }
+            let finished = agent
+                .pending
+                .take_if(|p| step >= p.due_step)
+                .map(|pending| {
+                    let started = Instant::now();
+                    let outcome = pending.join();
+                    let waited = started.elapsed().as_secs_f64();
+                    self.profile.estimate_wait_s += waited;
+                    self.profile.agents_s -= waited;
+                    self.profile.estimates_s += outcome.elapsed.as_secs_f64();
+                    outcome
+                });
+            inboxes.push(Some((events, finished)));
+        }
+        // Each agent's own work, in parallel: it touches only its node. Handling, publishing
+        // and composing were done one agent after another, and a node decoding a peer's map or
+        // counting a revision's cells kept the other core waiting.
+        let inline = latency_steps == 0;
+        let work = |(node, inbox): (&mut Node, Option<Inbox>)| -> Stepped {
+            let mut stepped = Stepped::default();
+            if let Some((events, finished)) = inbox {
+                for event in events {
+                    node.handle(event, now);
+                }
+                stepped.out = node.poll(now);
+                if let Some(outcome) = finished {
+                    node.finish_estimate(outcome);
+                }
+                // While one runs, the node starts no other.
+                stepped.job = node.start_estimate(now);
+                if inline {
+                    if let Some(job) = stepped.job.take() {
+                        let started = Instant::now();
+                        node.finish_estimate(job.run());
+                        stepped.inline_s = started.elapsed().as_secs_f64();
+                    }
+                }
+            }
+            node.compose(now);
+            stepped
+        };
+        let nodes = self.agents.iter_mut().map(|a| &mut a.node).zip(inboxes);
+        let stepped = in_parallel(nodes.collect(), &work);
+        // In agent order again: what each published, and the estimates it started.
+        for (agent, stepped) in self.agents.iter_mut().zip(stepped) {
+            self.profile.estimates_s += stepped.inline_s;
+            self.profile.agents_s -= stepped.inline_s;
             let Some(mesh) = agent.mesh.as_mut() else {
                 continue;
             };
-            while let Some(event) = mesh.try_recv() {
-                agent.node.handle(event, now);
-            }
-            for out in agent.node.poll(now) {
+            for out in stepped.out {
                 let sent = match out {
                     Outgoing::Put { key, payload } => {
                         agent.bytes_sent += payload.len() as u64;
@@ -733,36 +782,13 @@ impl<'w, M: Mesh> Sim<'w, M> {
                     tracing::warn!(robot = %agent.node.me().robot, error = %e, "mesh refused a message");
                 }
             }
-            if let Some(pending) = agent.pending.take_if(|p| step >= p.due_step) {
-                let started = Instant::now();
-                let outcome = pending.join();
-                let waited = started.elapsed().as_secs_f64();
-                self.profile.estimate_wait_s += waited;
-                self.profile.agents_s -= waited;
-                self.profile.estimates_s += outcome.elapsed.as_secs_f64();
-                agent.node.finish_estimate(outcome);
-            }
-            // While one runs, the node starts no other.
-            if let Some(job) = agent.node.start_estimate(now) {
-                if latency_steps == 0 {
-                    let started = Instant::now();
-                    agent.node.finish_estimate(job.run());
-                    let took = started.elapsed().as_secs_f64();
-                    self.profile.estimates_s += took;
-                    self.profile.agents_s -= took;
-                } else {
-                    agent.pending = Some(PendingEstimate {
-                        handle: std::thread::spawn(move || job.run()),
-                        due_step: step + latency_steps,
-                    });
-                }
+            if let Some(job) = stepped.job {
+                agent.pending = Some(PendingEstimate {
+                    handle: std::thread::spawn(move || job.run()),
+                    due_step: step + latency_steps,
+                });
             }
         }
-        // Composition is each agent's own work, the costly part of its step: in parallel.
-        let nodes: Vec<&mut Node> = self.agents.iter_mut().map(|a| &mut a.node).collect();
-        in_parallel(nodes, &|node: &mut Node| {
-            node.compose(now);
-        });
     }
 
     fn step_explorers(&mut self, t_s: f64) {
