@@ -239,8 +239,16 @@ fn run(cli: Cli) -> Result<()> {
             let p = outcome.profile;
             writeln!(
                 stdout,
-                "wall time in:     robots and mapping {:.1} s, agents (mesh, compose) {:.1} s, exploration {:.1} s, metrics {:.1} s, waiting for estimates {:.1} s",
-                p.robots_s, p.agents_s, p.explore_s, p.metrics_s, p.estimate_wait_s
+                "wall time in:     steps {:.1} s, metrics {:.1} s, waiting for estimates {:.1} s",
+                p.steps_s, p.metrics_s, p.estimate_wait_s
+            )?;
+            writeln!(
+                stdout,
+                "steps' CPU:       robots and mapping {:.1} s, agents (mesh, compose) {:.1} s, exploration {:.1} s, over {} cores",
+                p.robots_s,
+                p.agents_s,
+                p.explore_s,
+                std::thread::available_parallelism().map_or(1, std::num::NonZero::get)
             )?;
             writeln!(
                 stdout,

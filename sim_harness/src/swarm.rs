@@ -118,13 +118,15 @@ struct SimAgent<M> {
 /// What an agent's mesh endpoint delivered this step, and its estimate due back, if any.
 type Inbox = (Vec<MeshEvent>, Option<EstimateOutcome>);
 
-/// What an agent's step produced: messages to publish, an estimate to start on a worker
-/// thread, and the time an estimate run inline took.
+/// What a robot's and its agent's step produced: messages to publish, an estimate to start on
+/// a worker thread, the time an estimate run inline took, and where the time went.
 #[derive(Default)]
 struct Stepped {
     out: Vec<Outgoing>,
     job: Option<EstimateJob>,
     inline_s: f64,
+    /// Seconds spent by the robot, the agent and the explorer.
+    times: [f64; 3],
 }
 
 /// An estimate running on a worker thread, taken back at a fixed simulated step.
@@ -213,18 +215,21 @@ pub struct FalseMergeEvidence {
 /// Where the wall-clock time of a run went, seconds.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Profile {
-    /// Driving, odometry, lidar and each robot's own mapping.
+    /// Wall time of the steps: robots, agents and explorers, in parallel (estimates aside).
+    pub steps_s: f64,
+    /// Driving, odometry, lidar and each robot's own mapping (summed over threads).
     pub robots_s: f64,
-    /// The agents' mesh traffic and bookkeeping (`handle`, `poll`), composition included.
+    /// The agents' mesh traffic and bookkeeping (`handle`, `poll`), composition included
+    /// (summed over threads).
     pub agents_s: f64,
     /// The merge engine's estimates (on worker threads when they take simulated time, so
     /// partly in parallel with the rest).
     pub estimates_s: f64,
     /// The main loop waiting for an estimate due back before it had finished.
     pub estimate_wait_s: f64,
-    /// Exploration planning.
+    /// Exploration planning (summed over threads).
     pub explore_s: f64,
-    /// Metrics against the truth.
+    /// Metrics against the truth (wall time).
     pub metrics_s: f64,
 }
 
@@ -547,20 +552,14 @@ impl<'w, M: Mesh> Sim<'w, M> {
             let t_s = steps as f64 * dt;
             hook(t_s);
             self.clock.advance(Duration::from_secs_f64(dt));
-            let t0 = Instant::now();
-            self.step_robots(t_s, dt);
+            let (t0, waited) = (Instant::now(), self.profile.estimate_wait_s);
+            self.step(steps, t_s, dt);
             let t1 = Instant::now();
-            self.step_agents(steps);
-            let t2 = Instant::now();
-            self.step_explorers(t_s);
-            let t3 = Instant::now();
-            self.profile.robots_s += (t1 - t0).as_secs_f64();
-            // Estimates are timed inside `step_agents`.
-            self.profile.agents_s += (t2 - t1).as_secs_f64();
-            self.profile.explore_s += (t3 - t2).as_secs_f64();
+            self.profile.steps_s +=
+                (t1 - t0).as_secs_f64() - (self.profile.estimate_wait_s - waited);
             if steps % sample_every == 0 {
                 self.sample(t_s);
-                self.profile.metrics_s += t3.elapsed().as_secs_f64();
+                self.profile.metrics_s += t1.elapsed().as_secs_f64();
                 let target = self.scenario.stop_at_coverage;
                 if let (Some(share), Some(last)) = (target, self.samples.last()) {
                     if last.team_coverage >= share {
@@ -579,54 +578,60 @@ impl<'w, M: Mesh> Sim<'w, M> {
         }
         Ok(self.finish(sim_s, started.elapsed().as_secs_f64(), steps))
     }
-
-    fn step_robots(&mut self, t_s: f64, dt: f64) {
-        let now = self.now();
-        let scan_period = 1.0 / self.scenario.lidar.rate_hz;
-        let (world, scenario) = (self.world, self.scenario);
-        // A robot touches only itself and reads the world, so robots step in parallel; each
-        // has its own random stream, so the split does not change the result.
-        let step_one = |robot: &mut SimRobot| -> (Se2, Option<OccupancyGrid>) {
-            let estimate = if let Some(track) = robot.replay.as_mut() {
-                replay_step(
-                    &mut robot.mapper,
-                    track,
-                    &mut robot.truth,
-                    &mut robot.distance_m,
-                    &robot.world_from_start,
-                    t_s,
-                );
-                robot.mapper.map_from_robot()
-            } else {
-                drive_step(robot, world, scenario, t_s, dt, scan_period)
-            };
-            let grid = (t_s >= robot.next_map_s).then(|| {
-                robot.next_map_s += scenario.map_interval_s;
-                robot.mapper.map().to_grid()
-            });
-            (estimate, grid)
-        };
-        let stepped = in_parallel(self.robots.iter_mut().collect(), &step_one);
-        for (agent, (estimate, grid)) in self.agents.iter_mut().zip(stepped) {
-            if let Some(grid) = grid {
-                agent.node.set_local_grid(grid);
-            }
-            // A scan matcher's pose is good to a few centimetres; say so.
-            agent.node.set_local_pose(
-                estimate,
-                [0.0025, 0.0, 0.0, 0.0, 0.0025, 0.0, 0.0, 0.0, 0.0003],
-                now,
-            );
-        }
-    }
 }
 
-/// What an explorer plans from.
-struct ExploreInput {
-    map: Arc<OccupancyGrid>,
-    pose: Se2,
-    teammates: Vec<Point2<f64>>,
-    claims: Vec<Point2<f64>>,
+/// One robot's step: it follows its command (or its log), and its mapper's pose estimate,
+/// with its map when one is due for its agent.
+fn step_robot(
+    robot: &mut SimRobot,
+    world: &World,
+    scenario: &Scenario,
+    t_s: f64,
+    dt: f64,
+    scan_period: f64,
+) -> (Se2, Option<OccupancyGrid>) {
+    let estimate = if let Some(track) = robot.replay.as_mut() {
+        replay_step(
+            &mut robot.mapper,
+            track,
+            &mut robot.truth,
+            &mut robot.distance_m,
+            &robot.world_from_start,
+            t_s,
+        );
+        robot.mapper.map_from_robot()
+    } else {
+        drive_step(robot, world, scenario, t_s, dt, scan_period)
+    };
+    let grid = (t_s >= robot.next_map_s).then(|| {
+        robot.next_map_s += scenario.map_interval_s;
+        robot.mapper.map().to_grid()
+    });
+    (estimate, grid)
+}
+
+/// One explorer's step on its agent's merged map (its own before anything merged): the
+/// robot's next command, and the frontier it heads for, which the agent publishes. A
+/// replayed robot follows its log.
+fn explore(robot: &mut SimRobot, node: &mut Node, now: Now, t_s: f64) {
+    if robot.replay.is_some() {
+        return;
+    }
+    let Some(map) = node.merged().or(node.local_grid()).cloned() else {
+        return;
+    };
+    let Some(pose) = node.local_pose() else {
+        return;
+    };
+    let status = node.peer_status(now);
+    let teammates: Vec<Point2<f64>> = status
+        .iter()
+        .filter_map(|p| p.pose.map(|q| q.translation.vector.into()))
+        .collect();
+    let claims: Vec<Point2<f64>> = status.iter().filter_map(|p| p.goal).collect();
+    let command = robot.explorer.step(&map, &pose, &teammates, &claims, t_s);
+    robot.command = (command.v_mps, command.w_rps);
+    node.set_goal(command.goal);
 }
 
 /// `f` over `items` on rayon's pool (one thread per core), results in item order. Each item
@@ -705,7 +710,21 @@ impl<'w, M: Mesh> Sim<'w, M> {
     /// outcome lands at the same simulated instant however fast the machine is, so runs stay
     /// reproducible, while the estimates of several agents and the robots' stepping share
     /// the machine's cores.
-    fn step_agents(&mut self, step: u64) {
+    /// One step of every robot and its agent: the robot drives, scans and maps, its agent
+    /// handles what the mesh delivered, publishes, starts an estimate and composes, and its
+    /// explorer plans on the result.
+    ///
+    /// Each robot and its agent touch only themselves (each robot has its own random stream),
+    /// so they step in parallel, in one phase: a robot matching a scan, an agent composing and
+    /// an explorer replanning take milliseconds while the rest take microseconds, and with
+    /// one phase for each the other core waited at every barrier. The mesh is read before and
+    /// written after, in agent order, so runs stay reproducible.
+    ///
+    /// An estimate that takes simulated time runs on its own thread from the step it starts
+    /// and is taken back exactly `estimate_latency_s` later, waiting for it if need be: the
+    /// outcome lands at the same simulated instant however fast the machine is, while the
+    /// estimates of several agents and the robots' stepping share the machine's cores.
+    fn step(&mut self, step: u64, t_s: f64, dt: f64) {
         let now = self.now();
         let latency_steps =
             (self.scenario.estimate_latency_s / self.scenario.dt_s()).round() as u64;
@@ -726,20 +745,29 @@ impl<'w, M: Mesh> Sim<'w, M> {
                 .map(|pending| {
                     let started = Instant::now();
                     let outcome = pending.join();
-                    let waited = started.elapsed().as_secs_f64();
-                    self.profile.estimate_wait_s += waited;
-                    self.profile.agents_s -= waited;
+                    self.profile.estimate_wait_s += started.elapsed().as_secs_f64();
                     self.profile.estimates_s += outcome.elapsed.as_secs_f64();
                     outcome
                 });
             inboxes.push(Some((events, finished)));
         }
-        // Each agent's own work, in parallel: it touches only its node. Handling, publishing
-        // and composing were done one agent after another, and a node decoding a peer's map or
-        // counting a revision's cells kept the other core waiting.
+        let (world, scenario) = (self.world, self.scenario);
+        let scan_period = 1.0 / scenario.lidar.rate_hz;
         let inline = latency_steps == 0;
-        let work = |(node, inbox): (&mut Node, Option<Inbox>)| -> Stepped {
+        let work = |((robot, node), inbox): ((&mut SimRobot, &mut Node), Option<Inbox>)| {
+            let t0 = Instant::now();
             let mut stepped = Stepped::default();
+            let (estimate, grid) = step_robot(robot, world, scenario, t_s, dt, scan_period);
+            if let Some(grid) = grid {
+                node.set_local_grid(grid);
+            }
+            // A scan matcher's pose is good to a few centimetres; say so.
+            node.set_local_pose(
+                estimate,
+                [0.0025, 0.0, 0.0, 0.0, 0.0025, 0.0, 0.0, 0.0, 0.0003],
+                now,
+            );
+            let t1 = Instant::now();
             if let Some((events, finished)) = inbox {
                 for event in events {
                     node.handle(event, now);
@@ -759,14 +787,23 @@ impl<'w, M: Mesh> Sim<'w, M> {
                 }
             }
             node.compose(now);
+            let t2 = Instant::now();
+            explore(robot, node, now, t_s);
+            stepped.times = [t1 - t0, t2 - t1, t2.elapsed()].map(|d| d.as_secs_f64());
             stepped
         };
-        let nodes = self.agents.iter_mut().map(|a| &mut a.node).zip(inboxes);
-        let stepped = in_parallel(nodes.collect(), &work);
+        let pairs = self
+            .robots
+            .iter_mut()
+            .zip(self.agents.iter_mut().map(|a| &mut a.node));
+        let stepped = in_parallel(pairs.zip(inboxes).collect(), &work);
         // In agent order again: what each published, and the estimates it started.
         for (agent, stepped) in self.agents.iter_mut().zip(stepped) {
+            let [robots_s, agents_s, explore_s] = stepped.times;
+            self.profile.robots_s += robots_s;
+            self.profile.agents_s += agents_s - stepped.inline_s;
+            self.profile.explore_s += explore_s;
             self.profile.estimates_s += stepped.inline_s;
-            self.profile.agents_s -= stepped.inline_s;
             let Some(mesh) = agent.mesh.as_mut() else {
                 continue;
             };
@@ -787,55 +824,6 @@ impl<'w, M: Mesh> Sim<'w, M> {
                     handle: std::thread::spawn(move || job.run()),
                     due_step: step + latency_steps,
                 });
-            }
-        }
-    }
-
-    fn step_explorers(&mut self, t_s: f64) {
-        let now = self.now();
-        // What each explorer needs from its agent, gathered first, so the planning (the
-        // costly part) can run in parallel over robots.
-        let inputs: Vec<Option<ExploreInput>> = self
-            .robots
-            .iter()
-            .zip(&self.agents)
-            .map(|(robot, agent)| {
-                if robot.replay.is_some() {
-                    // A replayed robot follows its log.
-                    return None;
-                }
-                let node = &agent.node;
-                let map = node.merged().or(node.local_grid()).cloned()?;
-                let pose = node.local_pose()?;
-                let status = node.peer_status(now);
-                Some(ExploreInput {
-                    map,
-                    pose,
-                    teammates: status
-                        .iter()
-                        .filter_map(|p| p.pose.map(|q| q.translation.vector.into()))
-                        .collect(),
-                    claims: status.iter().filter_map(|p| p.goal).collect(),
-                })
-            })
-            .collect();
-        let plan = |(robot, input): (&mut SimRobot, Option<ExploreInput>)| {
-            let input = input?;
-            let command = robot.explorer.step(
-                &input.map,
-                &input.pose,
-                &input.teammates,
-                &input.claims,
-                t_s,
-            );
-            robot.command = (command.v_mps, command.w_rps);
-            Some(command.goal)
-        };
-        let goals: Vec<Option<Option<Point2<f64>>>> =
-            in_parallel(self.robots.iter_mut().zip(inputs).collect(), &plan);
-        for (agent, goal) in self.agents.iter_mut().zip(goals) {
-            if let Some(goal) = goal {
-                agent.node.set_goal(goal);
             }
         }
     }

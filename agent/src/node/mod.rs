@@ -230,6 +230,36 @@ struct MergeState {
     verified: BTreeMap<(MapKey, MapKey), Verified>,
     /// Preparations shared with the other nodes of this process, if any.
     pool: Option<PreparationPool>,
+    /// The revision of each map that estimates take; see [`Rung`].
+    rungs: BTreeMap<MapKey, Rung>,
+}
+
+/// The revision of a map that estimates align: the first revision seen whose known cells
+/// reached its rung of a ladder of [`RUNG_GROWTH`] steps, kept while later revisions stay on
+/// that rung. An estimate finds where a map's frame lies, which a map grown by a few percent
+/// does not move, while preparing each new revision (fields, features, a coarse copy) was the
+/// largest part of estimating. The rung depends only on the map's revisions, so every agent
+/// that heard them takes the same revision and the preparation is shared; composition still
+/// takes every new revision.
+#[derive(Debug, Clone)]
+struct Rung {
+    step: i64,
+    revision: u64,
+    grid: Arc<OccupancyGrid>,
+    features: Option<Arc<FeatureSet>>,
+    known_cells: usize,
+}
+
+/// Known cells grow by this factor from one rung to the next.
+const RUNG_GROWTH: f64 = 1.05;
+
+/// The rung of a map that knows `known` cells.
+fn rung_step(known: usize) -> i64 {
+    if known == 0 {
+        -1
+    } else {
+        ((known as f64).ln() / RUNG_GROWTH.ln()).floor() as i64
+    }
 }
 
 /// A pair this node verified: the known cells of both maps then, when, and the alignment.
@@ -354,6 +384,8 @@ impl Node {
         self.local.grid = Some(Arc::new(grid));
         self.local.revision += 1;
         self.merge.compose_dirty = true;
+        let me = self.me.clone();
+        self.climb(&me);
     }
 
     /// The robot moved: `map_from_robot` in its own map frame, observed at `observed_at`.
@@ -537,6 +569,7 @@ impl Node {
             }
             Body::Features(body) if peer.fresh(epoch, STREAM_FEATURES, seq) => {
                 self.peers.map_mut(&map_key).set_features(&body);
+                self.climb(&map_key);
             }
             Body::Pose(body) if peer.fresh(epoch, STREAM_POSE, seq) => {
                 let age = Duration::from_nanos(body.age_nanos);
@@ -576,6 +609,7 @@ impl Node {
                 if self.merge.placed.contains_key(map_key) {
                     self.merge.compose_dirty = true;
                 }
+                self.climb(map_key);
             }
             GridOutcome::Stale => {}
             GridOutcome::NeedSnapshot => {
@@ -730,37 +764,74 @@ impl Node {
             .collect()
     }
 
-    /// The maps an estimate can take: own map first, then every peer map with a grid.
-    fn mergeable(
-        &self,
-    ) -> impl Iterator<Item = (&MapKey, &Arc<OccupancyGrid>, u64, Option<&Arc<FeatureSet>>)> {
+    /// The maps an estimate can take, at their rungs: own map first, then every peer map
+    /// with a grid.
+    fn mergeable(&self) -> impl Iterator<Item = (&MapKey, &Rung)> {
         let own = self
             .local
             .grid
             .as_ref()
-            .map(|grid| (&self.me, grid, self.local.revision, None));
+            .and_then(|_| self.merge.rungs.get_key_value(&self.me));
         let peers = self.peers.maps().filter_map(|(k, m)| {
-            let (grid, revision) = (m.grid()?, m.revision()?);
-            Some((k, grid, revision, m.features()))
+            m.grid()?;
+            self.merge.rungs.get_key_value(k)
         });
         own.into_iter().chain(peers)
     }
 
-    /// The maps an estimate would run on, own map first, with their known cells.
+    /// Puts the map `key` on its rung after a new revision or new features: a new rung when
+    /// its known cells climbed to one (or it had none), else the rung's revision stays, and
+    /// takes the owner's features for it if they came after the grid.
+    fn climb(&mut self, key: &MapKey) {
+        let (grid, revision, features) = if *key == self.me {
+            let Some(grid) = self.local.grid.clone() else {
+                return;
+            };
+            (grid, self.local.revision, None)
+        } else {
+            let Some(map) = self.peers.map(key) else {
+                return;
+            };
+            let (Some(grid), Some(revision)) = (map.grid().cloned(), map.revision()) else {
+                return;
+            };
+            (grid, revision, map.features().cloned())
+        };
+        let known_cells = self.known_cells(key, revision, &grid);
+        let step = rung_step(known_cells);
+        match self.merge.rungs.get_mut(key) {
+            Some(rung) if rung.step == step && rung.revision <= revision => {
+                if rung.revision == revision && rung.features.is_none() {
+                    rung.features = features;
+                }
+            }
+            _ => {
+                self.merge.rungs.insert(
+                    key.clone(),
+                    Rung {
+                        step,
+                        revision,
+                        grid,
+                        features,
+                        known_cells,
+                    },
+                );
+            }
+        }
+    }
+
+    /// The maps an estimate would run on, own map first, at their rungs.
     fn inputs(&mut self) -> Vec<MergeInput> {
-        let maps: Vec<_> = self
-            .mergeable()
-            .map(|(k, grid, revision, features)| {
-                (k.clone(), Arc::clone(grid), revision, features.cloned())
-            })
-            .collect();
-        maps.into_iter()
-            .map(|(key, grid, revision, features)| MergeInput {
-                known_cells: self.known_cells(&key, revision, &grid),
-                key,
-                grid,
-                revision,
-                features,
+        // Maps no longer heard of leave their rungs behind.
+        let live: Vec<MapKey> = self.mergeable().map(|(k, _)| k.clone()).collect();
+        self.merge.rungs.retain(|k, _| live.contains(k));
+        self.mergeable()
+            .map(|(key, rung)| MergeInput {
+                key: key.clone(),
+                grid: Arc::clone(&rung.grid),
+                revision: rung.revision,
+                features: rung.features.clone(),
+                known_cells: rung.known_cells,
             })
             .collect()
     }
@@ -1281,4 +1352,65 @@ fn same_links(a: &[Link], b: &[Link]) -> bool {
         && a.iter()
             .zip(b)
             .all(|(x, y)| x.peer == y.peer && x.peer_map_epoch == y.peer_map_epoch && close(x, y))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use engine::grid::{FREE, GridGeometry, UNKNOWN};
+
+    /// A 100 x 100 grid that knows its first `n` cells, row by row.
+    fn grid(n: u32) -> OccupancyGrid {
+        let geometry = GridGeometry::new(100, 100, 0.05, Se2::identity()).unwrap();
+        let mut g = OccupancyGrid::filled(geometry, UNKNOWN);
+        for i in 0..n {
+            g.set(i % 100, i / 100, FREE);
+        }
+        g
+    }
+
+    fn node() -> Node {
+        Node::new(NodeConfig {
+            swarm: SwarmId::new("test").unwrap(),
+            robot: RobotId::new("r0").unwrap(),
+            epoch: 1,
+            timing: Timing::default(),
+            keyframe_interval: 50,
+            merge: MergeOptions::default(),
+        })
+    }
+
+    #[test]
+    fn estimates_take_a_map_at_its_rung_and_composition_every_revision() {
+        let mut node = node();
+        // 4100 known cells: rung 170, which runs from 4001 to 4201 cells.
+        node.set_local_grid(grid(4100));
+        // 2% more: the same rung, so estimates keep revision 1.
+        node.set_local_grid(grid(4200));
+        assert_eq!(node.local.revision, 2);
+        let inputs = node.inputs();
+        assert_eq!((inputs[0].revision, inputs[0].known_cells), (1, 4100));
+        assert_eq!(inputs[0].grid.cells(), grid(4100).cells());
+        // 4400: the next rung, at the revision that reached it.
+        node.set_local_grid(grid(4400));
+        let inputs = node.inputs();
+        assert_eq!((inputs[0].revision, inputs[0].known_cells), (3, 4400));
+        // The merged map is composed from the newest revision whatever the rung.
+        node.set_local_grid(grid(4405));
+        assert_eq!(node.inputs()[0].revision, 3);
+        assert!(node.recompose(Now::of(&*crate::clock::ManualClock::new(0))));
+        let merged = node.merged().unwrap();
+        assert_eq!(merged.census().known_cells(), 4405);
+    }
+
+    #[test]
+    fn rungs_climb_by_a_fixed_factor() {
+        assert_eq!(rung_step(0), -1);
+        let steps: Vec<i64> = [1000, 1040, 1049, 1051, 1103, 1104]
+            .iter()
+            .map(|&k| rung_step(k))
+            .collect();
+        // 1000 is rung 141 (1.05^141 = 977.7): 1026.6 starts rung 142 and 1077.9 rung 143.
+        assert_eq!(steps, vec![141, 142, 142, 142, 143, 143]);
+    }
 }
