@@ -8,7 +8,7 @@
 use crate::world::{FREE, WALL, World};
 use engine::geometry::{Se2, wrap_angle};
 use engine::grid::OccupancyGrid;
-use nalgebra::Point2;
+use nalgebra::{Point2, Vector2};
 
 /// A cell value at or above this is occupied in a map being scored (as the engine reads it).
 pub const OCCUPIED_FROM: i8 = 65;
@@ -22,18 +22,29 @@ pub fn coverage(world: &World, grid: &OccupancyGrid, world_from_map: &Se2, strid
     let geo = world.geometry();
     let (w, h) = (geo.width() as usize, geo.height() as usize);
     let stride = stride.max(1);
-    let map_from_world = world_from_map.inverse();
     let mask = world.reachable_mask();
+    // World cell centres into the grid's fractional cells by one affine map, walked along each
+    // row: the coverage of every map at every sample reads tens of thousands of points.
+    let g = grid.geometry();
+    let (gw, gh) = (g.width() as usize, g.height() as usize);
+    let grid_from_world =
+        g.map_from_grid().inverse() * world_from_map.inverse() * geo.map_from_grid();
+    let (rw, rg) = (geo.res_m_per_cell(), g.res_m_per_cell());
+    let step = grid_from_world.rotation * Vector2::new(stride as f64 * rw / rg, 0.0);
+    let cells = grid.cells();
     let (mut total, mut seen) = (0usize, 0usize);
     for row in (0..h).step_by(stride) {
-        for col in (0..w).step_by(stride) {
+        let first = grid_from_world * Point2::new(0.5 * rw, (row as f64 + 0.5) * rw);
+        let first = first.coords / rg;
+        for (k, col) in (0..w).step_by(stride).enumerate() {
             if !mask[row * w + col] {
                 continue;
             }
             total += 1;
-            let p = map_from_world * geo.cell_centre_m(col as i64, row as i64);
-            if grid.value_at(p).is_some_and(|v| v >= 0) {
-                seen += 1;
+            let q = first + step * k as f64;
+            let (c, r) = (q.x.floor(), q.y.floor());
+            if c >= 0.0 && r >= 0.0 && c < gw as f64 && r < gh as f64 {
+                seen += usize::from(cells[r as usize * gw + c as usize] >= 0);
             }
         }
     }
@@ -245,6 +256,54 @@ mod tests {
         // The same map put in the wrong place covers less (here: nothing).
         let wrong = se2(1.0, 3.0, std::f64::consts::FRAC_PI_2);
         assert_eq!(coverage(&world, &g, &wrong, 1), 0.0);
+    }
+
+    /// Coverage as the definition reads: each sampled world cell's centre into the map, one
+    /// point at a time.
+    fn coverage_by_points(
+        world: &World,
+        grid: &OccupancyGrid,
+        world_from_map: &Se2,
+        stride: usize,
+    ) -> f64 {
+        let geo = world.geometry();
+        let (w, h) = (geo.width() as usize, geo.height() as usize);
+        let mask = world.reachable_mask();
+        let (mut total, mut seen) = (0usize, 0usize);
+        for row in (0..h).step_by(stride) {
+            for col in (0..w).step_by(stride) {
+                if mask[row * w + col] {
+                    total += 1;
+                    let p = world_from_map.inverse() * geo.cell_centre_m(col as i64, row as i64);
+                    seen += usize::from(grid.value_at(p).is_some_and(|v| v >= 0));
+                }
+            }
+        }
+        seen as f64 / total.max(1) as f64
+    }
+
+    #[test]
+    fn coverage_walks_the_rows_as_the_points_would_land() {
+        let world = room();
+        // A map on its own lattice (finer, turned, shifted) knowing a disc of the room.
+        let geo = GridGeometry::new(70, 70, 0.07, se2(-2.5, -2.0, 0.4)).unwrap();
+        let mut g = OccupancyGrid::filled(geo, UNKNOWN);
+        for r in 0..70u32 {
+            for c in 0..70u32 {
+                if (f64::from(c) - 35.0).hypot(f64::from(r) - 30.0) < 28.0 {
+                    g.set(c, r, 0);
+                }
+            }
+        }
+        for (x, y, th) in [(1.9, 1.1, 0.3), (2.0, 0.8, -2.0), (0.5, 0.2, 3.0)] {
+            for stride in [1, 3] {
+                let t = se2(x, y, th);
+                let walked = coverage(&world, &g, &t, stride);
+                let pointwise = coverage_by_points(&world, &g, &t, stride);
+                assert!((walked - pointwise).abs() < 1e-9, "{walked} vs {pointwise}");
+                assert!(walked > 0.05, "{walked}");
+            }
+        }
     }
 
     #[test]

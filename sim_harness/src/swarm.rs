@@ -588,8 +588,8 @@ fn step_robot(
     scenario: &Scenario,
     t_s: f64,
     dt: f64,
-    scan_period: f64,
 ) -> (Se2, Option<OccupancyGrid>) {
+    let scan_period = 1.0 / scenario.lidar.rate_hz;
     let estimate = if let Some(track) = robot.replay.as_mut() {
         replay_step(
             &mut robot.mapper,
@@ -752,12 +752,11 @@ impl<'w, M: Mesh> Sim<'w, M> {
             inboxes.push(Some((events, finished)));
         }
         let (world, scenario) = (self.world, self.scenario);
-        let scan_period = 1.0 / scenario.lidar.rate_hz;
         let inline = latency_steps == 0;
         let work = |((robot, node), inbox): ((&mut SimRobot, &mut Node), Option<Inbox>)| {
             let t0 = Instant::now();
             let mut stepped = Stepped::default();
-            let (estimate, grid) = step_robot(robot, world, scenario, t_s, dt, scan_period);
+            let (estimate, grid) = step_robot(robot, world, scenario, t_s, dt);
             if let Some(grid) = grid {
                 node.set_local_grid(grid);
             }

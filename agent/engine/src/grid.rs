@@ -284,6 +284,12 @@ impl OccupancyGrid {
         self.get(c, r)
     }
 
+    /// Cells that are not unknown: `census().known_cells()` in one branch-free pass (the agent
+    /// counts every revision of every map it hears).
+    pub fn known_cells(&self) -> usize {
+        self.cells.iter().map(|&v| usize::from(v != UNKNOWN)).sum()
+    }
+
     /// Counts of (unknown, free, occupied) cells; values 1..=99 count as occupied at >= 50.
     pub fn census(&self) -> Census {
         let mut census = Census::default();
@@ -656,6 +662,9 @@ mod tests {
         );
         let c = grid.census();
         assert_eq!((c.unknown, c.free, c.occupied), (18, 1, 1));
+        assert_eq!(grid.known_cells(), c.known_cells());
+        grid.set(4, 3, 100);
+        assert_eq!(grid.known_cells(), 3);
     }
 
     #[test]

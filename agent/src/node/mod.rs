@@ -988,7 +988,7 @@ impl Node {
             .get(key)
             .filter(|(r, _)| *r == revision)
             .map(|(_, n)| *n);
-        let n = cached.unwrap_or_else(|| grid.census().known_cells());
+        let n = cached.unwrap_or_else(|| grid.known_cells());
         self.merge.known.insert(key.clone(), (revision, n));
         n
     }
