@@ -147,13 +147,8 @@ impl Fields {
         let centre = |i: usize| Point2::new((i % w) as f64 + 0.5, (i / w) as f64 + 0.5);
         // Structure only: a lone occupied cell is speckle (a person, a chair leg, sensor noise),
         // which differs from map to map and would count as a conflict wherever it lands.
-        let is_wall = |c: i64, r: i64| {
-            c >= 0
-                && r >= 0
-                && c < i64::from(width)
-                && r < i64::from(height)
-                && kinds[(r * i64::from(width) + c) as usize] == CellKind::Wall
-        };
+        let kind = |c: i64, r: i64| kind_in(&kinds, width, height, c, r);
+        let is_wall = |c: i64, r: i64| kind(c, r) == CellKind::Wall;
         let walls = kinds
             .iter()
             .enumerate()
@@ -173,14 +168,7 @@ impl Fields {
                 let mut side = Vector2::zeros();
                 for dr in -SIDE_RADIUS..=SIDE_RADIUS {
                     for dc in -SIDE_RADIUS..=SIDE_RADIUS {
-                        let inside = c + dc >= 0
-                            && r + dr >= 0
-                            && c + dc < i64::from(width)
-                            && r + dr < i64::from(height);
-                        if inside
-                            && kinds[((r + dr) * i64::from(width) + c + dc) as usize]
-                                == CellKind::Free
-                        {
+                        if kind(c + dc, r + dr) == CellKind::Free {
                             side += Vector2::new(dc as f64, dr as f64);
                         }
                     }
@@ -279,11 +267,7 @@ impl Fields {
     /// Kind of a cell; unknown outside.
     #[inline]
     pub fn kind(&self, c: i64, r: i64) -> CellKind {
-        if c < 0 || r < 0 || c >= i64::from(self.width) || r >= i64::from(self.height) {
-            CellKind::Unknown
-        } else {
-            self.kinds[(r * i64::from(self.width) + c) as usize]
-        }
+        kind_in(&self.kinds, self.width, self.height, c, r)
     }
 
     /// Distance to the nearest wall; infinite outside.
@@ -306,6 +290,16 @@ impl Fields {
     pub fn faces(&self, p: Point2<f64>, side: Vector2<f64>) -> bool {
         let q = p + FREE_SIDE_CELLS * side;
         side == Vector2::zeros() || self.kind(floor_i64(q.x), floor_i64(q.y)) != CellKind::Unknown
+    }
+}
+
+/// Kind of cell `(c, r)` of a `width` x `height` grid of `kinds`; unknown outside.
+#[inline]
+fn kind_in(kinds: &[CellKind], width: u32, height: u32, c: i64, r: i64) -> CellKind {
+    if c < 0 || r < 0 || c >= i64::from(width) || r >= i64::from(height) {
+        CellKind::Unknown
+    } else {
+        kinds[(r * i64::from(width) + c) as usize]
     }
 }
 
