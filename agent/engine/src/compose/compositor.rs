@@ -39,7 +39,7 @@ pub struct ComposeItem<'a> {
 }
 
 /// Input cells per side of the tiles a new revision is compared in.
-const PATCH_TILE: u32 = 32;
+const PATCH_TILE: u32 = 16;
 
 /// A rectangle of canvas cells, half-open (the default is empty).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
