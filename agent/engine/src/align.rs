@@ -19,6 +19,7 @@ use crate::parallel;
 use crate::ransac::{self, RansacOptions};
 use crate::verify::{self, Agreement, VerifyOptions};
 use nalgebra::{Isometry2, Point2, Vector2};
+use std::sync::OnceLock;
 
 /// Every alignment parameter, with defaults that hold for every building.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -131,67 +132,62 @@ pub enum AlignError {
     ResolutionMismatch(f64, f64),
 }
 
-/// One grid made ready for alignment; compute once per grid revision and reuse.
+/// One grid made ready for alignment; keep one per grid revision and reuse it.
+///
+/// The fine fields are built at once: every alignment needs them, and building them checks
+/// that OpenCV takes the grid. What only a search uses (the coarse fields, ORB features and
+/// wall directions) is built on first use, once, by whichever thread needs it first while
+/// others wait: a pair whose last placement still holds is only re-verified on the fine
+/// fields, and in a live swarm most pairs are such pairs, so most revisions never need the
+/// rest. A part that fails to build is logged once and left out of every search on this
+/// revision (the search goes on with the candidates the other parts give).
 #[derive(Clone, Debug)]
 pub struct PreparedMap {
     grid: OccupancyGrid,
     fine: Fields,
-    coarse: Fields,
     coarse_factor: u32,
-    features: FeatureSet,
-    directions: OrientationHistogram,
+    coarse_field: FieldOptions,
+    feature_options: FeatureOptions,
+    coarse: OnceLock<Option<Fields>>,
+    features: OnceLock<Option<FeatureSet>>,
+    directions: OnceLock<Option<OrientationHistogram>>,
 }
 
 impl PreparedMap {
-    /// Builds fields and features for a grid.
+    /// Builds the fine fields of a grid; the rest comes when a search needs it.
     pub fn new(grid: OccupancyGrid, options: &AlignOptions) -> Result<Self, AlignError> {
-        Self::build(grid, None, options)
+        let res = grid.geometry().res_m_per_cell();
+        let coarse_factor = (options.coarse_cell_m / res).round().clamp(1.0, 64.0) as u32;
+        let clock = std::time::Instant::now();
+        let fine = Fields::new(&grid, &options.field)?;
+        tracing::trace!(
+            ms = clock.elapsed().as_secs_f64() * 1e3,
+            "prepare timing: fine fields"
+        );
+        Ok(Self {
+            grid,
+            fine,
+            coarse_factor,
+            coarse_field: options.coarse_field,
+            feature_options: options.features,
+            coarse: OnceLock::new(),
+            features: OnceLock::new(),
+            directions: OnceLock::new(),
+        })
     }
 
-    /// Builds fields for a grid whose ORB features were computed elsewhere (a peer publishes
-    /// its own, for the same grid revision), saving the extraction. Features only propose
-    /// candidates; every verdict is still measured on the grid.
+    /// Like [`new`](Self::new) for a grid whose ORB features were computed elsewhere (a peer
+    /// publishes its own, for the same grid revision), saving the extraction. Features only
+    /// propose candidates; every verdict is still measured on the grid.
     pub fn with_features(
         grid: OccupancyGrid,
         features: FeatureSet,
         options: &AlignOptions,
     ) -> Result<Self, AlignError> {
-        Self::build(grid, Some(features), options)
-    }
-
-    fn build(
-        grid: OccupancyGrid,
-        features: Option<FeatureSet>,
-        options: &AlignOptions,
-    ) -> Result<Self, AlignError> {
-        let res = grid.geometry().res_m_per_cell();
-        let coarse_factor = (options.coarse_cell_m / res).round().clamp(1.0, 64.0) as u32;
-        let clock = std::time::Instant::now();
-        let fine = Fields::new(&grid, &options.field)?;
-        let t_fine = clock.elapsed();
-        let coarse = Fields::coarsen(&grid, coarse_factor, &options.coarse_field)?;
-        let t_coarse = clock.elapsed();
-        let features = match features {
-            Some(given) => given,
-            None => features::extract(&grid, &options.features)?,
-        };
-        let t_orb = clock.elapsed();
-        let directions = OrientationHistogram::new(&grid)?;
-        tracing::debug!(
-            fields_ms = t_fine.as_secs_f64() * 1e3,
-            coarse_ms = (t_coarse - t_fine).as_secs_f64() * 1e3,
-            orb_ms = (t_orb - t_coarse).as_secs_f64() * 1e3,
-            directions_ms = (clock.elapsed() - t_orb).as_secs_f64() * 1e3,
-            "prepare timing"
-        );
-        Ok(Self {
-            grid,
-            fine,
-            coarse,
-            coarse_factor,
-            features,
-            directions,
-        })
+        let map = Self::new(grid, options)?;
+        // A fresh cell: the set cannot fail.
+        let _ = map.features.set(Some(features));
+        Ok(map)
     }
 
     /// The grid it was made from.
@@ -199,15 +195,61 @@ impl PreparedMap {
         &self.grid
     }
 
-    /// Its ORB features.
-    pub fn features(&self) -> &FeatureSet {
-        &self.features
+    /// Its ORB features, extracted now if nothing asked for them before; `None` when the
+    /// extraction failed (logged).
+    pub fn features(&self) -> Option<&FeatureSet> {
+        part(&self.features, "ORB features", || {
+            features::extract(&self.grid, &self.feature_options)
+        })
+    }
+
+    /// Its ORB features if they are at hand (given, or extracted for a search), without
+    /// extracting them.
+    pub fn features_at_hand(&self) -> Option<&FeatureSet> {
+        self.features.get().and_then(Option::as_ref)
+    }
+
+    /// Its coarse fields, for the exhaustive search.
+    fn coarse(&self) -> Option<&Fields> {
+        part(&self.coarse, "coarse fields", || {
+            Fields::coarsen(&self.grid, self.coarse_factor, &self.coarse_field)
+        })
+    }
+
+    /// Its wall directions, for the search's rotation windows.
+    fn directions(&self) -> Option<&OrientationHistogram> {
+        part(&self.directions, "wall directions", || {
+            OrientationHistogram::new(&self.grid)
+        })
     }
 
     /// Number of wall cells.
     pub fn wall_cells(&self) -> usize {
         self.fine.walls.len()
     }
+}
+
+/// The part in `cell`, built by `build` on first use; a failure is logged once and kept.
+fn part<'a, T>(
+    cell: &'a OnceLock<Option<T>>,
+    what: &str,
+    build: impl FnOnce() -> Result<T, FeatureError>,
+) -> Option<&'a T> {
+    cell.get_or_init(|| {
+        let clock = std::time::Instant::now();
+        let built = build();
+        tracing::trace!(
+            part = what,
+            ms = clock.elapsed().as_secs_f64() * 1e3,
+            "prepare timing"
+        );
+        built
+            .map_err(|e| {
+                tracing::warn!(part = what, error = %e, "left out of this map's searches");
+            })
+            .ok()
+    })
+    .as_ref()
 }
 
 /// Why a pair was not merged.
@@ -238,7 +280,8 @@ pub struct PairAlignment {
     pub runner_up_ratio: f64,
     /// In [0, 1]: acceptance times the margin over the runner-up.
     pub confidence: f64,
-    /// Keypoints of A and B.
+    /// Keypoints of A and B; `(0, 0)` when the pair was only re-verified (no search, so no
+    /// features looked at).
     pub keypoints: (usize, usize),
     /// One-to-one ratio-tested matches.
     pub matches: usize,
@@ -577,9 +620,8 @@ fn align_directed(
     if (res - res_b).abs() > 1e-9 * res {
         return Err(AlignError::ResolutionMismatch(res, res_b));
     }
-    let keypoints = (a.features.len(), b.features.len());
     let refiner = Refiner::new(a, b, options);
-    let nothing = |matches, orb_inliers| PairAlignment {
+    let nothing = |keypoints, matches, orb_inliers| PairAlignment {
         verdict: Err(Rejection::NoCandidate),
         a_map_from_b_map: None,
         agreement: Agreement::default(),
@@ -591,7 +633,7 @@ fn align_directed(
         candidates: 0,
     };
     if b.fine.walls.is_empty() || a.fine.walls.is_empty() {
-        return Ok(nothing(0, 0));
+        return Ok(nothing((0, 0), 0, 0));
     }
 
     // Re-verify last round's estimate: if it still holds, there is nothing to search for.
@@ -606,7 +648,7 @@ fn align_directed(
                 agreement: agr,
                 runner_up_ratio: 0.0,
                 confidence: agr.acceptance(),
-                keypoints,
+                keypoints: (0, 0),
                 matches: 0,
                 orb_inliers: 0,
                 candidates: 1,
@@ -620,47 +662,63 @@ fn align_directed(
 
     // ORB matches under rigid RANSAC, in fine cells.
     let clock = std::time::Instant::now();
-    let matches = matching::match_features(&a.features, &b.features, &options.matching);
-    let keypoint = |k: &features::Keypoint| Point2::new(f64::from(k.x_cells), f64::from(k.y_cells));
-    let src: Vec<Point2<f64>> = matches
-        .iter()
-        .map(|m| keypoint(&b.features.keypoints[m.b]))
-        .collect();
-    let dst: Vec<Point2<f64>> = matches
-        .iter()
-        .map(|m| keypoint(&a.features.keypoints[m.a]))
-        .collect();
+    let (features_a, features_b) = (a.features(), b.features());
+    let keypoints = (
+        features_a.map_or(0, FeatureSet::len),
+        features_b.map_or(0, FeatureSet::len),
+    );
+    let (src, dst): (Vec<Point2<f64>>, Vec<Point2<f64>>) = match (features_a, features_b) {
+        (Some(fa), Some(fb)) => {
+            let keypoint =
+                |k: &features::Keypoint| Point2::new(f64::from(k.x_cells), f64::from(k.y_cells));
+            matching::match_features(fa, fb, &options.matching)
+                .iter()
+                .map(|m| (keypoint(&fb.keypoints[m.b]), keypoint(&fa.keypoints[m.a])))
+                .unzip()
+        }
+        _ => (Vec::new(), Vec::new()),
+    };
+    let matches = src.len();
     let fits = ransac::ransac_rigid(&src, &dst, &options.ransac);
     let orb_inliers = fits.first().map_or(0, |f| f.inliers.len());
     candidates.extend(fits.iter().map(|f| f.target_from_source));
     let t_orb = clock.elapsed();
 
     // The exhaustive coarse search, in coarse cells, scaled to fine cells.
-    let windows = orientation::rotation_windows(&a.directions, &b.directions, &options.orientation);
+    // Without wall directions every rotation is searched, as for a map too plain to say.
+    let windows = a
+        .directions()
+        .zip(b.directions())
+        .and_then(|(da, db)| orientation::rotation_windows(da, db, &options.orientation));
     tracing::trace!(
         windows_deg = ?windows.as_ref().map(|ws| ws.iter().map(|w| w.0.to_degrees().round()).collect::<Vec<_>>()),
         "rotation windows (cells of B into cells of A)"
     );
-    let coarse_points = subsample(&b.coarse.walls, options.coarse_max_points);
-    let coarse_free = b.coarse.search.as_ref().map_or_else(Vec::new, |s| {
-        subsample(&s.free_interior, options.coarse_max_points / 2)
-    });
-    let mut layers = vec![Layer {
-        field: &a.coarse.score,
-        points: &coarse_points,
-    }];
-    if let Some(s) = &a.coarse.search {
-        layers.push(Layer {
-            field: &s.wall_penalty,
-            points: &coarse_free,
-        });
-    }
-    let hits = correlative::search(&layers, windows.as_deref(), &options.search);
+    let hits = match (a.coarse(), b.coarse()) {
+        (Some(coarse_a), Some(coarse_b)) => {
+            let coarse_points = subsample(&coarse_b.walls, options.coarse_max_points);
+            let coarse_free = coarse_b.search.as_ref().map_or_else(Vec::new, |s| {
+                subsample(&s.free_interior, options.coarse_max_points / 2)
+            });
+            let mut layers = vec![Layer {
+                field: &coarse_a.score,
+                points: &coarse_points,
+            }];
+            if let Some(s) = &coarse_a.search {
+                layers.push(Layer {
+                    field: &s.wall_penalty,
+                    points: &coarse_free,
+                });
+            }
+            correlative::search(&layers, windows.as_deref(), &options.search)
+        }
+        _ => Vec::new(),
+    };
     let t_search = clock.elapsed();
     let factor = f64::from(a.coarse_factor);
     candidates.extend(hits.iter().map(|h| hit_to_se2(h, factor)));
     if candidates.is_empty() {
-        return Ok(nothing(matches.len(), orb_inliers));
+        return Ok(nothing(keypoints, matches, orb_inliers));
     }
 
     // Refine every candidate at full resolution and verify it.
@@ -755,7 +813,7 @@ fn align_directed(
         runner_up_ratio,
         confidence,
         keypoints,
-        matches: matches.len(),
+        matches,
         orb_inliers,
         candidates: verified.len(),
     })

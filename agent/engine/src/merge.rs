@@ -261,12 +261,12 @@ pub fn estimate(
                 .collect();
             let best = partners.into_iter().max_by_key(|&p| {
                 let count = *match_counts.entry(ordered(p, u)).or_insert_with(|| {
-                    matching::match_features(
-                        maps[p].features(),
-                        maps[u].features(),
-                        &options.align.matching,
-                    )
-                    .len()
+                    maps[p]
+                        .features()
+                        .zip(maps[u].features())
+                        .map_or(0, |(fp, fu)| {
+                            matching::match_features(fp, fu, &options.align.matching).len()
+                        })
                 });
                 (count, std::cmp::Reverse(p))
             });

@@ -1086,7 +1086,9 @@ impl Node {
         self.stats.last_settled_pairs = outcome.settled_pairs;
         for (k, p) in outcome.prepared {
             if k == self.me && self.local.revision == p.revision {
-                self.local.features = Some((p.revision, Arc::new(p.map.features().clone())));
+                if let Some(features) = p.map.features_at_hand() {
+                    self.local.features = Some((p.revision, Arc::new(features.clone())));
+                }
             }
             self.merge.cache.insert(k, p);
         }

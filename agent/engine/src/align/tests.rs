@@ -192,6 +192,43 @@ fn a_previous_estimate_is_reverified_without_searching() {
     assert!(r.accepted(), "{r:?}");
     assert_eq!(r.candidates, 1, "searched although the prior held");
     check_placed(&r.a_map_from_b_map.unwrap(), &wb, &b);
+    // Nothing only a search uses was built for it...
+    for p in [&pa, &pb] {
+        assert!(p.features_at_hand().is_none());
+        assert!(p.coarse.get().is_none() && p.directions.get().is_none());
+    }
+    assert_eq!(r.keypoints, (0, 0));
+    // ...and a search builds it, once, on the same prepared maps.
+    let searched = align_pair(&pa, &pb, None, &opts).unwrap();
+    assert!(searched.accepted(), "{searched:?}");
+    for p in [&pa, &pb] {
+        let features = p
+            .features_at_hand()
+            .expect("features extracted for the search");
+        assert!(!features.is_empty());
+        assert!(p.coarse.get().is_some_and(Option::is_some));
+        assert!(p.directions.get().is_some_and(Option::is_some));
+    }
+    assert!(searched.keypoints.0 > 0 && searched.keypoints.1 > 0);
+}
+
+#[test]
+fn features_given_with_a_map_are_at_hand_and_used() {
+    let world = floor(600, 420, 21);
+    let opts = AlignOptions::default();
+    let a = piece(&world, rect(0, 0, 400, 320), &se2(0.0, 0.0, 0.0), 1);
+    let extracted = PreparedMap::new(a.clone(), &opts).unwrap();
+    let features = extracted.features().unwrap().clone();
+    let given = PreparedMap::with_features(a, features.clone(), &opts).unwrap();
+    assert_eq!(given.features_at_hand(), Some(&features));
+    // A set that is not this grid's would be used as it is: it proposes, the grid decides.
+    let none = PreparedMap::with_features(
+        piece(&world, rect(0, 0, 400, 320), &se2(0.0, 0.0, 0.0), 1),
+        FeatureSet::default(),
+        &opts,
+    )
+    .unwrap();
+    assert_eq!(none.features().map(FeatureSet::len), Some(0));
 }
 
 #[test]
