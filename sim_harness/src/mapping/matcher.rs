@@ -323,22 +323,22 @@ impl ScanMatcher {
         let height = ((hi.y + margin).ceil() as i64 - row0).max(1) as usize;
         // Hits of the cells more likely occupied than free (0 elsewhere), and which cells are
         // more likely free.
-        let cells = map.read_window(col0, row0, width, height, (0u16, false), |l, h| {
+        // Wall cells are a small share of the window: after this one pass over it, the
+        // stages below visit them alone.
+        let mut cells = map.read_window(col0, row0, width, height, (0u16, false), |l, h| {
             if l > 0 { (h.max(1), false) } else { (0, l < 0) }
         });
-        let free: Vec<bool> = cells.iter().map(|c| c.1).collect();
-        let mut hits: Vec<u16> = cells.iter().map(|c| c.0).collect();
-        drop(cells);
+        let mut walls = wall_cells(&cells);
         if o.facing_cells > 0.0 {
             facing_the_sensor(
-                &mut hits,
-                &free,
+                &mut cells,
+                &mut walls,
                 width,
                 centre - Vector2::new(col0 as f64, row0 as f64),
                 o.facing_cells,
             );
         }
-        let weights = surface_weights(&hits, width, height, o.surface_radius_cells);
+        let weights = surface_weights(&cells, &walls, width, o.surface_radius_cells);
         let mut values = vec![0f32; width * height];
         let kernel: Vec<(i64, i64, f32)> = (-reach..=reach)
             .flat_map(|dr| (-reach..=reach).map(move |dc| (dc, dr)))
@@ -348,9 +348,7 @@ impl ScanMatcher {
                     .then(|| (dc, dr, (-d2 / (2.0 * sigma * sigma)).exp() as f32))
             })
             .collect();
-        let mut walls = 0;
-        for (i, &w) in weights.iter().enumerate().filter(|(_, w)| **w > 0.0) {
-            walls += 1;
+        for (&i, &w) in walls.iter().zip(&weights) {
             let (c, r) = ((i % width) as i64, (i / width) as i64);
             for &(dc, dr, k) in &kernel {
                 let (cc, rr) = (c + dc, r + dr);
@@ -369,7 +367,7 @@ impl ScanMatcher {
             height,
             values,
         };
-        (field, walls)
+        (field, walls.len())
     }
 
     /// The best whole-cell pose per coarse rotation, best `candidates` of them first.
@@ -544,63 +542,77 @@ impl Prior {
     }
 }
 
-/// Each cell's peak in the likelihood field: 0 off the walls (`hits` 0), else its hits over
-/// the most hits of any cell within `radius` cells (a square window, clipped to the grid); 1
-/// everywhere on the walls when `radius` is 0.
-fn surface_weights(hits: &[u16], width: usize, height: usize, radius: u32) -> Vec<f32> {
-    if radius == 0 {
-        return hits
-            .iter()
-            .map(|&h| if h > 0 { 1.0 } else { 0.0 })
-            .collect();
-    }
-    // Only wall cells need a weight, and they are a small share of the window: each reads its
-    // neighbourhood directly instead of running a maximum filter over the whole window.
-    let r = radius as usize;
-    let mut out = vec![0f32; hits.len()];
-    for (i, (o, &h)) in out.iter_mut().zip(hits).enumerate() {
-        if h == 0 {
-            continue;
-        }
-        let (c, row) = (i % width, i / width);
-        let (c0, c1) = (c.saturating_sub(r), (c + r + 1).min(width));
-        let most = (row.saturating_sub(r)..(row + r + 1).min(height))
-            .filter_map(|rr| hits.get(rr * width + c0..rr * width + c1)?.iter().max())
-            .max()
-            .copied()
-            .unwrap_or(h);
-        *o = f32::from(h) / f32::from(most.max(h));
-    }
-    out
+/// The window the field is built from: per cell, its hits if it is more likely occupied than
+/// free (0 elsewhere), and whether it is more likely free.
+type WindowCell = (u16, bool);
+
+/// Indices of the wall cells (hits > 0), in window order.
+fn wall_cells(cells: &[WindowCell]) -> Vec<usize> {
+    cells
+        .iter()
+        .enumerate()
+        .filter(|(_, c)| c.0 > 0)
+        .map(|(i, _)| i)
+        .collect()
 }
 
-/// Leaves out (zeroes) the wall cells whose side towards the sensor at `sensor` (window cells)
-/// the map never saw free `cells` cells in front of them: the far surface of a partition the
-/// robot mapped from the room it has just left. A scan from the new room hits the near surface,
-/// three cells from the far one, and a field that also peaked on the far surface would pull
-/// the match by the wall's thickness until the near one is mapped.
+/// Each wall cell's peak in the likelihood field (one per entry of `walls`): its hits over the
+/// most hits of any cell within `radius` cells (a square window, clipped to the grid); 1 on
+/// every wall cell when `radius` is 0.
+fn surface_weights(cells: &[WindowCell], walls: &[usize], width: usize, radius: u32) -> Vec<f32> {
+    if radius == 0 {
+        return vec![1.0; walls.len()];
+    }
+    let height = cells.len() / width.max(1);
+    let r = radius as usize;
+    walls
+        .iter()
+        .map(|&i| {
+            let h = cells[i].0;
+            let (c, row) = (i % width, i / width);
+            let (c0, c1) = (c.saturating_sub(r), (c + r + 1).min(width));
+            let most = (row.saturating_sub(r)..(row + r + 1).min(height))
+                .filter_map(|rr| {
+                    let span = cells.get(rr * width + c0..rr * width + c1)?;
+                    span.iter().map(|c| c.0).max()
+                })
+                .max()
+                .unwrap_or(h);
+            f32::from(h) / f32::from(most.max(h))
+        })
+        .collect()
+}
+
+/// Leaves out the wall cells whose side towards the sensor at `sensor` (window cells) the map
+/// never saw free `ahead` cells in front of them (zeroes their hits and drops them from
+/// `walls`): the far surface of a partition the robot mapped from the room it has just left.
+/// A scan from the new room hits the near surface, three cells from the far one, and a field
+/// that also peaked on the far surface would pull the match by the wall's thickness until the
+/// near one is mapped.
 fn facing_the_sensor(
-    hits: &mut [u16],
-    free: &[bool],
+    cells: &mut [WindowCell],
+    walls: &mut Vec<usize>,
     width: usize,
     sensor: Vector2<f64>,
-    cells: f64,
+    ahead: f64,
 ) {
-    let height = hits.len() / width.max(1);
-    for (i, h) in hits.iter_mut().enumerate().filter(|(_, h)| **h > 0) {
+    let height = cells.len() / width.max(1);
+    walls.retain(|&i| {
         let at = Vector2::new((i % width) as f64 + 0.5, (i / width) as f64 + 0.5);
         let Some(towards) = (sensor - at).try_normalize(1e-9) else {
-            continue;
+            return true;
         };
-        let q = at + cells * towards;
+        let q = at + ahead * towards;
         let (c, r) = (q.x.floor(), q.y.floor());
         if c < 0.0 || r < 0.0 || c >= width as f64 || r >= height as f64 {
-            continue;
+            return true;
         }
-        if !free[r as usize * width + c as usize] {
-            *h = 0;
+        let facing = cells[r as usize * width + c as usize].1;
+        if !facing {
+            cells[i].0 = 0;
         }
-    }
+        facing
+    });
 }
 
 /// Mean interpolated field value under the points at `pose`.
@@ -647,7 +659,7 @@ fn scan_points(scan: &Scan, res: f64, max_range_m: f64, max_points: usize) -> Ve
 
 #[cfg(test)]
 mod tests {
-    use super::{facing_the_sensor, surface_weights};
+    use super::{facing_the_sensor, surface_weights, wall_cells};
     use nalgebra::Vector2;
 
     #[test]
@@ -655,23 +667,25 @@ mod tests {
         // A 10 x 5 window: a wall three cells thick in columns 4..7, mapped from the right
         // (hits on its surface in column 6, free cells right of it); the rest unknown.
         let (w, h) = (10, 5);
-        let mut hits = vec![0u16; w * h];
-        let mut free = vec![false; w * h];
+        let mut cells = vec![(0u16, false); w * h];
         for r in 0..h {
-            hits[r * w + 6] = 3;
+            cells[r * w + 6].0 = 3;
             for c in 7..w {
-                free[r * w + c] = true;
+                cells[r * w + c].1 = true;
             }
         }
+        let walls = wall_cells(&cells);
+        assert_eq!(walls.len(), h);
         // From the right, where it was seen from: every wall cell stays.
-        let mut seen = hits.clone();
-        facing_the_sensor(&mut seen, &free, w, Vector2::new(9.5, 2.5), 2.0);
-        assert_eq!(seen, hits);
+        let (mut seen, mut seen_walls) = (cells.clone(), walls.clone());
+        facing_the_sensor(&mut seen, &mut seen_walls, w, Vector2::new(9.5, 2.5), 2.0);
+        assert_eq!((&seen, &seen_walls), (&cells, &walls));
         // From the left (the robot went round into the room on the other side): the surface
         // faces away from it, and the match must not be pulled onto it.
-        let mut other = hits.clone();
-        facing_the_sensor(&mut other, &free, w, Vector2::new(0.5, 2.5), 2.0);
-        assert!(other.iter().all(|&h| h == 0), "{other:?}");
+        let (mut other, mut other_walls) = (cells.clone(), walls.clone());
+        facing_the_sensor(&mut other, &mut other_walls, w, Vector2::new(0.5, 2.5), 2.0);
+        assert!(other_walls.is_empty(), "{other_walls:?}");
+        assert!(other.iter().all(|c| c.0 == 0), "{other:?}");
     }
 
     #[test]
@@ -683,25 +697,18 @@ mod tests {
             0, 3, 9, 4, 0, 0, 0, 2,
             0, 0, 1, 0, 0, 0, 0, 0,
         ];
-        let w = surface_weights(&hits, 8, 2, 1);
-        #[rustfmt::skip]
-        let expect = [
-            0.0, 3.0 / 9.0, 1.0, 4.0 / 9.0, 0.0, 0.0, 0.0, 1.0,
-            0.0, 0.0, 1.0 / 9.0, 0.0, 0.0, 0.0, 0.0, 0.0,
-        ];
+        let cells: Vec<(u16, bool)> = hits.iter().map(|&h| (h, h == 0)).collect();
+        let walls = wall_cells(&cells);
+        assert_eq!(walls, [1, 2, 3, 7, 10]);
+        let w = surface_weights(&cells, &walls, 8, 1);
+        let expect = [3.0 / 9.0, 1.0, 4.0 / 9.0, 1.0, 1.0 / 9.0];
         for (i, (got, want)) in w.iter().zip(expect).enumerate() {
-            assert!((got - want).abs() < 1e-6, "cell {i}: {got} against {want}");
+            assert!((got - want).abs() < 1e-6, "wall {i}: {got} against {want}");
         }
         // Radius 0: every wall cell peaks at 1, as a field of equal walls.
-        let flat = surface_weights(&hits, 8, 2, 0);
-        let walls: Vec<bool> = hits.iter().map(|&h| h > 0).collect();
-        assert!(
-            flat.iter()
-                .zip(&walls)
-                .all(|(&v, &wall)| v == if wall { 1.0 } else { 0.0 })
-        );
+        assert_eq!(surface_weights(&cells, &walls, 8, 0), [1.0; 5]);
         // A radius past the grid's edges clips to it.
-        let wide = surface_weights(&hits, 8, 2, 8);
-        assert!((wide[7] - 2.0 / 9.0).abs() < 1e-6);
+        let wide = surface_weights(&cells, &walls, 8, 8);
+        assert!((wide[3] - 2.0 / 9.0).abs() < 1e-6);
     }
 }
