@@ -243,7 +243,7 @@ impl Layer {
             i64::from(self.geometry.height()),
         );
         let new = grid.cells();
-        let mut dirty = Vec::new();
+        let mut dirty: Vec<CellRect> = Vec::new();
         for ty in (region.row..region.row + region.height).step_by(PATCH_TILE as usize) {
             for tx in (region.col..region.col + region.width).step_by(PATCH_TILE as usize) {
                 let tile = CellRect {
@@ -272,7 +272,18 @@ impl Layer {
                     }
                 });
                 if differs {
-                    dirty.push(tile);
+                    // A run of dirty tiles along a row is sampled as one rectangle: the same
+                    // cells (see `sample`), at one call's set-up instead of one per tile.
+                    match dirty.last_mut() {
+                        Some(run)
+                            if run.row == tile.row
+                                && run.height == tile.height
+                                && run.col + run.width == tile.col =>
+                        {
+                            run.width += tile.width;
+                        }
+                        _ => dirty.push(tile),
+                    }
                 }
             }
         }
