@@ -9,6 +9,7 @@ use nalgebra::{Point2, Vector2};
 use opencv::core::Mat;
 use opencv::imgproc;
 use opencv::prelude::*;
+use std::sync::OnceLock;
 
 /// Score of a cell on a wall; the field falls off from there.
 pub const WALL_SCORE: i16 = 100;
@@ -98,6 +99,9 @@ pub struct Fields {
     pub known_samples: Vec<Point2<f64>>,
     /// Known cells in all.
     pub known_cells: usize,
+    /// Each wall's weighted normal for verification, with the neighbourhood radius it was
+    /// computed for; built on first use (see `verify`).
+    normals: OnceLock<(i64, Vec<[f64; 2]>)>,
 }
 
 /// Known cells kept for measuring overlap.
@@ -114,6 +118,11 @@ const SIDE_RADIUS: i64 = 2;
 pub const FREE_SIDE_CELLS: f64 = 2.0;
 
 impl Fields {
+    /// The per-wall cache of normals a verification fills (`verify` computes them).
+    pub(crate) fn normals_cache(&self) -> &OnceLock<(i64, Vec<[f64; 2]>)> {
+        &self.normals
+    }
+
     /// Builds the fields of a grid.
     pub fn new(grid: &OccupancyGrid, options: &FieldOptions) -> Result<Self, FeatureError> {
         let kinds: Vec<CellKind> = grid.cells().iter().map(|&v| CellKind::of(v)).collect();
@@ -234,6 +243,7 @@ impl Fields {
             known_samples,
             known_cells: known,
             search,
+            normals: OnceLock::new(),
         })
     }
 

@@ -15,6 +15,7 @@
 use crate::fields::{CellKind, Fields};
 use crate::geometry::{SymTensor2, floor_i64};
 use nalgebra::Isometry2;
+use std::borrow::Cow;
 
 /// Verification thresholds.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -147,6 +148,29 @@ fn wall_normal(fields: &Fields, c: i64, r: i64, radius: i64) -> Option<(f64, f64
     Some((coherence * normal.cos(), coherence * normal.sin()))
 }
 
+/// Every wall's [`wall_normal`] for `radius`, `[0, 0]` where it has none (a zero normal adds
+/// nothing to a tensor, as no normal). A map is verified against its peers' maps many times
+/// per revision, so the normals are computed once per `Fields` and kept; a call with another
+/// radius than the kept one computes its own.
+fn wall_normals(fields: &Fields, radius: i64) -> Cow<'_, [[f64; 2]]> {
+    let compute = || -> Vec<[f64; 2]> {
+        fields
+            .walls
+            .iter()
+            .map(|p| {
+                wall_normal(fields, floor_i64(p.x), floor_i64(p.y), radius)
+                    .map_or([0.0, 0.0], |(x, y)| [x, y])
+            })
+            .collect()
+    };
+    let (kept_radius, kept) = fields.normals_cache().get_or_init(|| (radius, compute()));
+    if *kept_radius == radius {
+        Cow::Borrowed(kept)
+    } else {
+        Cow::Owned(compute())
+    }
+}
+
 /// Counts `from`'s walls landing on `onto`; normals are turned by `to_common` (radians) into
 /// the frame the two directions' tensors are summed in.
 fn count(
@@ -166,7 +190,13 @@ fn count(
     let (sin, cos) = to_common.sin_cos();
     let walls = &from.walls;
     let stride = walls.len().div_ceil(options.max_points.max(1)).max(1);
-    for (p, side) in walls.iter().zip(&from.free_sides).step_by(stride) {
+    let normals = wall_normals(from, options.normal_radius);
+    for ((p, side), normal) in walls
+        .iter()
+        .zip(&from.free_sides)
+        .zip(normals.iter())
+        .step_by(stride)
+    {
         let q = onto_from_walls * p;
         let (c, r) = (floor_i64(q.x), floor_i64(q.y));
         out.checked += 1;
@@ -183,15 +213,13 @@ fn count(
                 continue;
             }
             out.agree += 1;
-            let (pc, pr) = (floor_i64(p.x), floor_i64(p.y));
-            if let Some((nx, ny)) = wall_normal(from, pc, pr, options.normal_radius) {
-                // Weighted normal turned into the common frame; its outer product, whose
-                // trace is the coherence squared, so a straight wall cell counts about one.
-                let (x, y) = (cos * nx - sin * ny, sin * nx + cos * ny);
-                let w = (x * x + y * y).sqrt();
-                if w > 0.0 {
-                    out.tensor.add_outer(x, y, 1.0 / w);
-                }
+            // Weighted normal turned into the common frame; its outer product, whose trace is
+            // the coherence squared, so a straight wall cell counts about one.
+            let [nx, ny] = *normal;
+            let (x, y) = (cos * nx - sin * ny, sin * nx + cos * ny);
+            let w = (x * x + y * y).sqrt();
+            if w > 0.0 {
+                out.tensor.add_outer(x, y, 1.0 / w);
             }
         } else if kind == CellKind::Free && d > options.conflict_cells {
             out.conflict += 1;
@@ -259,6 +287,36 @@ mod tests {
             grid.set(30, r, OCCUPIED);
         }
         grid
+    }
+
+    #[test]
+    fn wall_normals_are_kept_for_the_radius_they_were_computed_for() {
+        let g = room();
+        let f = Fields::new(&g, &FieldOptions::default()).unwrap();
+        let o = VerifyOptions::default();
+        assert!(f.normals_cache().get().is_none());
+        let first = agreement(&f, &f, &se2(0.0, 0.0, 0.0), &o);
+        let (radius, kept) = f
+            .normals_cache()
+            .get()
+            .expect("kept by the first verification");
+        assert_eq!(*radius, o.normal_radius);
+        let fresh = |radius| -> Vec<[f64; 2]> {
+            f.walls
+                .iter()
+                .map(|p| {
+                    wall_normal(&f, floor_i64(p.x), floor_i64(p.y), radius)
+                        .map_or([0.0, 0.0], |(x, y)| [x, y])
+                })
+                .collect()
+        };
+        assert_eq!(kept, &fresh(o.normal_radius));
+        // A straight wall's normal is across it, at full coherence.
+        assert!(kept.iter().any(|n| (n[0].abs() - 1.0).abs() < 1e-9));
+        // The same verdict again from the kept normals; another radius computes its own.
+        assert_eq!(agreement(&f, &f, &se2(0.0, 0.0, 0.0), &o), first);
+        assert_eq!(&*wall_normals(&f, 1), &fresh(1)[..]);
+        assert_ne!(fresh(1), fresh(o.normal_radius));
     }
 
     #[test]
