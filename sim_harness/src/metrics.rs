@@ -42,9 +42,9 @@ pub fn coverage(world: &World, grid: &OccupancyGrid, world_from_map: &Se2, strid
             }
             total += 1;
             let q = first + step * k as f64;
-            let (c, r) = (q.x.floor(), q.y.floor());
-            if c >= 0.0 && r >= 0.0 && c < gw as f64 && r < gh as f64 {
-                seen += usize::from(cells[r as usize * gw + c as usize] >= 0);
+            // Inside, the casts are floors (no call to `floor`).
+            if q.x >= 0.0 && q.y >= 0.0 && q.x < gw as f64 && q.y < gh as f64 {
+                seen += usize::from(cells[q.y as usize * gw + q.x as usize] >= 0);
             }
         }
     }

@@ -148,9 +148,10 @@ impl GridGeometry {
     /// The cell holding a map-frame point, if it is inside the grid.
     pub fn cell_of(&self, p_map: Point2<f64>) -> Option<(u32, u32)> {
         let g = self.cell_coords(p_map);
-        let (c, r) = (g.x.floor(), g.y.floor());
-        (c >= 0.0 && r >= 0.0 && c < f64::from(self.width) && r < f64::from(self.height))
-            .then_some((c as u32, r as u32))
+        // Inside (which NaN is not), the coordinates are non-negative and the casts are floors:
+        // no call to `floor`, which is a library call on baseline x86-64.
+        (g.x >= 0.0 && g.y >= 0.0 && g.x < f64::from(self.width) && g.y < f64::from(self.height))
+            .then_some((g.x as u32, g.y as u32))
     }
 
     /// Geometry of a sub-rectangle: same frame, origin moved to the rectangle's corner.
@@ -287,7 +288,17 @@ impl OccupancyGrid {
     /// Cells that are not unknown: `census().known_cells()` in one branch-free pass (the agent
     /// counts every revision of every map it hears).
     pub fn known_cells(&self) -> usize {
-        self.cells.iter().map(|&v| usize::from(v != UNKNOWN)).sum()
+        // Byte-wide counts over runs of 255 cells vectorise sixteen cells to an instruction;
+        // a `usize` count takes two.
+        self.cells
+            .chunks(255)
+            .map(|run| {
+                let n = run
+                    .iter()
+                    .fold(0u8, |n, &v| n.wrapping_add(u8::from(v != UNKNOWN)));
+                usize::from(n)
+            })
+            .sum()
     }
 
     /// Counts of (unknown, free, occupied) cells; values 1..=99 count as occupied at >= 50.
@@ -367,9 +378,9 @@ impl OccupancyGrid {
         {
             let mut p = start + d_row * r as f64;
             for cell in row.iter_mut() {
-                let (c, rr) = (p.x.floor(), p.y.floor());
-                if c >= 0.0 && rr >= 0.0 && c < w && rr < h {
-                    *cell = self.cells[rr as usize * sw + c as usize];
+                // Inside, the casts are floors (see `cell_of`).
+                if p.x >= 0.0 && p.y >= 0.0 && p.x < w && p.y < h {
+                    *cell = self.cells[p.y as usize * sw + p.x as usize];
                 }
                 p += d_col;
             }
@@ -665,6 +676,17 @@ mod tests {
         assert_eq!(grid.known_cells(), c.known_cells());
         grid.set(4, 3, 100);
         assert_eq!(grid.known_cells(), 3);
+        // Past one run of 255 cells, and a run with every cell known (a byte's count at full).
+        let g = GridGeometry::new(700, 3, 0.05, se2(0.0, 0.0, 0.0)).unwrap();
+        let cells: Vec<i8> = (0..2100)
+            .map(|i| if i < 600 || i % 7 == 0 { 0 } else { UNKNOWN })
+            .collect();
+        let big = OccupancyGrid::new(g, cells).unwrap();
+        assert_eq!(big.known_cells(), big.census().known_cells());
+        assert_eq!(
+            big.known_cells(),
+            600 + (600..2100).filter(|i| i % 7 == 0).count()
+        );
     }
 
     #[test]

@@ -603,11 +603,11 @@ fn facing_the_sensor(
             return true;
         };
         let q = at + ahead * towards;
-        let (c, r) = (q.x.floor(), q.y.floor());
-        if c < 0.0 || r < 0.0 || c >= width as f64 || r >= height as f64 {
+        // Inside (which NaN is not), the casts are floors.
+        if !(q.x >= 0.0 && q.y >= 0.0 && q.x < width as f64 && q.y < height as f64) {
             return true;
         }
-        let facing = cells[r as usize * width + c as usize].1;
+        let facing = cells[q.y as usize * width + q.x as usize].1;
         if !facing {
             cells[i].0 = 0;
         }
