@@ -216,14 +216,17 @@ pub fn merge_files(request: &MergeRequest) -> Result<ReportJson, MergeFilesError
     Ok(report)
 }
 
-/// Prepares every map (features and fields) at resolution `res`, one thread per map.
+/// Prepares every map (fields, features, everything a search uses: files have no priors, so
+/// every pair is searched) at resolution `res`, one thread per map.
 fn prepare_all(
     grids: &[engine::OccupancyGrid],
     res: f64,
     options: &MergeOptions,
 ) -> Result<Vec<PreparedMap>, MergeError> {
     let prepare = |g: &engine::OccupancyGrid| {
-        PreparedMap::new(merge::at_resolution(g, res), &options.align).map_err(MergeError::from)
+        let map = PreparedMap::new(merge::at_resolution(g, res), &options.align)?;
+        map.build_search_parts();
+        Ok(map)
     };
     std::thread::scope(|scope| {
         let handles: Vec<_> = grids

@@ -223,6 +223,12 @@ impl PreparedMap {
         })
     }
 
+    /// Builds now what a search would build on first use: for a caller that will search
+    /// every pair and has a thread per map to spare.
+    pub fn build_search_parts(&self) {
+        let _ = (self.coarse(), self.features(), self.directions());
+    }
+
     /// Number of wall cells.
     pub fn wall_cells(&self) -> usize {
         self.fine.walls.len()

@@ -213,6 +213,22 @@ fn a_previous_estimate_is_reverified_without_searching() {
 }
 
 #[test]
+fn search_parts_can_be_built_ahead() {
+    let world = floor(600, 420, 21);
+    let opts = AlignOptions::default();
+    let map = PreparedMap::new(
+        piece(&world, rect(0, 0, 400, 320), &se2(0.0, 0.0, 0.0), 1),
+        &opts,
+    )
+    .unwrap();
+    assert!(map.features_at_hand().is_none());
+    map.build_search_parts();
+    assert!(map.features_at_hand().is_some_and(|f| !f.is_empty()));
+    assert!(map.coarse.get().is_some_and(Option::is_some));
+    assert!(map.directions.get().is_some_and(Option::is_some));
+}
+
+#[test]
 fn features_given_with_a_map_are_at_hand_and_used() {
     let world = floor(600, 420, 21);
     let opts = AlignOptions::default();
