@@ -171,6 +171,14 @@ fn swarm_places_overlapping_and_refuses_a_stranger() {
 }
 
 #[test]
+fn places_a_small_pair_whose_walls_were_seen_along_sparse_rays() {
+    // Free space far from the robots is a fan of rays: a wall point's two cells in front can
+    // fall between the other map's rays. Asking for that one cell left 69 of 88 agreeing
+    // walls at the true placement, below the 4 m a merge needs.
+    check_case("small_freiburg");
+}
+
+#[test]
 fn refuses_to_merge_maps_that_do_not_overlap() {
     check_case("neg_freiburg");
 }

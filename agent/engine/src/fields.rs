@@ -110,11 +110,17 @@ pub const MAX_KNOWN_SAMPLES: usize = 6_000;
 /// Half-width of the window whose free cells give a wall cell's free side (cells).
 const SIDE_RADIUS: i64 = 2;
 
-/// How far in front of a wall point, towards its free side, the other map must know the cell
+/// How far in front of a wall point, towards its free side, the other map must know a cell
 /// for the point to face that map's walls (cells). On the true placement the other map saw
 /// the same surface from the same room, so it knows the free cells in front of it; a wall of
 /// the room next door, seen from the other side, has in front of it cells the other map never
 /// saw. Two cells keeps the test right for placements a cell or two off.
+///
+/// The cell one further in is asked too ([`Fields::faces`]): far from its sensor a map's free
+/// space is a fan of rays with unknown cells between them, and the one cell two in front of a
+/// wall it did see can fall between two rays. Asking that cell alone lost a piece of a real
+/// building that the dev suite places (69 agreeing walls of 88 at the true placement, below
+/// the 4 m needed); the third cell is still in the room next door for a partition's far face.
 pub const FREE_SIDE_CELLS: f64 = 2.0;
 
 impl Fields {
@@ -295,11 +301,15 @@ impl Fields {
 
     /// True unless wall point `p` of another map, whose free side is `side` (both already in
     /// this map's cells), faces a part of this map that never saw that side: then it cannot be
-    /// one of this map's walls seen from the same room (see [`FREE_SIDE_CELLS`]).
+    /// one of this map's walls seen from the same room. This map must know the cell
+    /// [`FREE_SIDE_CELLS`] in front of it, or the next one along.
     #[inline]
     pub fn faces(&self, p: Point2<f64>, side: Vector2<f64>) -> bool {
-        let q = p + FREE_SIDE_CELLS * side;
-        side == Vector2::zeros() || self.kind(floor_i64(q.x), floor_i64(q.y)) != CellKind::Unknown
+        let known = |d: f64| {
+            let q = p + d * side;
+            self.kind(floor_i64(q.x), floor_i64(q.y)) != CellKind::Unknown
+        };
+        side == Vector2::zeros() || known(FREE_SIDE_CELLS) || known(FREE_SIDE_CELLS + 1.0)
     }
 }
 
@@ -374,5 +384,27 @@ mod tests {
         assert_eq!(coarse.kind(0, 1), CellKind::Wall);
         assert_eq!(coarse.kind(2, 1), CellKind::Free);
         assert_eq!(coarse.kind(4, 1), CellKind::Unknown);
+    }
+
+    #[test]
+    fn a_wall_faces_a_map_that_knows_a_cell_two_or_three_in_front_of_it() {
+        // This map knows one ray along row 5 (every other cell of it, as far from a sensor
+        // the cells of a ray are seen) and nothing else.
+        let g = GridGeometry::new(20, 10, 0.05, se2(0.0, 0.0, 0.0)).unwrap();
+        let mut grid = OccupancyGrid::filled(g, UNKNOWN);
+        for c in (9..20).step_by(2) {
+            grid.set(c, 5, FREE);
+        }
+        let f = Fields::new(&grid, &FieldOptions::default()).unwrap();
+        let right = Vector2::new(1.0, 0.0);
+        // A wall point at (6.5, 5.5) seen from the right: two cells in front is (8, 5),
+        // unknown, three is (9, 5), known.
+        assert!(f.faces(Point2::new(6.5, 5.5), right));
+        // One cell further left, neither (7, 5) nor (8, 5) is known.
+        assert!(!f.faces(Point2::new(5.5, 5.5), right));
+        // A point at the ray's end seen from the left: its front, (6, 5) and (5, 5), is unknown.
+        assert!(!f.faces(Point2::new(8.5, 5.5), -right));
+        // A point with no free side faces everything.
+        assert!(f.faces(Point2::new(0.5, 0.5), Vector2::zeros()));
     }
 }
