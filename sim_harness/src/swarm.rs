@@ -703,13 +703,6 @@ fn drive_step(
 }
 
 impl<'w, M: Mesh> Sim<'w, M> {
-    /// Mesh traffic, estimates and composition for every agent at step `step`.
-    ///
-    /// An estimate that takes simulated time runs on its own thread from the step it starts
-    /// and is taken back exactly `estimate_latency_s` later, waiting for it if need be: the
-    /// outcome lands at the same simulated instant however fast the machine is, so runs stay
-    /// reproducible, while the estimates of several agents and the robots' stepping share
-    /// the machine's cores.
     /// One step of every robot and its agent: the robot drives, scans and maps, its agent
     /// handles what the mesh delivered, publishes, starts an estimate and composes, and its
     /// explorer plans on the result.

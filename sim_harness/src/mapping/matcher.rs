@@ -322,9 +322,8 @@ impl ScanMatcher {
         let width = ((hi.x + margin).ceil() as i64 - col0).max(1) as usize;
         let height = ((hi.y + margin).ceil() as i64 - row0).max(1) as usize;
         // Hits of the cells more likely occupied than free (0 elsewhere), and which cells are
-        // more likely free.
-        // Wall cells are a small share of the window: after this one pass over it, the
-        // stages below visit them alone.
+        // more likely free, in one pass over the window; wall cells are a small share of it,
+        // and the stages below visit them alone.
         let mut cells = map.read_window(col0, row0, width, height, (0u16, false), |l, h| {
             if l > 0 { (h.max(1), false) } else { (0, l < 0) }
         });
