@@ -247,8 +247,10 @@ fn a_late_joiner_catches_up_and_reuses_the_links_of_others() {
     // Let the links go out.
     swarm.run_for(Duration::from_secs(1));
     let late = swarm.join(2, 12, map_of_robot(2));
+    // Static maps prove a new link only after its probation (10 s), and the joiner meets one
+    // map after the other.
     swarm.run_until(
-        Duration::from_secs(20),
+        Duration::from_secs(40),
         "the late joiner merged both",
         |s| s.merged_all(late, &[0, 1]),
     );
@@ -348,7 +350,8 @@ fn a_partitioned_swarm_merges_again_after_the_partition_heals() {
     swarm.run_for(Duration::from_secs(2));
     assert!(!swarm.merged_all(0, &[2]) && !swarm.merged_all(2, &[0]));
     swarm.hub.heal();
-    swarm.run_until(Duration::from_secs(20), "everyone merged everyone", |s| {
+    // New links wait out their probation (static maps: 10 s), one round for each map met.
+    swarm.run_until(Duration::from_secs(40), "everyone merged everyone", |s| {
         s.merged_all(0, &[1, 2]) && s.merged_all(1, &[0, 2]) && s.merged_all(2, &[0, 1])
     });
     swarm.assert_correct(2, 0);
@@ -472,4 +475,36 @@ fn garbage_from_the_network_is_refused_and_counted() {
     let stats = swarm.agents[0].node.stats();
     assert_eq!(stats.rejected, 3);
     assert_eq!(stats.received, 0);
+}
+
+#[test]
+fn a_new_link_is_on_probation_unpublished_and_placing_nothing_until_proven() {
+    let mut swarm = Swarm::new(Faults::default());
+    swarm.join(0, 100, map_of_robot(0));
+    swarm.join(1, 101, map_of_robot(1));
+    // The first estimates accept the pair, on probation: nobody places anybody yet, and no
+    // links go out.
+    swarm.run_until(Duration::from_secs(10), "a first estimate", |s| {
+        s.agents.iter().all(|a| a.node.stats().estimates >= 1)
+    });
+    swarm.run_for(Duration::from_secs(1));
+    assert_eq!(swarm.placement(0, 1), None);
+    assert_eq!(swarm.placement(1, 0), None);
+    let links_of = |s: &Swarm, k: usize, from: usize| {
+        s.agents[k]
+            .node
+            .peers()
+            .peer(&robot(from))
+            .and_then(|p| p.links.as_ref())
+            .map(|(_, links)| links.len())
+    };
+    assert_eq!(links_of(&swarm, 1, 0).unwrap_or(0), 0);
+    // These maps do not grow: a later estimate proves the link after its probation.
+    swarm.run_until(Duration::from_secs(20), "proven and merged", |s| {
+        s.merged_all(0, &[1]) && s.merged_all(1, &[0])
+    });
+    swarm.assert_correct(0, 1);
+    swarm.assert_correct(1, 0);
+    swarm.run_for(Duration::from_secs(1));
+    assert_eq!(links_of(&swarm, 1, 0), Some(1));
 }

@@ -206,10 +206,13 @@ pub struct FalseMergeEvidence {
     pub estimate: Se2,
     /// The true transform.
     pub truth: Se2,
-    /// The agent's own map then.
+    /// The agent's own map as its last estimate aligned it (its current map if none did).
     pub agent_map: Arc<OccupancyGrid>,
-    /// The agent's copy of the peer's map then.
+    /// The agent's copy of the peer's map, likewise.
     pub peer_map: Arc<OccupancyGrid>,
+    /// The links the agent's peers published and it still held then, as (sender, peer,
+    /// `sender_map_from_peer_map`): the hints that may have led there.
+    pub heard_links: Vec<(RobotId, RobotId, Se2)>,
 }
 
 /// Where the wall-clock time of a run went, seconds.
@@ -465,6 +468,7 @@ impl<'w, M: Mesh> Sim<'w, M> {
         let mut agents = Vec::new();
         let pool = PreparationPool::default();
         for (i, (start, mesh)) in starts.iter().zip(meshes).enumerate() {
+            tracing::debug!(robot = i, start = ?engine::geometry::xytheta(start), "robot starts");
             let mapper = Mapper::new(MapperOptions {
                 scan_matching: scenario.scan_matching,
                 ..MapperOptions::default()
@@ -821,6 +825,7 @@ impl<'w, M: Mesh> Sim<'w, M> {
     }
 
     fn sample(&mut self, t_s: f64) {
+        let now = self.now();
         let n = self.robots.len();
         let mut merged_coverage = Vec::with_capacity(n);
         let mut local_coverage = Vec::with_capacity(n);
@@ -867,9 +872,17 @@ impl<'w, M: Mesh> Sim<'w, M> {
                 let was_false = track.ever_false();
                 track.sample(t_s, estimate.as_ref(), &truth, &self.tolerance);
                 if track.ever_false() && !was_false {
-                    let peer_map = peer_grid(&agent.node, j);
+                    // The maps as the estimate that placed the peer saw them, so that a rerun
+                    // judges what the agent judged.
+                    let node = &agent.node;
+                    let estimated = |key: Option<MapKey>| {
+                        key.and_then(|key| node.estimated_grid(&key).cloned().map(Arc::new))
+                    };
+                    let agent_map =
+                        estimated(Some(node.me().clone())).or_else(|| locals[k].clone());
+                    let peer_map = estimated(current_map(node, j)).or_else(|| peer_grid(node, j));
                     if let (Some(estimate), Some(agent_map), Some(peer_map)) =
-                        (estimate, locals[k].clone(), peer_map)
+                        (estimate, agent_map, peer_map)
                     {
                         self.evidence.push(FalseMergeEvidence {
                             t_s,
@@ -879,6 +892,7 @@ impl<'w, M: Mesh> Sim<'w, M> {
                             truth,
                             agent_map,
                             peer_map,
+                            heard_links: node.heard_peer_links(now),
                         });
                     }
                 }

@@ -71,8 +71,15 @@ pub struct AlignOptions {
     pub slide_below_ratio: f64,
     /// Step of that slide, metres; it starts one step beyond `perturbation_m`.
     pub slide_step_m: f64,
-    /// How far the slide goes each way, metres.
+    /// How far the slide goes each way at most, metres; within that, as far as the two maps'
+    /// walls still overlap along the weak direction (a corridor repeats its doors all along).
     pub slide_max_m: f64,
+    /// Every winner, weak direction or not, is slid this far beyond `perturbation_m` along
+    /// its least constrained direction: a corridor with windows or pillars every metre or so
+    /// fits as well one period along, and the search, whose hits are a coarse cell apart and
+    /// few, need not have seen that rival (on the fhw log two maps agreed at 0.998 on 540
+    /// walls 1.14 m from where they lie, and at 0.988 where they lie).
+    pub near_slide_m: f64,
     /// Least overlap of known cells, as a share of the smaller map, for a merge. Correct
     /// placements of maps that must merge overlap by 0.15 or more; wrong placements that happen
     /// to line up a few walls overlap by almost nothing.
@@ -83,6 +90,26 @@ pub struct AlignOptions {
     pub perturbation_m: f64,
     /// Angular perturbation radius, radians.
     pub perturbation_rad: f64,
+    /// A relation re-verified from a prior that fails with fewer conflicting walls than this
+    /// (checked walls) puts the maps apart: nothing there contradicts it. With more, the maps
+    /// overlap there and disagree, whatever share of them overlaps.
+    pub apart_max_conflicts: usize,
+    /// A relation that fails with more conflicts than `apart_max_conflicts` and an acceptance
+    /// below this is contradicted: the maps overlap there and their walls disagree.
+    pub contradiction_acceptance: f64,
+    /// A contradicted relation that a chain of links implies drops the chain's weakest link
+    /// only if that link has fewer agreeing walls than this many per conflicting wall of the
+    /// contradiction. On real logs, true relations of maps that barely overlap show tens of
+    /// conflicting walls (people, doors, furniture moved between two passes), against
+    /// thousands of agreeing walls in the links that imply them; a link that passed on thin
+    /// margins has a few hundred.
+    pub contradiction_weight: f64,
+    /// Rivals a search found that are kept with the alignment (for re-verifications on grown
+    /// maps to check them again without a search): those ranking at least this share of the
+    /// winner...
+    pub keep_rival_ratio: f64,
+    /// ...and at most this many of them.
+    pub keep_rivals: usize,
 }
 
 impl Default for AlignOptions {
@@ -112,10 +139,16 @@ impl Default for AlignOptions {
             min_overlap_m2: 12.0,
             slide_below_ratio: 0.2,
             slide_step_m: 0.25,
-            slide_max_m: 5.0,
+            slide_max_m: 15.0,
+            near_slide_m: 1.25,
             max_runner_up_ratio: 0.8,
             perturbation_m: 1.0,
             perturbation_rad: 0.12,
+            apart_max_conflicts: 12,
+            contradiction_acceptance: 0.7,
+            contradiction_weight: 5.0,
+            keep_rival_ratio: 0.4,
+            keep_rivals: 4,
         }
     }
 }
@@ -295,12 +328,51 @@ pub struct PairAlignment {
     pub orb_inliers: usize,
     /// Candidates refined and verified.
     pub candidates: usize,
+    /// The distinct rivals worth checking again (`a_map_from_b_map`, best first): what a
+    /// search found besides the winner, or the rivals a re-verification was given. A caller
+    /// that keeps them can re-verify the winner on grown maps with the full verdict and no
+    /// search.
+    pub rivals: Vec<Se2>,
+    /// A prior was re-verified and the maps overlap there and disagree (see
+    /// [`AlignOptions::contradiction_acceptance`]): evidence against that relation, whatever
+    /// the search found after.
+    pub contradicted: bool,
+    /// A search ran (ORB and the coarse search): `rivals` are then the search's.
+    pub searched: bool,
 }
 
 impl PairAlignment {
     /// True when the pair should be merged.
     pub fn accepted(&self) -> bool {
         self.verdict.is_ok()
+    }
+}
+
+/// What the walls say of one given relation between two maps, re-verified near it without a
+/// search.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum RelationCheck {
+    /// It passes every check a placement must pass on its own.
+    Agrees,
+    /// The maps barely overlap there (few conflicting walls): nothing to say.
+    Apart,
+    /// The maps overlap there and disagree.
+    Contradicted,
+    /// Neither: some agreement, some conflict, not enough to decide.
+    Unclear,
+}
+
+impl RelationCheck {
+    fn of(agr: &Agreement, res: f64, options: &AlignOptions) -> Self {
+        if absolute_verdict(agr, res, options).is_ok() {
+            Self::Agrees
+        } else if agr.conflict < options.apart_max_conflicts {
+            Self::Apart
+        } else if agr.acceptance() < options.contradiction_acceptance {
+            Self::Contradicted
+        } else {
+            Self::Unclear
+        }
     }
 }
 
@@ -447,19 +519,18 @@ fn is_perturbation(x: &Se2, y: &Se2, pivot: Point2<f64>, cells: f64, rad: f64) -
     dth <= rad && d <= cells
 }
 
-/// A guess of `a_map_from_b_map` handed to [`align_pair`].
+/// A guess of `a_map_from_b_map` handed to [`align_pair`]. None of them is trusted: each
+/// placement passes the same verdict as a searched one (see [`align_pair_knowing`]).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum PairPrior {
     /// An estimate this pair already passed verification with (the previous round's, or a
-    /// peer's link): it is refined and re-verified, and the search runs only if it no longer
-    /// holds where the maps overlap (apart, there is nothing to check, as for `Implied`).
+    /// peer's link): it is refined and re-verified; if it holds, it is judged against the
+    /// pair's known rivals (or a search's); if the maps are apart there (few conflicting
+    /// walls), there is nothing to check and no search; otherwise the search runs.
     Previous(Se2),
-    /// A guess of unknown quality (a user's known pose, a peer's link): one more candidate,
-    /// checked like the others, never trusted.
+    /// A guess of unknown quality (a user's known pose): one more candidate of the search.
     Guess(Se2),
-    /// What other verified links already imply. Refined and re-verified like `Previous`; if
-    /// the maps do not overlap where the links put them, the pair is left out without a
-    /// search (there is nothing to check there), otherwise the search runs.
+    /// What other verified links already imply: handled like `Previous`.
     Implied(Se2),
 }
 
@@ -592,33 +663,91 @@ impl PairAlignment {
                 ..g
             },
             keypoints: (self.keypoints.1, self.keypoints.0),
+            rivals: self.rivals.iter().map(Se2::inverse).collect(),
             ..self
         }
     }
 }
 
-/// Aligns B to A, optionally starting from a prior (see [`PairPrior`]).
-///
-/// The map with fewer walls is moved over the other, whichever way round the pair was given:
-/// its smaller reach means fewer rotations to try and fewer points to score, and the verdict
-/// is measured in both directions either way.
+/// Aligns B to A, optionally starting from a prior (see [`PairPrior`]), with nothing known
+/// of the pair's rivals: see [`align_pair_knowing`].
 pub fn align_pair(
     a: &PreparedMap,
     b: &PreparedMap,
     prior: Option<&PairPrior>,
     options: &AlignOptions,
 ) -> Result<PairAlignment, AlignError> {
+    align_pair_knowing(a, b, prior, None, options)
+}
+
+/// Aligns B to A, optionally starting from a prior (see [`PairPrior`]).
+///
+/// Every path gets one verdict: a placement that arrives by a prior passes the same checks
+/// as a searched one, its rivals and the slide along a weak direction included. A prior only
+/// makes it cheaper: `rivals` (`a_map_from_b_map`, as a search of this pair on nearly these
+/// maps returned them in [`PairAlignment::rivals`]) are re-verified in place of a search.
+/// Without them (`None`), a prior that still holds is checked against a search's rivals.
+///
+/// The map with fewer walls is moved over the other, whichever way round the pair was given:
+/// its smaller reach means fewer rotations to try and fewer points to score, and the verdict
+/// is measured in both directions either way.
+pub fn align_pair_knowing(
+    a: &PreparedMap,
+    b: &PreparedMap,
+    prior: Option<&PairPrior>,
+    rivals: Option<&[Se2]>,
+    options: &AlignOptions,
+) -> Result<PairAlignment, AlignError> {
     if b.fine.walls.len() > a.fine.walls.len() {
         let prior = prior.map(PairPrior::inverse);
-        return align_directed(b, a, prior.as_ref(), options).map(PairAlignment::inverse);
+        let rivals: Option<Vec<Se2>> = rivals.map(|r| r.iter().map(Se2::inverse).collect());
+        return align_directed(b, a, prior.as_ref(), rivals.as_deref(), options)
+            .map(PairAlignment::inverse);
     }
-    align_directed(a, b, prior, options)
+    align_directed(a, b, prior, rivals, options)
+}
+
+/// What the walls say of `a_map_from_b_map`, re-verified near it (a small window, no
+/// search): whether it holds, puts the maps apart, or is contradicted, and the agreement
+/// that says so.
+pub fn check_relation(
+    a: &PreparedMap,
+    b: &PreparedMap,
+    a_map_from_b_map: &Se2,
+    options: &AlignOptions,
+) -> Result<(RelationCheck, Agreement), AlignError> {
+    let res = a.grid.geometry().res_m_per_cell();
+    let res_b = b.grid.geometry().res_m_per_cell();
+    if (res - res_b).abs() > 1e-9 * res {
+        return Err(AlignError::ResolutionMismatch(res, res_b));
+    }
+    if a.fine.walls.is_empty() || b.fine.walls.is_empty() {
+        return Ok((RelationCheck::Apart, Agreement::default()));
+    }
+    // The map with fewer walls moves, as in a search.
+    let (a, b, t) = if b.fine.walls.len() > a.fine.walls.len() {
+        (b, a, a_map_from_b_map.inverse())
+    } else {
+        (a, b, *a_map_from_b_map)
+    };
+    let refiner = Refiner::new(a, b, options);
+    let (_, agr, _) = refiner.reverify(&cells_from_map(&a.grid, &b.grid, &t, res));
+    let check = RelationCheck::of(&agr, res, options);
+    tracing::debug!(
+        ?check,
+        agree = agr.agree,
+        conflict = agr.conflict,
+        overlap = format_args!("{:.3}", agr.overlap_share()),
+        "relation checked"
+    );
+    Ok((check, agr))
 }
 
 fn align_directed(
     a: &PreparedMap,
     b: &PreparedMap,
     prior: Option<&PairPrior>,
+    rivals: Option<&[Se2]>,
     options: &AlignOptions,
 ) -> Result<PairAlignment, AlignError> {
     let res = a.grid.geometry().res_m_per_cell();
@@ -627,7 +756,7 @@ fn align_directed(
         return Err(AlignError::ResolutionMismatch(res, res_b));
     }
     let refiner = Refiner::new(a, b, options);
-    let nothing = |keypoints, matches, orb_inliers| PairAlignment {
+    let nothing = |keypoints, matches, orb_inliers, contradicted| PairAlignment {
         verdict: Err(Rejection::NoCandidate),
         a_map_from_b_map: None,
         agreement: Agreement::default(),
@@ -637,33 +766,64 @@ fn align_directed(
         matches,
         orb_inliers,
         candidates: 0,
+        rivals: Vec::new(),
+        contradicted,
+        searched: false,
     };
     if b.fine.walls.is_empty() || a.fine.walls.is_empty() {
-        return Ok(nothing((0, 0), 0, 0));
+        return Ok(nothing((0, 0), 0, 0, false));
     }
+    let to_cells = |t: &Se2| cells_from_map(&a.grid, &b.grid, t, res);
 
-    // Re-verify last round's estimate: if it still holds, there is nothing to search for.
+    // Re-verify last round's estimate: if it still holds, its known rivals are checked again
+    // in place of a search; if the maps are apart there, there is nothing to search for.
+    let mut contradicted = false;
     if let Some(PairPrior::Previous(p) | PairPrior::Implied(p)) = prior {
-        let (t, agr, _) = refiner.reverify(&cells_from_map(&a.grid, &b.grid, p, res));
-        let verdict = absolute_verdict(&agr, res, options);
-        let apart = agr.overlap_share() < options.min_overlap_share;
-        if verdict.is_ok() || apart {
-            return Ok(PairAlignment {
-                verdict,
-                a_map_from_b_map: Some(map_from_cells(&a.grid, &b.grid, &t, res)),
-                agreement: agr,
-                runner_up_ratio: 0.0,
-                confidence: agr.acceptance(),
-                keypoints: (0, 0),
-                matches: 0,
-                orb_inliers: 0,
-                candidates: 1,
-            });
+        let (t, agr, rank) = refiner.reverify(&to_cells(p));
+        let check = RelationCheck::of(&agr, res, options);
+        tracing::debug!(
+            ?check,
+            agree = agr.agree,
+            conflict = agr.conflict,
+            overlap = format_args!("{:.3}", agr.overlap_share()),
+            "prior re-verified"
+        );
+        match check {
+            RelationCheck::Agrees => {
+                if let Some(rivals) = rivals {
+                    let mut verified = vec![(t, agr, rank)];
+                    verified.extend(rivals.iter().map(|r| refiner.reverify(&to_cells(r))));
+                    let counts = Counts {
+                        keypoints: (0, 0),
+                        matches: 0,
+                        orb_inliers: 0,
+                    };
+                    return Ok(refiner.judge(verified, counts, false, false));
+                }
+            }
+            RelationCheck::Apart => {
+                return Ok(PairAlignment {
+                    verdict: absolute_verdict(&agr, res, options),
+                    a_map_from_b_map: Some(map_from_cells(&a.grid, &b.grid, &t, res)),
+                    agreement: agr,
+                    runner_up_ratio: 0.0,
+                    confidence: 0.0,
+                    keypoints: (0, 0),
+                    matches: 0,
+                    orb_inliers: 0,
+                    candidates: 1,
+                    rivals: Vec::new(),
+                    contradicted: false,
+                    searched: false,
+                });
+            }
+            RelationCheck::Contradicted => contradicted = true,
+            RelationCheck::Unclear => {}
         }
     }
     let mut candidates: Vec<Se2> = Vec::new();
     if let Some(PairPrior::Previous(p) | PairPrior::Guess(p) | PairPrior::Implied(p)) = prior {
-        candidates.push(cells_from_map(&a.grid, &b.grid, p, res));
+        candidates.push(to_cells(p));
     }
 
     // ORB matches under rigid RANSAC, in fine cells.
@@ -724,11 +884,13 @@ fn align_directed(
     let factor = f64::from(a.coarse_factor);
     candidates.extend(hits.iter().map(|h| hit_to_se2(h, factor)));
     if candidates.is_empty() {
-        return Ok(nothing(keypoints, matches, orb_inliers));
+        let mut none = nothing(keypoints, matches, orb_inliers, contradicted);
+        none.searched = true;
+        return Ok(none);
     }
 
     // Refine every candidate at full resolution and verify it.
-    let mut verified: Vec<(Se2, Agreement, f64)> =
+    let verified: Vec<(Se2, Agreement, f64)> =
         parallel::map_chunked(&candidates, options.search.threads, "refine", |c, _| {
             refiner.refine_and_verify(c)
         });
@@ -739,90 +901,170 @@ fn align_directed(
         refine_ms = (clock.elapsed() - t_search).as_secs_f64() * 1e3,
         "pair timing"
     );
-    // Best rank first; the sort is stable, so ties keep candidate order (deterministic).
-    verified.sort_by(|x, y| y.2.total_cmp(&x.2));
-    // The winner is the best candidate that is a plausible placement on its own; a wrong
-    // placement that lines up a few walls where the maps barely touch can outrank the true one
-    // but fails the overlap check. If none is plausible, the best overall says why not.
-    let winner = verified
-        .iter()
-        .position(|(_, agr, _)| absolute_verdict(agr, res, options).is_ok())
-        .unwrap_or(0);
-    let (mut best, mut agr, best_rank) = verified[winner];
-    // Polish the winner against every wall it has (up to the verification budget): sub-cell
-    // accuracy over the whole map, where a small overlap leaves the rotation least pinned.
-    let all_walls = facing(
-        &a.fine,
-        &subsample(&b.fine.walls, options.verify.max_points),
-        &subsample(&b.fine.free_sides, options.verify.max_points),
-        &best,
-    );
-    let polished = refine(&a.fine.score, &all_walls, &best, 0, 0, refiner.fine_step);
-    let polished_agr = verify::agreement(&a.fine, &b.fine, &polished, &options.verify);
-    if polished_agr.rank(&options.verify) >= agr.rank(&options.verify) {
-        best = polished;
-        agr = polished_agr;
-    }
-    let pivot = Point2::from(
-        b.fine.walls.iter().map(|p| p.coords).sum::<Vector2<f64>>() / b.fine.walls.len() as f64,
-    );
-    // Rivals along the weak direction: the search keeps few hits and may have found only one
-    // of a hallway's many equally good places, so the winner slid along it is tried too.
-    let anisotropic = agr.cross_agree < options.slide_below_ratio * agr.agree as f64;
-    if anisotropic && absolute_verdict(&agr, res, options).is_ok() && options.slide_step_m > 0.0 {
-        let (sin, cos) = agr.weak_axis.sin_cos();
-        let mut d = options.perturbation_m + options.slide_step_m;
-        while d <= options.slide_max_m + 1e-9 {
-            for signed in [d, -d] {
-                let cells = signed / res;
-                let slid = Isometry2::translation(cells * cos, cells * sin) * best;
-                verified.push(refiner.touch_up_and_verify(&slid));
-            }
-            d += options.slide_step_m;
-        }
-    }
-    // Rivals are other real placements (enough overlap to be true), whatever their agreement.
-    let runner_up = verified
-        .iter()
-        .enumerate()
-        .filter(|(k, (t, agr, _))| {
-            *k != winner
-                && agr.overlap_share() >= options.min_overlap_share
-                && !is_perturbation(
-                    t,
-                    &best,
-                    pivot,
-                    options.perturbation_m / res,
-                    options.perturbation_rad,
-                )
-        })
-        .map(|(_, (_, _, r))| *r)
-        .fold(f64::NEG_INFINITY, f64::max)
-        .max(0.0);
-    let runner_up_ratio = if best_rank > 0.0 {
-        (runner_up / best_rank).min(1.0)
-    } else {
-        1.0
-    };
-    let verdict = absolute_verdict(&agr, res, options).and(
-        if runner_up_ratio > options.max_runner_up_ratio {
-            Err(Rejection::Ambiguous)
-        } else {
-            Ok(())
-        },
-    );
-    let confidence = (agr.acceptance() * (1.0 - runner_up_ratio)).clamp(0.0, 1.0);
-    Ok(PairAlignment {
-        verdict,
-        a_map_from_b_map: Some(map_from_cells(&a.grid, &b.grid, &best, res)),
-        agreement: agr,
-        runner_up_ratio,
-        confidence,
+    let counts = Counts {
         keypoints,
         matches,
         orb_inliers,
-        candidates: verified.len(),
-    })
+    };
+    Ok(refiner.judge(verified, counts, contradicted, true))
+}
+
+/// What a search looked at, for the report.
+struct Counts {
+    keypoints: (usize, usize),
+    matches: usize,
+    orb_inliers: usize,
+}
+
+impl Refiner<'_> {
+    /// The verdict over refined and verified hypotheses (cells of B into cells of A), the
+    /// same whether they came from a search or from a prior and its known rivals: the best
+    /// plausible one, polished, slid along its weak direction as far as the maps overlap,
+    /// and with a clear margin over every distinct rival.
+    fn judge(
+        &self,
+        mut verified: Vec<(Se2, Agreement, f64)>,
+        counts: Counts,
+        contradicted: bool,
+        searched: bool,
+    ) -> PairAlignment {
+        let (a, b, options) = (self.a, self.b, self.options);
+        let res = a.grid.geometry().res_m_per_cell();
+        // Best rank first; the sort is stable, so ties keep candidate order (deterministic).
+        verified.sort_by(|x, y| y.2.total_cmp(&x.2));
+        // The winner is the best candidate that is a plausible placement on its own; a wrong
+        // placement that lines up a few walls where the maps barely touch can outrank the true
+        // one but fails the overlap check. If none is plausible, the best overall says why not.
+        let winner = verified
+            .iter()
+            .position(|(_, agr, _)| absolute_verdict(agr, res, options).is_ok())
+            .unwrap_or(0);
+        let (mut best, mut agr, best_rank) = verified[winner];
+        // Polish the winner against every wall it has (up to the verification budget):
+        // sub-cell accuracy over the whole map, where a small overlap leaves the rotation
+        // least pinned.
+        let all_walls = facing(
+            &a.fine,
+            &subsample(&b.fine.walls, options.verify.max_points),
+            &subsample(&b.fine.free_sides, options.verify.max_points),
+            &best,
+        );
+        let polished = refine(&a.fine.score, &all_walls, &best, 0, 0, self.fine_step);
+        let polished_agr = verify::agreement(&a.fine, &b.fine, &polished, &options.verify);
+        if polished_agr.rank(&options.verify) >= agr.rank(&options.verify) {
+            best = polished;
+            agr = polished_agr;
+        }
+        let pivot = Point2::from(
+            b.fine.walls.iter().map(|p| p.coords).sum::<Vector2<f64>>()
+                / b.fine.walls.len().max(1) as f64,
+        );
+        let distinct = |t: &Se2| {
+            !is_perturbation(
+                t,
+                &best,
+                pivot,
+                options.perturbation_m / res,
+                options.perturbation_rad,
+            )
+        };
+        // The rivals worth keeping are the hypotheses found so far, not the slides below,
+        // which every verdict tries afresh.
+        let mut kept: Vec<(Se2, f64)> = verified
+            .iter()
+            .enumerate()
+            .filter(|(k, (t, agr, rank))| {
+                *k != winner
+                    && agr.overlap_share() >= options.min_overlap_share
+                    && *rank >= options.keep_rival_ratio * best_rank
+                    && distinct(t)
+            })
+            .map(|(_, (t, _, rank))| (*t, *rank))
+            .collect();
+        kept.truncate(options.keep_rivals);
+        // Rivals along the weak direction: the search keeps few hits and may have found only
+        // one of a hallway's many equally good places, so the winner slid along it is tried
+        // too, as far as the maps' walls still overlap that way for a hallway, and a little
+        // beyond a perturbation for any winner.
+        let anisotropic = agr.cross_agree < options.slide_below_ratio * agr.agree as f64;
+        if absolute_verdict(&agr, res, options).is_ok() && options.slide_step_m > 0.0 {
+            let (sin, cos) = agr.weak_axis.sin_cos();
+            let (ahead, behind) = self.overlap_along(&best, Vector2::new(cos, sin));
+            let reach = if anisotropic {
+                options.slide_max_m
+            } else {
+                (options.perturbation_m + options.near_slide_m).min(options.slide_max_m)
+            };
+            let mut d = options.perturbation_m + options.slide_step_m;
+            while d <= reach + 1e-9 {
+                for signed in [d, -d] {
+                    let reach = if signed > 0.0 { ahead } else { behind };
+                    if d / res > reach {
+                        continue;
+                    }
+                    let cells = signed / res;
+                    let slid = Isometry2::translation(cells * cos, cells * sin) * best;
+                    verified.push(self.touch_up_and_verify(&slid));
+                }
+                d += options.slide_step_m;
+            }
+        }
+        // Rivals are other real placements (enough overlap to be true), whatever their
+        // agreement.
+        let runner_up = verified
+            .iter()
+            .enumerate()
+            .filter(|(k, (t, agr, _))| {
+                *k != winner && agr.overlap_share() >= options.min_overlap_share && distinct(t)
+            })
+            .map(|(_, (_, _, r))| *r)
+            .fold(f64::NEG_INFINITY, f64::max)
+            .max(0.0);
+        let runner_up_ratio = if best_rank > 0.0 {
+            (runner_up / best_rank).min(1.0)
+        } else {
+            1.0
+        };
+        let verdict = absolute_verdict(&agr, res, options).and(
+            if runner_up_ratio > options.max_runner_up_ratio {
+                Err(Rejection::Ambiguous)
+            } else {
+                Ok(())
+            },
+        );
+        let confidence = (agr.acceptance() * (1.0 - runner_up_ratio)).clamp(0.0, 1.0);
+        PairAlignment {
+            verdict,
+            a_map_from_b_map: Some(map_from_cells(&a.grid, &b.grid, &best, res)),
+            agreement: agr,
+            runner_up_ratio,
+            confidence,
+            keypoints: counts.keypoints,
+            matches: counts.matches,
+            orb_inliers: counts.orb_inliers,
+            candidates: verified.len(),
+            rivals: kept
+                .iter()
+                .map(|(t, _)| map_from_cells(&a.grid, &b.grid, t, res))
+                .collect(),
+            contradicted,
+            searched,
+        }
+    }
+
+    /// How far B, placed by `t` (cells of B into cells of A), can slide along the unit
+    /// direction `dir` each way (cells ahead, cells behind) before its walls no longer
+    /// overlap A's along it.
+    fn overlap_along(&self, t: &Se2, dir: Vector2<f64>) -> (f64, f64) {
+        let span = |points: &mut dyn Iterator<Item = f64>| {
+            points.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), x| {
+                (lo.min(x), hi.max(x))
+            })
+        };
+        let (a_lo, a_hi) = span(&mut self.a.fine.walls.iter().map(|p| p.coords.dot(&dir)));
+        let (b_lo, b_hi) = span(&mut self.fine_points.iter().map(|p| (t * p).coords.dot(&dir)));
+        ((a_hi - b_lo).max(0.0), (b_hi - a_lo).max(0.0))
+    }
 }
 
 #[cfg(test)]

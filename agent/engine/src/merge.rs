@@ -2,9 +2,13 @@
 //!
 //! Inputs are prepared maps (features and fields cached per grid revision) at one resolution,
 //! the finest of the inputs. Map 0 is the reference: every placement is `map0_from_mapi`.
-//! Known poses and the previous round's estimate are priors: they seed and check, never decide.
+//! Known poses, the previous round's estimate and peers' links are priors: they seed the
+//! search or stand in for it, and every placement they propose passes the same verdict as a
+//! searched one. A map that no verified link places is not placed, whatever its prior says.
 
-use crate::align::{self, AlignError, AlignOptions, PairAlignment, PairPrior, PreparedMap};
+use crate::align::{
+    self, AlignError, AlignOptions, PairAlignment, PairPrior, PreparedMap, RelationCheck,
+};
 use crate::compose::{self, ComposeError, ComposeInput, ComposeOptions};
 use crate::geometry::Se2;
 use crate::grid::{GridGeometry, OccupancyGrid};
@@ -77,6 +81,18 @@ pub struct PairReport {
     pub j: usize,
     /// What alignment found.
     pub alignment: PairAlignment,
+    /// Accepted, but new (see [`Priors::proven`]): it places no map and is no link of the
+    /// global correction until a later round on grown maps accepts it again.
+    pub on_probation: bool,
+    /// Accepted, but dropped: the weakest link of a chain that a direct check contradicted.
+    pub dropped: bool,
+}
+
+impl PairReport {
+    /// Whether this pair is a link of the merge: accepted, proven and not dropped.
+    pub fn usable(&self) -> bool {
+        self.alignment.accepted() && !self.on_probation && !self.dropped
+    }
 }
 
 /// Where one map ended up.
@@ -145,6 +161,41 @@ pub fn hinted(hints: &[PairHint], i: usize, j: usize) -> Option<Se2> {
     })
 }
 
+/// Rivals of the pair `(i, j)` that a search of it found ([`PairAlignment::rivals`]), as
+/// `mapi_from_mapj`: with them a prior is re-verified with the full verdict, without a search.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PairRivals {
+    /// One input.
+    pub i: usize,
+    /// The other.
+    pub j: usize,
+    /// The rivals, `mapi_from_mapj`.
+    pub i_from_j: Vec<Se2>,
+}
+
+/// The rivals known for `i` and `j`, as `mapi_from_mapj`, in either order.
+fn rivals_of(rivals: &[PairRivals], i: usize, j: usize) -> Option<Vec<Se2>> {
+    rivals.iter().find_map(|r| match (r.i, r.j) {
+        (a, b) if (a, b) == (i, j) => Some(r.i_from_j.clone()),
+        (a, b) if (a, b) == (j, i) => Some(r.i_from_j.iter().map(Se2::inverse).collect()),
+        _ => None,
+    })
+}
+
+/// Two estimates of one pair's relation this close are the same placement (for probation
+/// and for a contradiction at or near a chain's relation): drift and refinement move a true
+/// placement by centimetres between rounds, a wrong one by metres.
+pub const SAME_PLACEMENT_M: f64 = 0.5;
+/// The same for headings (about 3 degrees).
+pub const SAME_PLACEMENT_RAD: f64 = 0.05;
+
+/// Whether two relations of one pair are the same placement (see [`SAME_PLACEMENT_M`]).
+pub fn same_placement(a: &Se2, b: &Se2) -> bool {
+    let d = a.inverse() * b;
+    d.translation.vector.norm() <= SAME_PLACEMENT_M
+        && crate::geometry::wrap_angle(d.rotation.angle()).abs() <= SAME_PLACEMENT_RAD
+}
+
 /// What is already believed about the inputs' poses; all of it is checked, none of it trusted.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Priors<'a> {
@@ -164,6 +215,15 @@ pub struct Priors<'a> {
     /// pair of placed maps at every round is most of a swarm's merging work, and a pair whose
     /// maps hardly grew would be re-verified to the same place.
     pub settled: &'a [PairReport],
+    /// Rivals of pairs that the caller searched on nearly the same maps: a prior for such a
+    /// pair is judged against them instead of a search's (see [`align::align_pair_knowing`]).
+    pub rivals: &'a [PairRivals],
+    /// Probation, for a live caller whose maps grow (`None`: none, as for files). A pair
+    /// accepted at a placement not in this list is new: it is reported, but it places no map
+    /// and is no link until a later round, on maps that grew, accepts it again (the caller
+    /// then lists it). A search that passes on thin margins once, for maps that do not
+    /// overlap, rarely passes again on grown maps.
+    pub proven: Option<&'a [PairHint]>,
 }
 
 /// Aligns every pair and solves for every map's pose in map 0's frame, from `priors`.
@@ -178,13 +238,15 @@ pub fn estimate(
         pair_hints,
         skip_search,
         settled,
+        rivals,
+        proven,
     } = *priors;
     let n = maps.len();
     if n == 0 {
         return Err(MergeError::Empty);
     }
     // A pair's prior: last round's estimate if both maps had one (re-verified, not searched),
-    // else what the known poses imply (one more candidate).
+    // else a peer's link (likewise), else what the known poses imply (one more candidate).
     let pose = |poses: &[Option<Se2>], i: usize| -> Option<Se2> {
         if i == 0 {
             Some(Se2::identity())
@@ -203,21 +265,67 @@ pub fn estimate(
             .map(PairPrior::Previous)
             .or_else(|| between(known).map(PairPrior::Guess))
     };
+    let is_proven = |i: usize, j: usize, t: Option<Se2>| {
+        proven.is_none_or(|p| {
+            hinted(p, i, j)
+                .zip(t)
+                .is_some_and(|(h, t)| same_placement(&h, &t))
+        })
+    };
     let all_pairs: Vec<(usize, usize)> = (0..n)
         .flat_map(|i| (i + 1..n).map(move |j| (i, j)))
         .collect();
+    // Each pair's report, and the relation a prior asked it to re-verify (for contradictions
+    // below).
     let align_with = |i: usize, j: usize, prior: Option<PairPrior>, threads: usize| {
         let settled = settled
             .iter()
             .find(|r| (r.i, r.j) == (i, j) && r.alignment.accepted());
         if let Some(report) = settled {
-            return Ok(report.clone());
+            let report = PairReport {
+                on_probation: false,
+                dropped: false,
+                ..report.clone()
+            };
+            return Ok((report, None));
         }
         let mut align_options = options.align;
         align_options.search.threads = threads;
-        align::align_pair(maps[i], maps[j], prior.as_ref(), &align_options)
-            .map(|alignment| PairReport { i, j, alignment })
-            .map_err(MergeError::from)
+        let known_rivals = rivals_of(rivals, i, j);
+        align::align_pair_knowing(
+            maps[i],
+            maps[j],
+            prior.as_ref(),
+            known_rivals.as_deref(),
+            &align_options,
+        )
+        .map(|alignment| {
+            let on_probation = alignment.accepted() && !is_proven(i, j, alignment.a_map_from_b_map);
+            let checked = match prior {
+                Some(PairPrior::Previous(t) | PairPrior::Implied(t)) => Some(t),
+                _ => None,
+            };
+            let report = PairReport {
+                i,
+                j,
+                alignment,
+                on_probation,
+                dropped: false,
+            };
+            (report, checked)
+        })
+        .map_err(MergeError::from)
+    };
+    let mut checked_at: BTreeMap<(usize, usize), Se2> = BTreeMap::new();
+    let mut keep = |done: Vec<(PairReport, Option<Se2>)>| -> Vec<PairReport> {
+        done.into_iter()
+            .map(|(r, checked)| {
+                if let Some(t) = checked {
+                    checked_at.insert((r.i, r.j), t);
+                }
+                r
+            })
+            .collect()
     };
     // A pair left out: no prior to re-verify, and its search failed lately.
     let skipped =
@@ -228,9 +336,9 @@ pub fn estimate(
         .copied()
         .filter(|p| p.0 == 0 && !skipped(p.0, p.1))
         .collect();
-    let first_reports = in_parallel(&first, options.threads, |&(i, j), threads| {
+    let first_reports = keep(in_parallel(&first, options.threads, |&(i, j), threads| {
         align_with(i, j, pair_prior(i, j), threads)
-    })?;
+    })?);
     let mut placed: Vec<Option<Se2>> = (0..n)
         .map(|i| {
             if i == 0 {
@@ -238,7 +346,7 @@ pub fn estimate(
             }
             first_reports
                 .iter()
-                .find(|r| r.j == i && r.alignment.accepted())
+                .find(|r| r.j == i && r.usable())
                 .and_then(|r| r.alignment.a_map_from_b_map)
         })
         .collect();
@@ -279,16 +387,12 @@ pub fn estimate(
         if batch.is_empty() {
             break;
         }
-        let batch_reports = in_parallel(&batch, options.threads, |&(i, j), threads| {
+        let batch_reports = keep(in_parallel(&batch, options.threads, |&(i, j), threads| {
             align_with(i, j, pair_prior(i, j), threads)
-        })?;
+        })?);
         for r in &batch_reports {
             tried.insert((r.i, r.j));
-            let Some(i_from_j) = r
-                .alignment
-                .a_map_from_b_map
-                .filter(|_| r.alignment.accepted())
-            else {
+            let Some(i_from_j) = r.alignment.a_map_from_b_map.filter(|_| r.usable()) else {
                 continue;
             };
             match (placed[r.i], placed[r.j]) {
@@ -307,14 +411,18 @@ pub fn estimate(
         .copied()
         .filter(|&(i, j)| !tried.contains(&(i, j)) && placed[i].is_some() && placed[j].is_some())
         .collect();
-    let rest_reports = in_parallel(&rest, options.threads, |&(i, j), threads| {
+    let rest_reports = keep(in_parallel(&rest, options.threads, |&(i, j), threads| {
         let implied = placed[i]
             .zip(placed[j])
             .map(|(pi, pj)| PairPrior::Implied(pi.inverse() * pj));
         align_with(i, j, pair_prior(i, j).or(implied), threads)
-    })?;
+    })?);
     reports.extend(rest_reports);
     reports.sort_by_key(|r| (r.i, r.j));
+    // Contrary evidence counts: a pair of placed maps that is no link and whose walls
+    // contradict the relation the links imply between them drops the weakest link of the
+    // chain that implies it.
+    drop_contradicted(maps, &mut reports, &checked_at, &options.align)?;
     let mut pairs = Vec::with_capacity(reports.len());
     for report in reports {
         let (i, j) = (report.i, report.j);
@@ -335,13 +443,16 @@ pub fn estimate(
             overlap = format_args!("{:.3}", alignment.agreement.overlap_share()),
             transform = ?alignment.a_map_from_b_map.map(|t| crate::geometry::xytheta(&t)),
             verdict = ?alignment.verdict,
+            on_probation = report.on_probation,
+            dropped = report.dropped,
+            contradicted = alignment.contradicted,
             "pair aligned"
         );
         pairs.push(report);
     }
     let res = maps[0].grid().geometry().res_m_per_cell();
-    let accepted: Vec<&PairReport> = pairs.iter().filter(|p| p.alignment.accepted()).collect();
-    let links: Vec<Link> = accepted
+    let usable: Vec<&PairReport> = pairs.iter().filter(|p| p.usable()).collect();
+    let links: Vec<Link> = usable
         .iter()
         .filter_map(|p| {
             let t = p.alignment.a_map_from_b_map?;
@@ -379,9 +490,22 @@ pub fn estimate(
             );
         }
     }
+    // A prior never decides: a map is placed only if verified links join it to map 0.
+    let kept: Vec<(usize, usize)> = links
+        .iter()
+        .zip(&solution.accepted)
+        .filter(|(_, ok)| **ok)
+        .map(|(l, _)| (l.i, l.j))
+        .collect();
+    let joined = connected(n, &kept);
     let placements = (0..n)
         .map(|i| {
-            let map0_from_map = solution.anchor_from.get(i).copied().flatten();
+            let map0_from_map = solution
+                .anchor_from
+                .get(i)
+                .copied()
+                .flatten()
+                .filter(|_| joined[i]);
             let confidence = if i == 0 {
                 1.0
             } else if map0_from_map.is_none() {
@@ -397,7 +521,7 @@ pub fn estimate(
             Placement {
                 map0_from_map,
                 confidence,
-                sigma: solution.sigmas(i),
+                sigma: map0_from_map.and_then(|_| solution.sigmas(i)),
             }
         })
         .collect();
@@ -406,6 +530,205 @@ pub fn estimate(
         pairs,
         solution,
     })
+}
+
+/// Which maps the links `(i, j)` join to map 0.
+fn connected(n: usize, links: &[(usize, usize)]) -> Vec<bool> {
+    let mut joined = vec![false; n];
+    if n == 0 {
+        return joined;
+    }
+    joined[0] = true;
+    let mut grew = true;
+    while grew {
+        grew = false;
+        for &(i, j) in links {
+            if joined.get(i) != joined.get(j) {
+                if let Some(slot) = joined.get_mut(i) {
+                    *slot = true;
+                }
+                if let Some(slot) = joined.get_mut(j) {
+                    *slot = true;
+                }
+                grew = true;
+            }
+        }
+    }
+    joined
+}
+
+/// The tree of the strongest usable links from map 0: each placed map's pose in map 0's
+/// frame and the report that placed it (Prim's order: the most confident link that reaches
+/// a new map first, ties by index).
+fn link_tree(n: usize, reports: &[PairReport]) -> (Vec<Option<Se2>>, Vec<Option<usize>>) {
+    let mut pose: Vec<Option<Se2>> = vec![None; n];
+    let mut by: Vec<Option<usize>> = vec![None; n];
+    if n == 0 {
+        return (pose, by);
+    }
+    pose[0] = Some(Se2::identity());
+    loop {
+        let next = reports
+            .iter()
+            .enumerate()
+            .filter(|(_, r)| r.usable() && (pose[r.i].is_some() != pose[r.j].is_some()))
+            .max_by(|(ka, a), (kb, b)| {
+                a.alignment
+                    .confidence
+                    .total_cmp(&b.alignment.confidence)
+                    .then(kb.cmp(ka))
+            });
+        let Some((k, r)) = next else {
+            break;
+        };
+        let Some(t) = r.alignment.a_map_from_b_map else {
+            break;
+        };
+        match (pose[r.i], pose[r.j]) {
+            (Some(pi), None) => {
+                pose[r.j] = Some(pi * t);
+                by[r.j] = Some(k);
+            }
+            (None, Some(pj)) => {
+                pose[r.i] = Some(pj * t.inverse());
+                by[r.i] = Some(k);
+            }
+            _ => break,
+        }
+    }
+    (pose, by)
+}
+
+/// The reports on the tree path between maps `i` and `j` (see [`link_tree`]).
+fn tree_path(reports: &[PairReport], by: &[Option<usize>], i: usize, j: usize) -> Vec<usize> {
+    let up = |mut m: usize| {
+        let mut path = Vec::new();
+        while let Some(k) = by.get(m).copied().flatten() {
+            path.push(k);
+            let r = &reports[k];
+            m = if r.i == m { r.j } else { r.i };
+        }
+        path
+    };
+    let (from_i, from_j) = (up(i), up(j));
+    // Links above the meeting point are on both paths and cancel out.
+    let mut path: Vec<usize> = from_i
+        .iter()
+        .filter(|k| !from_j.contains(k))
+        .chain(from_j.iter().filter(|k| !from_i.contains(k)))
+        .copied()
+        .collect();
+    path.sort_unstable();
+    path
+}
+
+/// Drops, one at a time, the weakest link on the chain between two placed maps that are no
+/// link themselves and whose walls contradict the relation the chain implies, until no such
+/// pair is left. A chain of links is a tree, which the global correction's cycle checks
+/// cannot test; a direct check of the pair it implies can. The contradiction must outweigh
+/// the link (see [`AlignOptions::contradiction_weight`]). `checked_at` holds the relation each
+/// pair's prior was re-verified at: a relation near it that was not contradicted there is
+/// not checked again.
+fn drop_contradicted(
+    maps: &[&PreparedMap],
+    reports: &mut [PairReport],
+    checked_at: &BTreeMap<(usize, usize), Se2>,
+    options: &AlignOptions,
+) -> Result<(), MergeError> {
+    let n = maps.len();
+    // Relations checked here: (pair, relation, conflicting walls if contradicted).
+    let mut checked: Vec<((usize, usize), Se2, Option<usize>)> = Vec::new();
+    // Contradictions the chain outweighed.
+    let mut outweighed: Vec<((usize, usize), Se2)> = Vec::new();
+    // Each round drops a link or sets a contradiction aside.
+    let rounds = reports.iter().filter(|r| r.usable()).count() + n * n;
+    for _ in 0..rounds {
+        let (pose, by) = link_tree(n, reports);
+        let mut contradiction = None;
+        'pairs: for i in 0..n {
+            for j in i + 1..n {
+                let (Some(pi), Some(pj)) = (pose[i], pose[j]) else {
+                    continue;
+                };
+                if reports.iter().any(|r| (r.i, r.j) == (i, j) && r.usable()) {
+                    continue;
+                }
+                let relation = pi.inverse() * pj;
+                let near = |(pair, t): (&(usize, usize), &Se2)| {
+                    *pair == (i, j) && same_placement(t, &relation)
+                };
+                if outweighed.iter().any(|(p, t)| near((p, t))) {
+                    continue;
+                }
+                let report = reports.iter().find(|r| (r.i, r.j) == (i, j));
+                let held_at_prior = checked_at.get(&(i, j)).is_some_and(|t| {
+                    same_placement(t, &relation)
+                        && report.is_some_and(|r| !r.alignment.contradicted)
+                });
+                if held_at_prior {
+                    continue;
+                }
+                let conflicts = match checked.iter().find(|(p, t, _)| near((p, t))) {
+                    Some((_, _, c)) => *c,
+                    None => {
+                        let (check, agr) =
+                            align::check_relation(maps[i], maps[j], &relation, options)?;
+                        let c = (check == RelationCheck::Contradicted).then_some(agr.conflict);
+                        checked.push(((i, j), relation, c));
+                        c
+                    }
+                };
+                tracing::trace!(
+                    i,
+                    j,
+                    ?conflicts,
+                    relation = ?crate::geometry::xytheta(&relation),
+                    "chain relation checked"
+                );
+                if let Some(c) = conflicts {
+                    contradiction = Some((i, j, relation, c));
+                    break 'pairs;
+                }
+            }
+        }
+        let Some((i, j, relation, conflicts)) = contradiction else {
+            return Ok(());
+        };
+        let path = tree_path(reports, &by, i, j);
+        let weakest = path.iter().copied().min_by(|&a, &b| {
+            reports[a]
+                .alignment
+                .confidence
+                .total_cmp(&reports[b].alignment.confidence)
+                .then(a.cmp(&b))
+        });
+        let Some(k) = weakest else {
+            return Ok(());
+        };
+        let support = reports[k].alignment.agreement.agree as f64;
+        if support >= options.contradiction_weight * conflicts as f64 {
+            tracing::debug!(
+                i,
+                j,
+                conflicts,
+                support,
+                "a direct check contradicts a chain of links, which outweighs it"
+            );
+            outweighed.push(((i, j), relation));
+            continue;
+        }
+        tracing::debug!(
+            i,
+            j,
+            conflicts,
+            support,
+            link_i = reports[k].i,
+            link_j = reports[k].j,
+            "a direct check contradicts a chain of links; its weakest link is dropped"
+        );
+        reports[k].dropped = true;
+    }
+    Ok(())
 }
 
 /// A pair with its lower index first.

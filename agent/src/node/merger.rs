@@ -6,7 +6,9 @@ use engine::align::{AlignOptions, PairAlignment, PreparedMap};
 use engine::features::FeatureSet;
 use engine::geometry::Se2;
 use engine::grid::OccupancyGrid;
-use engine::merge::{self, Estimate, MergeError, MergeOptions, PairHint, PairReport, Priors};
+use engine::merge::{
+    self, Estimate, MergeError, MergeOptions, PairHint, PairReport, PairRivals, Priors,
+};
 use nalgebra::Vector3;
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
@@ -90,8 +92,38 @@ pub struct EstimateJob {
     hints: Vec<PairHint>,
     skip: Vec<(usize, usize)>,
     settled: Vec<PairReport>,
+    rivals: Vec<PairRivals>,
+    proven: Vec<PairHint>,
     options: MergeOptions,
     pool: Option<PreparationPool>,
+}
+
+/// What a node knows of its pairs beyond their placements, for [`EstimateJob::new`]; all by
+/// input index.
+#[derive(Debug, Default)]
+pub struct PairKnowledge {
+    /// Pairs not searched without a prior.
+    pub skip: Vec<(usize, usize)>,
+    /// Pairs taken as they stand (`i < j`).
+    pub settled: Vec<PairReport>,
+    /// Rivals a search of the pair found on nearly these maps.
+    pub rivals: Vec<PairRivals>,
+    /// Pairs whose placement passed on smaller maps: accepted there again, they are links;
+    /// any other accepted pair is on probation (see [`Priors::proven`]).
+    pub proven: Vec<PairHint>,
+}
+
+/// A pair an estimate aligned and accepted (not taken as settled).
+#[derive(Debug, Clone)]
+pub struct VerifiedPair {
+    /// The first map.
+    pub a: MapKey,
+    /// The second.
+    pub b: MapKey,
+    /// The alignment of the second in the first's frame.
+    pub alignment: PairAlignment,
+    /// New: it placed nothing (see [`Priors::proven`]).
+    pub on_probation: bool,
 }
 
 /// Where one map was placed.
@@ -129,9 +161,10 @@ pub struct EstimateOutcome {
     pub failed_pairs: Vec<(MapKey, MapKey)>,
     /// Pairs that aligned.
     pub aligned_pairs: Vec<(MapKey, MapKey)>,
-    /// Pairs aligned and accepted by this estimate (not taken as settled), as (the first
-    /// map, the second, the alignment of the second in the first's frame).
-    pub verified: Vec<(MapKey, MapKey, PairAlignment)>,
+    /// Pairs aligned and accepted by this estimate (not taken as settled).
+    pub verified: Vec<VerifiedPair>,
+    /// Pairs that are links of this estimate: accepted (or settled), proven, not dropped.
+    pub usable_pairs: Vec<(MapKey, MapKey)>,
     /// Pairs taken as settled, without any alignment work.
     pub settled_pairs: usize,
     /// Wall time it took.
@@ -139,18 +172,22 @@ pub struct EstimateOutcome {
 }
 
 impl EstimateJob {
-    /// A job over `inputs` (own map first), reusing `cache` where revisions match; the pairs
-    /// of input indices in `skip` are not searched without a prior, and those in `settled`
-    /// (input indices too, `i < j`) are taken as they stand.
+    /// A job over `inputs` (own map first), reusing `cache` where revisions match, with what
+    /// the node knows of the pairs (see [`PairKnowledge`]).
     pub fn new(
         inputs: Vec<MergeInput>,
         cache: &BTreeMap<MapKey, Prepared>,
         previous_of: impl Fn(&MapKey) -> Option<Se2>,
         hints: Vec<PairHint>,
-        skip: Vec<(usize, usize)>,
-        settled: Vec<PairReport>,
+        knowledge: PairKnowledge,
         options: MergeOptions,
     ) -> Self {
+        let PairKnowledge {
+            skip,
+            settled,
+            rivals,
+            proven,
+        } = knowledge;
         let res = inputs
             .iter()
             .map(|i| i.grid.geometry().res_m_per_cell())
@@ -176,6 +213,8 @@ impl EstimateJob {
             hints,
             skip,
             settled,
+            rivals,
+            proven,
             options,
             pool: None,
         }
@@ -189,6 +228,11 @@ impl EstimateJob {
 
     /// Prepares what is not cached, aligns and solves. Blocking; seconds at most.
     pub fn run(self) -> EstimateOutcome {
+        // Whose estimate, for the logs of a process that runs many (a simulated swarm).
+        let _span = self
+            .inputs
+            .first()
+            .map(|i| tracing::debug_span!("estimate", robot = %i.key.robot).entered());
         let clock = Instant::now();
         let keys: Vec<(MapKey, u64)> = self
             .inputs
@@ -249,6 +293,7 @@ impl EstimateJob {
         let (mut pairs, mut reverified_pairs) = (0, 0);
         let (mut failed_pairs, mut aligned_pairs) = (Vec::new(), Vec::new());
         let (mut verified, mut settled_pairs) = (Vec::new(), 0);
+        let mut usable_pairs = Vec::new();
         let placed = if slots.first() != Some(&0) {
             Err("this agent's own map could not be prepared".to_owned())
         } else {
@@ -261,14 +306,28 @@ impl EstimateJob {
                 .map(|&k| self.previous.get(k).copied().flatten())
                 .collect();
             let index_of = |input: usize| slots.iter().position(|&k| k == input);
-            let hints: Vec<PairHint> = self
-                .hints
+            let remap = |hints: &[PairHint]| -> Vec<PairHint> {
+                hints
+                    .iter()
+                    .filter_map(|h| {
+                        Some(PairHint {
+                            i: index_of(h.i)?,
+                            j: index_of(h.j)?,
+                            i_from_j: h.i_from_j,
+                        })
+                    })
+                    .collect()
+            };
+            let hints = remap(&self.hints);
+            let proven = remap(&self.proven);
+            let rivals: Vec<PairRivals> = self
+                .rivals
                 .iter()
-                .filter_map(|h| {
-                    Some(PairHint {
-                        i: index_of(h.i)?,
-                        j: index_of(h.j)?,
-                        i_from_j: h.i_from_j,
+                .filter_map(|r| {
+                    Some(PairRivals {
+                        i: index_of(r.i)?,
+                        j: index_of(r.j)?,
+                        i_from_j: r.i_from_j.clone(),
                     })
                 })
                 .collect();
@@ -286,11 +345,7 @@ impl EstimateJob {
                 .iter()
                 .filter_map(|r| {
                     let (i, j) = (index_of(r.i)?, index_of(r.j)?);
-                    (i < j).then(|| PairReport {
-                        i,
-                        j,
-                        alignment: r.alignment.clone(),
-                    })
+                    (i < j).then(|| PairReport { i, j, ..r.clone() })
                 })
                 .collect();
             let priors = Priors {
@@ -298,6 +353,8 @@ impl EstimateJob {
                 pair_hints: &hints,
                 skip_search: &skip,
                 settled: &settled,
+                rivals: &rivals,
+                proven: Some(&proven),
                 ..Priors::default()
             };
             let key_of = |k: usize| {
@@ -311,11 +368,19 @@ impl EstimateJob {
                     pairs = estimate.pairs.len();
                     for p in &estimate.pairs {
                         if let (Some(a), Some(b)) = (key_of(p.i), key_of(p.j)) {
+                            if p.usable() {
+                                usable_pairs.push((a.clone(), b.clone()));
+                            }
                             if p.alignment.accepted() {
                                 if settled.iter().any(|s| (s.i, s.j) == (p.i, p.j)) {
                                     settled_pairs += 1;
                                 } else {
-                                    verified.push((a.clone(), b.clone(), p.alignment.clone()));
+                                    verified.push(VerifiedPair {
+                                        a: a.clone(),
+                                        b: b.clone(),
+                                        alignment: p.alignment.clone(),
+                                        on_probation: p.on_probation,
+                                    });
                                 }
                                 aligned_pairs.push((a, b));
                             } else {
@@ -329,10 +394,7 @@ impl EstimateJob {
                         .filter(|p| {
                             let a = &p.alignment;
                             let settled = settled.iter().any(|s| (s.i, s.j) == (p.i, p.j));
-                            !settled
-                                && a.matches == 0
-                                && a.candidates == 1
-                                && a.a_map_from_b_map.is_some()
+                            !settled && !a.searched && a.a_map_from_b_map.is_some()
                         })
                         .count();
                     placements(&estimate, &slots, &keys)
@@ -352,6 +414,7 @@ impl EstimateJob {
             failed_pairs,
             aligned_pairs,
             verified,
+            usable_pairs,
             settled_pairs,
             elapsed: clock.elapsed(),
         }
@@ -374,7 +437,7 @@ fn placements(
             let best = estimate
                 .pairs
                 .iter()
-                .filter(|r| (r.i == k || r.j == k) && r.alignment.accepted())
+                .filter(|r| (r.i == k || r.j == k) && r.usable())
                 .max_by(|a, b| a.alignment.confidence.total_cmp(&b.alignment.confidence));
             Some((
                 key,
@@ -438,8 +501,7 @@ mod tests {
             &BTreeMap::new(),
             |_| None,
             Vec::new(),
-            Vec::new(),
-            Vec::new(),
+            PairKnowledge::default(),
             MergeOptions::default(),
         )
         .sharing(Some(pool.clone()))

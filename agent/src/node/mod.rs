@@ -4,6 +4,9 @@
 //!
 //! - [`peers`]: the peer table (per robot and per map).
 //! - [`merger`]: estimate jobs (pure, run on any thread) and composition.
+//! - `schedule`: when an estimate runs and on which revision of each map.
+//! - `placements`: what the node believes of each pair it verified (proven or on probation,
+//!   settled, rivals) and which peers it links to directly.
 //!
 //! A node never waits: [`Node::poll`] returns messages to send, [`Node::start_estimate`] hands
 //! out a job when one is due, and [`Node::finish_estimate`] takes its outcome back. Time comes
@@ -11,22 +14,26 @@
 
 pub mod merger;
 pub mod peers;
+mod placements;
+mod schedule;
 
 use crate::convert;
 use crate::mesh::MeshEvent;
-use engine::align::PairAlignment;
 use engine::compose::{ComposeInput, ComposeItem, Compositor};
 use engine::features::FeatureSet;
 use engine::geometry::{Se2, xytheta};
 use engine::grid::OccupancyGrid;
-use engine::merge::{MergeOptions, PairHint, PairReport};
-use merger::{EstimateJob, EstimateOutcome, MergeInput, Placed, PreparationPool, Prepared};
+use engine::merge::MergeOptions;
+use merger::{Placed, PreparationPool, Prepared};
 use nalgebra::Point2;
 use peers::{GridOutcome, MapKey, PeerGoal, PeerPose, PeerTable};
+pub use placements::HeardLink;
+use placements::Placements;
 use protocol::{
     Body, GoalBody, GridEncoder, GridEncoderConfig, KeyKind, Link, LinksBody, Meta, PoseBody,
     RobotId, SnapshotBody, SwarmId, key, parse_key, swarm_wildcard,
 };
+use schedule::Rung;
 use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::time::Duration;
@@ -186,6 +193,8 @@ struct Publisher {
     goal_sent_at: Option<Duration>,
     goal_changed: bool,
     links_sent_at: Option<Duration>,
+    /// Whether links were ever sent: from then on an empty list goes out too (a withdrawal).
+    links_ever: bool,
     features_sent: Option<u64>,
     links_changed: bool,
     asked_everyone: bool,
@@ -212,6 +221,8 @@ struct MergeState {
     estimated: Vec<(MapKey, u64)>,
     hints_seen: u64,
     hints_version: u64,
+    /// A peer withdrew a link (or its links expired) since the last estimate started.
+    withdrawn: bool,
     in_flight: bool,
     started_at: Option<Duration>,
     merged: Option<Arc<OccupancyGrid>>,
@@ -225,82 +236,12 @@ struct MergeState {
     started_known: BTreeMap<MapKey, usize>,
     /// Pairs whose last try failed: (known cells of both maps, when); see [`search_again`].
     failed: BTreeMap<(MapKey, MapKey), (usize, usize, Duration)>,
-    /// Pairs this node's last estimates verified, in the order they were aligned in; see
-    /// [`Verified`].
-    verified: BTreeMap<(MapKey, MapKey), Verified>,
+    /// What this node believes of the pairs it verified.
+    placements: Placements,
     /// Preparations shared with the other nodes of this process, if any.
     pool: Option<PreparationPool>,
     /// The revision of each map that estimates take; see [`Rung`].
     rungs: BTreeMap<MapKey, Rung>,
-}
-
-/// The revision of a map that estimates align: the first revision seen whose known cells
-/// reached its rung of a ladder of [`RUNG_GROWTH`] steps, kept while later revisions stay on
-/// that rung. An estimate finds where a map's frame lies, which a map grown by a few percent
-/// does not move, while preparing each new revision (fields, features, a coarse copy) was the
-/// largest part of estimating. The rung depends only on the map's revisions, so every agent
-/// that heard them takes the same revision and the preparation is shared; composition still
-/// takes every new revision.
-#[derive(Debug, Clone)]
-struct Rung {
-    step: i64,
-    revision: u64,
-    grid: Arc<OccupancyGrid>,
-    features: Option<Arc<FeatureSet>>,
-    known_cells: usize,
-}
-
-/// Known cells grow by this factor from one rung to the next.
-const RUNG_GROWTH: f64 = 1.05;
-
-/// The rung of a map that knows `known` cells.
-fn rung_step(known: usize) -> i64 {
-    if known == 0 {
-        -1
-    } else {
-        ((known as f64).ln() / RUNG_GROWTH.ln()).floor() as i64
-    }
-}
-
-/// A pair this node verified: the known cells of both maps then, when, and the alignment.
-/// Until either map grows by [`SETTLED_GROWTH`] or [`SETTLED_FOR`] has passed, the pair is
-/// taken as settled: re-verifying it would put it where it is, at the cost of most of an
-/// estimate (with N maps there are N(N-1)/2 pairs to re-verify, at every agent).
-struct Verified {
-    known: (usize, usize),
-    at: Duration,
-    alignment: PairAlignment,
-}
-
-/// A verified pair stays settled until one of its maps has this factor of known cells...
-const SETTLED_GROWTH: f64 = 1.1;
-/// ...or for this long.
-const SETTLED_FOR: Duration = ESTIMATE_REFRESH;
-
-/// An input that grew by this factor of known cells since the last estimate is worth a new
-/// one...
-const ESTIMATE_GROWTH: f64 = 1.2;
-/// ...and every map that changed at all gets one at least this often.
-const ESTIMATE_REFRESH: Duration = Duration::from_secs(20);
-
-/// A failed pair is searched again once either map knows this many times more cells...
-const SEARCH_AGAIN_GROWTH: f64 = 1.5;
-/// ...or this long after the failure, whichever comes first. Searches are the expensive part
-/// of an estimate; maps that did not overlap a moment ago rarely do until one has grown.
-const SEARCH_AGAIN_AFTER: Duration = Duration::from_secs(60);
-
-/// Whether a pair that failed with `(known_a, known_b)` cells at `failed_at` is worth
-/// searching again now that the maps know `(now_a, now_b)`.
-fn search_again(
-    failed: (usize, usize, Duration),
-    now_a: usize,
-    now_b: usize,
-    now: Duration,
-) -> bool {
-    let grown = |now: usize, then: usize| now as f64 >= then as f64 * SEARCH_AGAIN_GROWTH;
-    grown(now_a, failed.0)
-        || grown(now_b, failed.1)
-        || now.saturating_sub(failed.2) >= SEARCH_AGAIN_AFTER
 }
 
 /// The agent's core; see the [module docs](self).
@@ -353,6 +294,7 @@ impl Node {
                 goal_sent_at: None,
                 goal_changed: false,
                 links_sent_at: None,
+                links_ever: false,
                 features_sent: None,
                 links_changed: false,
                 asked_everyone: false,
@@ -588,14 +530,33 @@ impl Node {
                 });
             }
             Body::Links(body) if peer.fresh(epoch, STREAM_LINKS, seq) => {
-                // Links are re-sent now and then; only news is worth a new estimate.
-                let news = peer
-                    .links
-                    .as_ref()
-                    .is_none_or(|(e, old)| *e != epoch || !same_links(old, &body.links));
+                // Links are re-sent now and then; only news is worth a new estimate, and a
+                // link withdrawn (or one that expired unheard) is news whatever else came.
+                let expired = peer
+                    .links_heard_at
+                    .is_some_and(|t| now.mono.saturating_sub(t) >= LINKS_EXPIRE);
+                let withdrawn = peer.links.as_ref().is_some_and(|(e, old)| {
+                    !old.is_empty()
+                        && (*e != epoch
+                            || expired
+                            || old.iter().any(|o| {
+                                !body.links.iter().any(|l| {
+                                    l.peer == o.peer && l.peer_map_epoch == o.peer_map_epoch
+                                })
+                            }))
+                });
+                let news = withdrawn
+                    || peer
+                        .links
+                        .as_ref()
+                        .is_none_or(|(e, old)| *e != epoch || !same_links(old, &body.links));
                 peer.links = Some((epoch, body.links));
+                peer.links_heard_at = Some(now.mono);
                 if news {
                     self.merge.hints_version += 1;
+                }
+                if withdrawn {
+                    self.merge.withdrawn = true;
                 }
             }
             _ => {}
@@ -706,12 +667,14 @@ impl Node {
                 self.put(KeyKind::Goal, &body, now, &mut out);
             }
         }
-        // Links: when they change, and now and then for late joiners.
+        // Links: when they change, and now and then for late joiners; once some were sent,
+        // an empty list goes out too, as a withdrawal.
         let links = self.links();
-        if !links.is_empty()
+        if (!links.is_empty() || self.publisher.links_ever)
             && (self.publisher.links_changed
                 || due(self.publisher.links_sent_at, timing.links_interval))
         {
+            self.publisher.links_ever = true;
             self.publisher.links_changed = false;
             self.publisher.links_sent_at = Some(now.mono);
             self.put(
@@ -741,412 +704,6 @@ impl Node {
             });
         }
         out
-    }
-
-    /// Our links: where each merged peer map sits in mine.
-    fn links(&self) -> Vec<Link> {
-        self.merge
-            .placed
-            .iter()
-            .filter(|(k, _)| **k != self.me)
-            .take(protocol::MAX_LINKS)
-            .map(|(k, p)| Link {
-                peer: k.robot.clone(),
-                sender_map_epoch: self.config.epoch,
-                peer_map_epoch: k.epoch,
-                sender_map_from_peer_map: convert::pose2_of(&p.my_from_map),
-                confidence: p.confidence as f32,
-                acceptance: p.acceptance as f32,
-                inliers: u32::try_from(p.agreeing_cells).unwrap_or(u32::MAX),
-                sender_grid_revision: self.merge.placed.get(&self.me).map_or(0, |me| me.revision),
-                peer_grid_revision: p.revision,
-            })
-            .collect()
-    }
-
-    /// The maps an estimate can take, at their rungs: own map first, then every peer map
-    /// with a grid.
-    fn mergeable(&self) -> impl Iterator<Item = (&MapKey, &Rung)> {
-        let own = self
-            .local
-            .grid
-            .as_ref()
-            .and_then(|_| self.merge.rungs.get_key_value(&self.me));
-        let peers = self.peers.maps().filter_map(|(k, m)| {
-            m.grid()?;
-            self.merge.rungs.get_key_value(k)
-        });
-        own.into_iter().chain(peers)
-    }
-
-    /// Puts the map `key` on its rung after a new revision or new features: a new rung when
-    /// its known cells climbed to one (or it had none), else the rung's revision stays, and
-    /// takes the owner's features for it if they came after the grid.
-    fn climb(&mut self, key: &MapKey) {
-        let (grid, revision, features) = if *key == self.me {
-            let Some(grid) = self.local.grid.clone() else {
-                return;
-            };
-            (grid, self.local.revision, None)
-        } else {
-            let Some(map) = self.peers.map(key) else {
-                return;
-            };
-            let (Some(grid), Some(revision)) = (map.grid().cloned(), map.revision()) else {
-                return;
-            };
-            (grid, revision, map.features().cloned())
-        };
-        let known_cells = self.known_cells(key, revision, &grid);
-        let step = rung_step(known_cells);
-        match self.merge.rungs.get_mut(key) {
-            Some(rung) if rung.step == step && rung.revision <= revision => {
-                if rung.revision == revision && rung.features.is_none() {
-                    rung.features = features;
-                }
-            }
-            _ => {
-                self.merge.rungs.insert(
-                    key.clone(),
-                    Rung {
-                        step,
-                        revision,
-                        grid,
-                        features,
-                        known_cells,
-                    },
-                );
-            }
-        }
-    }
-
-    /// The maps an estimate would run on, own map first, at their rungs.
-    fn inputs(&mut self) -> Vec<MergeInput> {
-        // Maps no longer heard of leave their rungs behind.
-        let live: Vec<MapKey> = self.mergeable().map(|(k, _)| k.clone()).collect();
-        self.merge.rungs.retain(|k, _| live.contains(k));
-        self.mergeable()
-            .map(|(key, rung)| MergeInput {
-                key: key.clone(),
-                grid: Arc::clone(&rung.grid),
-                revision: rung.revision,
-                features: rung.features.clone(),
-                known_cells: rung.known_cells,
-            })
-            .collect()
-    }
-
-    /// Links peers published, as hints between inputs.
-    fn hints(&self, inputs: &[MergeInput]) -> Vec<PairHint> {
-        let index = |robot: &RobotId, epoch: u64| {
-            inputs
-                .iter()
-                .position(|i| i.key.robot == *robot && i.key.epoch == epoch)
-        };
-        let mut hints = Vec::new();
-        for (robot, peer) in self.peers.peers() {
-            let Some((epoch, links)) = &peer.links else {
-                continue;
-            };
-            let Some(i) = index(robot, *epoch) else {
-                continue;
-            };
-            for link in links {
-                if let Some(j) = index(&link.peer, link.peer_map_epoch) {
-                    if i != j {
-                        hints.push(PairHint {
-                            i,
-                            j,
-                            i_from_j: convert::se2_of(&link.sender_map_from_peer_map),
-                        });
-                    }
-                }
-            }
-        }
-        hints
-    }
-
-    /// An estimate job, if one is due and none is running: a map not seen before arrived
-    /// (placed as soon as possible), or some map changed or a peer published new links and
-    /// the estimate interval has passed since the last start.
-    pub fn start_estimate(&mut self, now: Now) -> Option<EstimateJob> {
-        if self.merge.in_flight {
-            return None;
-        }
-        let new_map = self
-            .mergeable()
-            .any(|(k, ..)| !self.merge.estimated.iter().any(|(e, _)| e == k));
-        let interval = self.config.timing.estimate_interval;
-        let waited = self
-            .merge
-            .started_at
-            .is_none_or(|t| now.mono.saturating_sub(t) >= interval);
-        if !(new_map || waited) {
-            return None;
-        }
-        // Only now, as this counts the known cells of every new revision.
-        let inputs = self.inputs();
-        if inputs.first().map(|i| &i.key) != Some(&self.me) {
-            return None;
-        }
-        let revisions: Vec<(MapKey, u64)> =
-            inputs.iter().map(|i| (i.key.clone(), i.revision)).collect();
-        // New links matter only where they could change something: a pair joining a placed
-        // map to an unplaced one, or two placed maps this agent puts elsewhere.
-        let new_hints = self.merge.hints_version != self.merge.hints_seen
-            && self.hints(&inputs).iter().any(|h| {
-                let placed = |k: usize| inputs.get(k).and_then(|i| self.merge.placed.get(&i.key));
-                match (placed(h.i), placed(h.j)) {
-                    (Some(a), Some(b)) => {
-                        !same_link(&(a.my_from_map.inverse() * b.my_from_map), &h.i_from_j)
-                    }
-                    (Some(_), None) | (None, Some(_)) => true,
-                    (None, None) => false,
-                }
-            });
-        if revisions == self.merge.estimated && !new_hints {
-            return None;
-        }
-        // Maps that changed only a little keep their placements (the merged map still shows
-        // their new cells): an estimate is worth it for a new map, new links, a map that grew
-        // by a fifth, or now and then.
-        let refresh = self
-            .merge
-            .started_at
-            .is_none_or(|t| now.mono.saturating_sub(t) >= ESTIMATE_REFRESH);
-        let grew = self.grew_since_estimate(&inputs);
-        if !(new_map || new_hints || refresh || grew) {
-            return None;
-        }
-        tracing::debug!(new_map, new_hints, refresh, grew, "estimate due");
-        self.merge.in_flight = true;
-        self.merge.started_at = Some(now.mono);
-        self.merge.hints_seen = self.merge.hints_version;
-        let hints = self.hints(&inputs);
-        let skip = self.skipped_pairs(&inputs, now);
-        let settled = self.settled_pairs(&inputs, &hints, now);
-        let placed = &self.merge.placed;
-        Some(
-            EstimateJob::new(
-                inputs,
-                &self.merge.cache,
-                |k| placed.get(k).map(|p| p.my_from_map),
-                hints,
-                skip,
-                settled,
-                self.config.merge,
-            )
-            .sharing(self.merge.pool.clone()),
-        )
-    }
-
-    /// Shares map preparations with the other nodes of this process that get the same pool
-    /// (a simulated swarm): see [`PreparationPool`]. Results are the same either way.
-    pub fn share_preparations(&mut self, pool: PreparationPool) {
-        self.merge.pool = Some(pool);
-    }
-
-    /// Pairs of inputs (by index, `i < j`) verified lately on nearly the same maps; see
-    /// [`Verified`].
-    fn settled_pairs(
-        &self,
-        inputs: &[MergeInput],
-        hints: &[PairHint],
-        now: Now,
-    ) -> Vec<PairReport> {
-        let mut settled = Vec::new();
-        for (i, a) in inputs.iter().enumerate() {
-            for (j, b) in inputs.iter().enumerate().skip(i + 1) {
-                let Some(v) = self.merge.verified.get(&(a.key.clone(), b.key.clone())) else {
-                    continue;
-                };
-                let small = |now: usize, then: usize| (now as f64) < then as f64 * SETTLED_GROWTH;
-                let grew = !(small(a.known_cells, v.known.0) && small(b.known_cells, v.known.1));
-                // Two peers' maps: their owners re-verify the pair as the maps grow, and while
-                // they find it where this node did, so would this node.
-                let confirmed = i > 0
-                    && engine::merge::hinted(hints, i, j)
-                        .zip(v.alignment.a_map_from_b_map)
-                        .is_some_and(|(h, t)| same_link(&t, &h));
-                if (!grew || confirmed) && now.mono.saturating_sub(v.at) < SETTLED_FOR {
-                    settled.push(PairReport {
-                        i,
-                        j,
-                        alignment: v.alignment.clone(),
-                    });
-                }
-            }
-        }
-        settled
-    }
-
-    /// Known cells of a map's revision (counted once per revision).
-    fn known_cells(&mut self, key: &MapKey, revision: u64, grid: &OccupancyGrid) -> usize {
-        let cached = self
-            .merge
-            .known
-            .get(key)
-            .filter(|(r, _)| *r == revision)
-            .map(|(_, n)| *n);
-        let n = cached.unwrap_or_else(|| grid.known_cells());
-        self.merge.known.insert(key.clone(), (revision, n));
-        n
-    }
-
-    /// Whether some input knows [`ESTIMATE_GROWTH`] times the cells it knew at the last
-    /// estimate's start.
-    fn grew_since_estimate(&self, inputs: &[MergeInput]) -> bool {
-        inputs.iter().any(|input| {
-            let then = self
-                .merge
-                .started_known
-                .get(&input.key)
-                .copied()
-                .unwrap_or(0);
-            input.known_cells as f64 >= then as f64 * ESTIMATE_GROWTH
-        })
-    }
-
-    /// Pairs of input indices not worth searching again yet; records the inputs' known cells.
-    fn skipped_pairs(&mut self, inputs: &[MergeInput], now: Now) -> Vec<(usize, usize)> {
-        let known: Vec<usize> = inputs.iter().map(|i| i.known_cells).collect();
-        self.merge
-            .known
-            .retain(|k, _| inputs.iter().any(|i| i.key == *k));
-        self.merge.started_known = inputs
-            .iter()
-            .map(|i| i.key.clone())
-            .zip(known.iter().copied())
-            .collect();
-        let alive = |k: &MapKey| {
-            self.peers
-                .peer(&k.robot)
-                .is_some_and(|p| p.alive && p.epoch == Some(k.epoch))
-        };
-        // A peer that publishes links runs its own merge: it searches its pairs itself.
-        let merging =
-            |k: &MapKey| alive(k) && self.peers.peer(&k.robot).is_some_and(|p| p.links.is_some());
-        let mut skip = Vec::new();
-        for i in 0..inputs.len() {
-            for j in i + 1..inputs.len() {
-                // Two live peers, one of them merging, align their maps themselves and publish
-                // the link, which comes back here as a hint to re-verify: searching their pair
-                // too would make the swarm's work grow with the cube of its size. Pairs of
-                // peers that publish no links (yet) are searched here.
-                let (a, b) = (&inputs[i].key, &inputs[j].key);
-                if i > 0 && alive(a) && alive(b) && (merging(a) || merging(b)) {
-                    skip.push((i, j));
-                    continue;
-                }
-                let pair = (inputs[i].key.clone(), inputs[j].key.clone());
-                let failed = self.merge.failed.get(&pair).copied();
-                if failed.is_some_and(|f| !search_again(f, known[i], known[j], now.mono)) {
-                    skip.push((i, j));
-                }
-            }
-        }
-        skip
-    }
-
-    /// Takes an estimate's outcome.
-    pub fn finish_estimate(&mut self, outcome: EstimateOutcome) {
-        self.merge.in_flight = false;
-        let started = self.merge.started_at.unwrap_or_default();
-        let started_known = &self.merge.started_known;
-        let known = |k: &MapKey| started_known.get(k).copied().unwrap_or(0);
-        for (a, b) in &outcome.failed_pairs {
-            let entry = (known(a), known(b), started);
-            let pair = if a <= b {
-                (a.clone(), b.clone())
-            } else {
-                (b.clone(), a.clone())
-            };
-            self.merge.failed.insert(pair, entry);
-        }
-        for (a, b) in &outcome.aligned_pairs {
-            self.merge.failed.remove(&(a.clone(), b.clone()));
-            self.merge.failed.remove(&(b.clone(), a.clone()));
-        }
-        for (a, b) in &outcome.failed_pairs {
-            self.merge.verified.remove(&(a.clone(), b.clone()));
-            self.merge.verified.remove(&(b.clone(), a.clone()));
-        }
-        for (a, b, alignment) in outcome.verified {
-            let entry = Verified {
-                known: (known(&a), known(&b)),
-                at: started,
-                alignment,
-            };
-            self.merge.verified.remove(&(b.clone(), a.clone()));
-            self.merge.verified.insert((a, b), entry);
-        }
-        self.stats.estimates += 1;
-        self.stats.last_estimate = outcome.elapsed;
-        self.stats.last_pairs = (outcome.pairs, outcome.reverified_pairs);
-        self.stats.last_settled_pairs = outcome.settled_pairs;
-        for (k, p) in outcome.prepared {
-            if k == self.me && self.local.revision == p.revision {
-                if let Some(features) = p.map.features_at_hand() {
-                    self.local.features = Some((p.revision, Arc::new(features.clone())));
-                }
-            }
-            self.merge.cache.insert(k, p);
-        }
-        let present: Vec<MapKey> = outcome.inputs.iter().map(|(k, _)| k.clone()).collect();
-        self.merge.cache.retain(|k, _| present.contains(k));
-        self.merge
-            .failed
-            .retain(|(a, b), _| present.contains(a) && present.contains(b));
-        self.merge
-            .verified
-            .retain(|(a, b), _| present.contains(a) && present.contains(b));
-        self.merge.estimated = outcome.inputs;
-        match outcome.placed {
-            Ok(placed) => {
-                // Re-verified placements wobble by a hair between rounds; only a real move
-                // is worth recomposing and telling the peers about.
-                let changed = placed.len() != self.merge.placed.len()
-                    || placed.iter().any(|(k, p)| {
-                        self.merge
-                            .placed
-                            .get(k)
-                            .is_none_or(|old| !same_pose(&old.my_from_map, &p.my_from_map))
-                    });
-                if changed {
-                    for k in placed.keys() {
-                        if !self.merge.placed.contains_key(k) && *k != self.me {
-                            tracing::info!(robot = %k.robot, epoch = k.epoch, "peer map merged");
-                        }
-                    }
-                    self.merge.compose_dirty = true;
-                    self.publisher.links_changed = true;
-                    self.merge.placed = placed;
-                }
-            }
-            Err(e) => tracing::warn!(error = %e, "estimate failed; keeping the last placements"),
-        }
-        tracing::debug!(
-            ms = merger::ms(self.stats.last_estimate),
-            pairs = self.stats.last_pairs.0,
-            reverified = self.stats.last_pairs.1,
-            settled = self.stats.last_settled_pairs,
-            placed = self.merge.placed.len(),
-            "estimate done"
-        );
-    }
-
-    /// Gives up on the estimate in flight, whose outcome will never come (its worker
-    /// panicked): the next may start when due, and the last placements stand.
-    pub fn abandon_estimate(&mut self) {
-        if self.merge.in_flight {
-            tracing::warn!("estimate abandoned; keeping the last placements");
-        }
-        self.merge.in_flight = false;
-    }
-
-    /// Whether an estimate is running.
-    pub fn estimate_in_flight(&self) -> bool {
-        self.merge.in_flight
     }
 
     /// Recomposes the merged map if something changed and the compose interval has passed.
@@ -1336,6 +893,11 @@ fn same_link(a: &Se2, b: &Se2) -> bool {
     dx.hypot(dy) < LINK_NEWS_M && engine::geometry::wrap_angle(dt).abs() < LINK_NEWS_RAD
 }
 
+/// A peer's links not heard again within this long no longer count (they are re-sent every
+/// [`Timing::links_interval`], 5 s by default): a peer that went quiet, or whose links stopped,
+/// keeps nothing circulating.
+const LINKS_EXPIRE: Duration = Duration::from_secs(15);
+
 /// Links that moved less than this are no news (a prior within it is re-verified to the same
 /// place anyway); refinements of a few millimetres would otherwise start an estimate at every
 /// peer every round, and theirs would start mine again.
@@ -1358,6 +920,8 @@ fn same_links(a: &[Link], b: &[Link]) -> bool {
 
 #[cfg(test)]
 mod tests {
+    use super::merger::EstimateOutcome;
+    use super::schedule::rung_step;
     use super::*;
     use engine::grid::{FREE, GridGeometry, UNKNOWN};
 
@@ -1414,5 +978,139 @@ mod tests {
             .collect();
         // 1000 is rung 141 (1.05^141 = 977.7): 1026.6 starts rung 142 and 1077.9 rung 143.
         assert_eq!(steps, vec![141, 142, 142, 142, 143, 143]);
+    }
+
+    /// A links message from robot `r1` (map epoch 7) holding `links`, with sequence `seq`.
+    fn links_from_r1(links: Vec<Link>, seq: u64) -> MeshEvent {
+        let robot = RobotId::new("r1").unwrap();
+        let meta = Meta {
+            sender: robot.clone(),
+            map_epoch: 7,
+            seq,
+            stamp_nanos: 0,
+        };
+        let payload = protocol::encode(&meta, &Body::Links(LinksBody { links })).unwrap();
+        MeshEvent::Sample {
+            key: key(&SwarmId::new("test").unwrap(), &robot, KeyKind::Links),
+            payload,
+        }
+    }
+
+    fn link_to_r2() -> Link {
+        Link {
+            peer: RobotId::new("r2").unwrap(),
+            sender_map_epoch: 7,
+            peer_map_epoch: 9,
+            sender_map_from_peer_map: convert::pose2_of(&Se2::identity()),
+            confidence: 0.9,
+            acceptance: 0.9,
+            inliers: 100,
+            sender_grid_revision: 3,
+            peer_grid_revision: 4,
+        }
+    }
+
+    #[test]
+    fn a_withdrawn_link_starts_an_estimate_and_links_expire_unheard() {
+        let clock = crate::clock::ManualClock::new(0);
+        let now = || Now::of(&*clock);
+        let mut node = node();
+        node.set_local_grid(grid(4100));
+        let job = node.start_estimate(now()).unwrap();
+        node.finish_estimate(job.run());
+        clock.advance(Duration::from_secs(3));
+        // Nothing changed: no estimate.
+        assert!(node.start_estimate(now()).is_none());
+        node.handle(links_from_r1(vec![link_to_r2()], 1), now());
+        assert_eq!(
+            node.peers()
+                .peer(&RobotId::new("r1").unwrap())
+                .map(|p| p.links.is_some()),
+            Some(true)
+        );
+        // The same links again are no news.
+        node.handle(links_from_r1(vec![link_to_r2()], 2), now());
+        assert!(node.start_estimate(now()).is_none());
+        // An empty list withdraws the link: news, and an estimate starts.
+        node.handle(links_from_r1(Vec::new(), 3), now());
+        assert!(node.start_estimate(now()).is_some());
+        node.abandon_estimate();
+        // Links held are reported until they expire unheard.
+        node.handle(links_from_r1(vec![link_to_r2()], 4), now());
+        assert_eq!(node.heard_peer_links(now()).len(), 1);
+        clock.advance(LINKS_EXPIRE);
+        assert!(node.heard_peer_links(now()).is_empty());
+    }
+
+    #[test]
+    fn links_go_out_only_for_direct_proven_pairs_and_an_empty_list_withdraws() {
+        let clock = crate::clock::ManualClock::new(0);
+        let now = || Now::of(&*clock);
+        let mut node = node();
+        node.set_local_grid(grid(4100));
+        let links_sent = |out: &[Outgoing]| -> Option<Vec<Link>> {
+            out.iter().find_map(|o| match o {
+                Outgoing::Put { key, payload } if key.ends_with("/links") => {
+                    match protocol::decode(payload).unwrap().body {
+                        Body::Links(body) => Some(body.links),
+                        _ => None,
+                    }
+                }
+                _ => None,
+            })
+        };
+        let peer = MapKey {
+            robot: RobotId::new("r1").unwrap(),
+            epoch: 7,
+        };
+        let placed = Placed {
+            my_from_map: Se2::identity(),
+            confidence: 0.9,
+            sigma: None,
+            acceptance: 0.9,
+            agreeing_cells: 100,
+            revision: 1,
+        };
+        // Placed (through a chain, say) but not verified directly: nothing goes out.
+        node.merge.placed.insert(peer.clone(), placed);
+        node.publisher.links_changed = true;
+        assert_eq!(links_sent(&node.poll(now())), None);
+        // Verified directly and proven: its link goes out.
+        let outcome = EstimateOutcome {
+            inputs: vec![(node.me().clone(), 1), (peer.clone(), 1)],
+            prepared: Vec::new(),
+            placed: Ok(node.merge.placed.clone()),
+            pairs: 1,
+            reverified_pairs: 0,
+            failed_pairs: Vec::new(),
+            aligned_pairs: Vec::new(),
+            verified: Vec::new(),
+            usable_pairs: vec![(node.me().clone(), peer.clone())],
+            settled_pairs: 0,
+            elapsed: Duration::ZERO,
+        };
+        node.merge.in_flight = true;
+        node.finish_estimate(outcome);
+        clock.advance(Duration::from_secs(1));
+        let sent = links_sent(&node.poll(now())).unwrap();
+        assert_eq!(sent.len(), 1);
+        // Placed nowhere any more: the empty list goes out, as a withdrawal.
+        let outcome = EstimateOutcome {
+            inputs: vec![(node.me().clone(), 1), (peer.clone(), 1)],
+            prepared: Vec::new(),
+            placed: Ok(BTreeMap::new()),
+            pairs: 1,
+            reverified_pairs: 0,
+            failed_pairs: vec![(node.me().clone(), peer)],
+            aligned_pairs: Vec::new(),
+            verified: Vec::new(),
+            usable_pairs: Vec::new(),
+            settled_pairs: 0,
+            elapsed: Duration::ZERO,
+        };
+        node.merge.in_flight = true;
+        node.finish_estimate(outcome);
+        clock.advance(Duration::from_secs(1));
+        assert_eq!(links_sent(&node.poll(now())), Some(Vec::new()));
     }
 }

@@ -169,8 +169,12 @@ pub struct Peer {
     pub pose: Option<PeerPose>,
     /// Its last exploration goal.
     pub goal: Option<PeerGoal>,
-    /// Its last published links, with the epoch of the map they start from.
+    /// Its last published links, with the epoch of the map they start from. An empty list
+    /// is news too: the peer withdrew what it linked before.
     pub links: Option<(u64, Vec<Link>)>,
+    /// When those links were last heard (links are re-sent now and then; unheard, they
+    /// expire).
+    pub links_heard_at: Option<Duration>,
     /// When we last asked for its snapshot.
     pub snapshot_asked_at: Option<Duration>,
     last_seq: BTreeMap<(u64, u8), u64>,
@@ -185,6 +189,7 @@ impl Peer {
             pose: None,
             goal: None,
             links: None,
+            links_heard_at: None,
             snapshot_asked_at: None,
             last_seq: BTreeMap::new(),
         }

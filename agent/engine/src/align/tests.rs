@@ -188,9 +188,11 @@ fn a_previous_estimate_is_reverified_without_searching() {
     let (pa, pb) = prepare(a, b.clone(), &opts);
     // Last round's estimate, a little off: refined back onto the walls from it alone.
     let nudged = se2(0.08, -0.05, 0.01) * wb;
-    let r = align_pair(&pa, &pb, Some(&PairPrior::Previous(nudged)), &opts).unwrap();
+    // With the pair's rivals known (here: none worth checking), no search.
+    let prior = PairPrior::Previous(nudged);
+    let r = align_pair_knowing(&pa, &pb, Some(&prior), Some(&[]), &opts).unwrap();
     assert!(r.accepted(), "{r:?}");
-    assert_eq!(r.candidates, 1, "searched although the prior held");
+    assert!(!r.searched, "searched although the prior held");
     check_placed(&r.a_map_from_b_map.unwrap(), &wb, &b);
     // Nothing only a search uses was built for it...
     for p in [&pa, &pb] {
@@ -596,4 +598,244 @@ fn a_partition_seen_from_its_two_rooms_does_not_pull_the_maps_apart() {
         })
         .fold(0.0f64, f64::max);
     assert!(worst < 0.02, "worst error {worst:.3} m: {:?}", xytheta(&t));
+}
+
+#[test]
+fn a_prior_gets_the_verdict_of_a_search() {
+    // The hallway piece that fits as well one door along: a search finds it ambiguous. Given
+    // the search's own winner as a prior (a peer's link, say), the same verdict comes back,
+    // whether the pair's rivals must come from a search or are known to be none (the slide
+    // along the hallway then finds the rival).
+    let opts = single_hit_options();
+    let a = hallway(1200, Some(60));
+    let b = piece(&a, rect(400, 0, 240, 80), &se2(1.0, -2.0, 0.7), 4);
+    let (pa, pb) = prepare(a, b, &opts);
+    let searched = align_pair(&pa, &pb, None, &opts).unwrap();
+    assert_eq!(searched.verdict, Err(Rejection::Ambiguous), "{searched:?}");
+    let prior = PairPrior::Previous(searched.a_map_from_b_map.unwrap());
+    let hinted = align_pair(&pa, &pb, Some(&prior), &opts).unwrap();
+    assert_eq!(hinted.verdict, Err(Rejection::Ambiguous), "{hinted:?}");
+    assert!(hinted.searched);
+    let known = align_pair_knowing(&pa, &pb, Some(&prior), Some(&[]), &opts).unwrap();
+    assert_eq!(known.verdict, Err(Rejection::Ambiguous), "{known:?}");
+    assert!(!known.searched);
+}
+
+#[test]
+fn a_known_rival_is_checked_again_without_a_search() {
+    // A rival a search found and kept is measured again when the winner is re-verified: with
+    // it, a placement that passes on its own is still ambiguous.
+    let opts = AlignOptions {
+        slide_step_m: 0.0,
+        ..single_hit_options()
+    };
+    let a = hallway(1200, Some(60));
+    let b = piece(&a, rect(400, 0, 240, 80), &se2(1.0, -2.0, 0.7), 4);
+    let (pa, pb) = prepare(a, b, &opts);
+    let r = align_pair(&pa, &pb, None, &opts).unwrap();
+    assert!(r.accepted(), "{r:?}");
+    let winner = r.a_map_from_b_map.unwrap();
+    // The rival three metres along the hallway (one door spacing), in A's map frame.
+    let rival = se2(3.0, 0.0, 0.0) * winner;
+    let prior = PairPrior::Previous(winner);
+    let without = align_pair_knowing(&pa, &pb, Some(&prior), Some(&[]), &opts).unwrap();
+    assert!(without.accepted(), "{without:?}");
+    let with = align_pair_knowing(&pa, &pb, Some(&prior), Some(&[rival]), &opts).unwrap();
+    assert_eq!(with.verdict, Err(Rejection::Ambiguous), "{with:?}");
+    assert!(!with.searched);
+}
+
+#[test]
+fn a_relation_with_many_conflicts_is_contradicted_however_little_overlaps() {
+    let world = floor(600, 420, 8);
+    let opts = AlignOptions::default();
+    let wb = se2(-2.0, 4.0, 0.9);
+    let a = piece(&world, rect(0, 0, 400, 320), &se2(0.0, 0.0, 0.0), 1);
+    let b = piece(&world, rect(150, 80, 420, 320), &wb, 2);
+    let (pa, pb) = prepare(a, b, &opts);
+    assert_eq!(
+        check_relation(&pa, &pb, &wb, &opts).unwrap().0,
+        RelationCheck::Agrees
+    );
+    // Far off: nothing overlaps, nothing to say.
+    let far = se2(80.0, 0.0, 0.0) * wb;
+    assert_eq!(
+        check_relation(&pa, &pb, &far, &opts).unwrap().0,
+        RelationCheck::Apart
+    );
+    // Slid so that only a strip a few percent of the maps wide overlaps, where B's walls
+    // cross A's rooms: few cells overlap, but they disagree.
+    let strip = se2(11.0, 0.0, 0.0) * wb;
+    let (_, _, theta) = xytheta(&strip);
+    let prior = PairPrior::Implied(strip);
+    let r = align_pair(&pa, &pb, Some(&prior), &opts).unwrap();
+    assert!(r.contradicted, "{r:?} at {theta}");
+    assert_eq!(
+        check_relation(&pa, &pb, &strip, &opts).unwrap().0,
+        RelationCheck::Contradicted
+    );
+}
+
+/// Three maps of a long floor from left to right: 0 and 1 overlap, 1 and 2 overlap, 0 and 2
+/// do not.
+fn three_in_a_row() -> (Vec<PreparedMap>, [Se2; 3]) {
+    let world = floor(1100, 360, 31);
+    let opts = AlignOptions::default();
+    let truths = [
+        se2(0.0, 0.0, 0.0),
+        se2(-2.0, 4.0, 0.9),
+        se2(1.5, -0.5, -2.0),
+    ];
+    let rects = [
+        rect(0, 0, 460, 360),
+        rect(300, 0, 460, 360),
+        rect(600, 0, 460, 360),
+    ];
+    let maps = truths
+        .iter()
+        .zip(rects)
+        .enumerate()
+        .map(|(k, (t, r))| PreparedMap::new(piece(&world, r, t, k as u64), &opts).unwrap())
+        .collect();
+    (maps, truths)
+}
+
+#[test]
+fn a_chain_that_a_direct_check_contradicts_loses_its_weakest_link() {
+    use crate::merge::{MergeOptions, PairReport, Priors, estimate};
+    let (maps, truths) = three_in_a_row();
+    let refs: Vec<&PreparedMap> = maps.iter().collect();
+    let opts = MergeOptions::default();
+    let first = estimate(&refs, &Priors::default(), &opts).unwrap();
+    let placed = |e: &crate::merge::Estimate, k: usize| e.placements[k].map0_from_map;
+    check_placed(&placed(&first, 2).unwrap(), &truths[2], maps[2].grid());
+    // A wrong link between 1 and 2 that puts map 2 onto map 0's rooms, weaker than the true
+    // link of 0 and 1 and passed on thin margins (a settled pair is taken as it stands, as a
+    // peer's chain would be).
+    let true_12 = truths[1].inverse() * truths[2];
+    let onto_0 = truths[1].inverse() * se2(-28.0, 0.5, 0.0) * truths[2];
+    let thin = |agreement: Agreement| Agreement {
+        agree: 120,
+        conflict: 10,
+        ..agreement
+    };
+    let base = first
+        .pairs
+        .iter()
+        .find(|p| (p.i, p.j) == (1, 2))
+        .map(|p| p.alignment.clone())
+        .unwrap_or_else(|| first.pairs[0].alignment.clone());
+    let wrong = PairReport {
+        i: 1,
+        j: 2,
+        alignment: PairAlignment {
+            a_map_from_b_map: Some(onto_0),
+            confidence: 0.3,
+            agreement: thin(base.agreement),
+            ..base
+        },
+        on_probation: false,
+        dropped: false,
+    };
+    assert!(!crate::merge::same_placement(&onto_0, &true_12));
+    let reports = [wrong.clone()];
+    let skip = [(0, 2)];
+    let priors = Priors {
+        settled: &reports,
+        skip_search: &skip,
+        ..Priors::default()
+    };
+    let second = estimate(&refs, &priors, &opts).unwrap();
+    let link = second.pairs.iter().find(|p| (p.i, p.j) == (1, 2)).unwrap();
+    assert!(link.dropped, "{:?}", second.pairs);
+    assert_eq!(placed(&second, 2), None, "{:?}", second.placements);
+    check_placed(&placed(&second, 1).unwrap(), &truths[1], maps[1].grid());
+    // The same wrong link with the support of a whole floor outweighs the contradiction (on
+    // real logs true relations of maps that barely overlap show tens of conflicting walls).
+    let strong = PairReport {
+        alignment: PairAlignment {
+            agreement: Agreement {
+                agree: 100_000,
+                ..wrong.alignment.agreement
+            },
+            ..wrong.alignment.clone()
+        },
+        ..wrong
+    };
+    let reports = [strong];
+    let priors = Priors {
+        settled: &reports,
+        skip_search: &skip,
+        ..Priors::default()
+    };
+    let third = estimate(&refs, &priors, &opts).unwrap();
+    assert!(third.pairs.iter().all(|p| !p.dropped), "{:?}", third.pairs);
+    assert!(placed(&third, 2).is_some());
+}
+
+#[test]
+fn a_new_link_on_probation_places_nothing() {
+    use crate::merge::{MergeOptions, PairHint, Priors, estimate};
+    let (maps, truths) = three_in_a_row();
+    let refs: Vec<&PreparedMap> = maps.iter().collect();
+    let opts = MergeOptions::default();
+    // Nothing proven yet: every accepted pair is on probation, and nothing is placed.
+    let none: [PairHint; 0] = [];
+    let new = Priors {
+        proven: Some(&none),
+        ..Priors::default()
+    };
+    let e = estimate(&refs, &new, &opts).unwrap();
+    assert!(e.pairs.iter().any(|p| p.alignment.accepted()));
+    assert!(e.pairs.iter().all(|p| !p.usable()), "{:?}", e.pairs);
+    assert_eq!(e.placements[1].map0_from_map, None);
+    assert_eq!(e.placements[2].map0_from_map, None);
+    // Proven at the true placement of 0 and 1 only: map 1 is placed, and map 2, whose only
+    // link is still on probation, is not placed through it.
+    let proven = [PairHint {
+        i: 0,
+        j: 1,
+        i_from_j: truths[1],
+    }];
+    let some = Priors {
+        proven: Some(&proven),
+        ..Priors::default()
+    };
+    let e = estimate(&refs, &some, &opts).unwrap();
+    check_placed(
+        &e.placements[1].map0_from_map.unwrap(),
+        &truths[1],
+        maps[1].grid(),
+    );
+    assert_eq!(e.placements[2].map0_from_map, None, "{:?}", e.pairs);
+    // Proven at another placement, the pair is new again.
+    let elsewhere = [PairHint {
+        i: 0,
+        j: 1,
+        i_from_j: se2(3.0, 0.0, 0.0) * truths[1],
+    }];
+    let moved = Priors {
+        proven: Some(&elsewhere),
+        ..Priors::default()
+    };
+    let e = estimate(&refs, &moved, &opts).unwrap();
+    assert_eq!(e.placements[1].map0_from_map, None);
+}
+
+#[test]
+fn a_known_pose_alone_places_nothing() {
+    use crate::merge::{MergeOptions, Priors, estimate};
+    let (maps, truths) = three_in_a_row();
+    let refs: Vec<&PreparedMap> = vec![&maps[0], &maps[2]];
+    let opts = MergeOptions::default();
+    // Maps 0 and 2 do not overlap: at their true relation nothing can be verified, so the
+    // prior does not place map 2 however right it is.
+    let known = [None, Some(truths[2])];
+    let priors = Priors {
+        known: &known,
+        ..Priors::default()
+    };
+    let e = estimate(&refs, &priors, &opts).unwrap();
+    assert_eq!(e.placements[1].map0_from_map, None, "{:?}", e.pairs);
+    assert_eq!(e.placements[1].confidence, 0.0);
 }

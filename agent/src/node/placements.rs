@@ -1,0 +1,609 @@
+//! What a node believes of each pair of maps it verified, and what follows for the next
+//! estimate: which pairs are proven (accepted again on grown maps) or on probation, which are
+//! settled (taken as they stand), which rivals a re-verification checks instead of a search,
+//! and which peers this node links to directly (what it publishes).
+//!
+//! One rule runs through it: a placement is believed only as far as this node's own verdict
+//! on it goes. A peer's link, a chain of links or a settled pair saves work; none of them
+//! weakens a check.
+
+use super::merger::{self, EstimateOutcome, MergeInput};
+use super::peers::MapKey;
+use super::{LINKS_EXPIRE, Node, Now, same_links, same_pose};
+use crate::convert;
+use engine::align::PairAlignment;
+use engine::geometry::Se2;
+use engine::grid::OccupancyGrid;
+use engine::merge::{PairHint, PairReport, PairRivals, same_placement};
+use protocol::{Link, RobotId};
+use std::collections::{BTreeMap, BTreeSet};
+use std::sync::Arc;
+use std::time::Duration;
+
+/// A pair this node verified and accepted.
+#[derive(Debug, Clone)]
+struct PairRecord {
+    /// Known cells of both maps when it was last accepted...
+    known: (usize, usize),
+    /// ...when...
+    at: Duration,
+    /// ...and how.
+    alignment: PairAlignment,
+    /// Known cells when it was first accepted at this placement: a later acceptance on more
+    /// cells proves it...
+    first_known: (usize, usize),
+    /// ...and so does one [`PROBATION_FOR`] after that, for maps that stopped growing.
+    first_at: Duration,
+    /// Accepted again on grown maps (else on probation).
+    proven: bool,
+    /// Known cells at the search that found `alignment.rivals` (`None`: none did).
+    rivals_known: Option<(usize, usize)>,
+}
+
+/// A link a peer published, between two inputs, with the revisions it was verified on.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HeardLink {
+    /// The relation.
+    pub hint: PairHint,
+    /// Revisions of map `hint.i` and map `hint.j` the sender verified it on.
+    pub revisions: (u64, u64),
+}
+
+/// A new link on maps that do not grow is proven by an acceptance this long after the first:
+/// a robot that stopped mapping, or a map file that no longer changes, gives the verdict
+/// `swarm-agent merge` gives, a little later. Growing maps prove their links sooner.
+pub(super) const PROBATION_FOR: Duration = Duration::from_secs(10);
+
+/// A verified pair stays settled until one of its maps has this factor of known cells...
+const SETTLED_GROWTH: f64 = 1.1;
+/// ...or for this long.
+pub(super) const SETTLED_FOR: Duration = Duration::from_secs(20);
+/// Rivals a search found are checked again in place of a search until either map knows this
+/// factor of the cells it knew then: a map grown by half may hold a look-alike the search
+/// never saw.
+const RIVALS_GROWTH: f64 = 1.5;
+
+/// The pairs this node verified; see the [module docs](self).
+#[derive(Debug, Default)]
+pub(super) struct Placements {
+    records: BTreeMap<(MapKey, MapKey), PairRecord>,
+    /// Peer maps whose pair with this node's own map was a link of the last estimate.
+    direct: BTreeSet<MapKey>,
+}
+
+impl Placements {
+    /// The record of `(a, b)` in that order (inverted if it was kept the other way round).
+    fn get(&self, a: &MapKey, b: &MapKey) -> Option<PairRecord> {
+        if let Some(r) = self.records.get(&(a.clone(), b.clone())) {
+            return Some(r.clone());
+        }
+        let r = self.records.get(&(b.clone(), a.clone()))?;
+        Some(PairRecord {
+            known: (r.known.1, r.known.0),
+            first_known: (r.first_known.1, r.first_known.0),
+            rivals_known: r.rivals_known.map(|(x, y)| (y, x)),
+            alignment: invert(&r.alignment),
+            ..r.clone()
+        })
+    }
+
+    /// Every pair of inputs `(i, j)`, `i < j`, with its record.
+    fn pairs<'a>(
+        &'a self,
+        inputs: &'a [MergeInput],
+    ) -> impl Iterator<Item = (usize, usize, PairRecord)> + 'a {
+        inputs.iter().enumerate().flat_map(move |(i, a)| {
+            inputs
+                .iter()
+                .enumerate()
+                .skip(i + 1)
+                .filter_map(move |(j, b)| Some((i, j, self.get(&a.key, &b.key)?)))
+        })
+    }
+
+    /// Pairs accepted at their placement on maps smaller than these, or [`PROBATION_FOR`]
+    /// ago: accepted there again, they are links (see [`engine::merge::Priors::proven`]).
+    pub(super) fn proven(&self, inputs: &[MergeInput], now: Duration) -> Vec<PairHint> {
+        self.pairs(inputs)
+            .filter(|(i, j, r)| {
+                r.proven
+                    || inputs[*i].known_cells > r.first_known.0
+                    || inputs[*j].known_cells > r.first_known.1
+                    || now.saturating_sub(r.first_at) >= PROBATION_FOR
+            })
+            .filter_map(|(i, j, r)| {
+                Some(PairHint {
+                    i,
+                    j,
+                    i_from_j: r.alignment.a_map_from_b_map?,
+                })
+            })
+            .collect()
+    }
+
+    /// Rivals of pairs searched on nearly these maps (see [`RIVALS_GROWTH`]).
+    pub(super) fn rivals(&self, inputs: &[MergeInput]) -> Vec<PairRivals> {
+        let small = |now: usize, then: usize| (now as f64) < then as f64 * RIVALS_GROWTH;
+        self.pairs(inputs)
+            .filter_map(|(i, j, r)| {
+                let (ka, kb) = r.rivals_known?;
+                (small(inputs[i].known_cells, ka) && small(inputs[j].known_cells, kb)).then(|| {
+                    PairRivals {
+                        i,
+                        j,
+                        i_from_j: r.alignment.rivals.clone(),
+                    }
+                })
+            })
+            .collect()
+    }
+
+    /// Proven pairs verified lately on nearly the same maps, to take as they stand: neither
+    /// map grew by [`SETTLED_GROWTH`] since, or (for two peers' maps) a peer's link confirms
+    /// the placement on revisions at least as new as the inputs'; and for at most
+    /// [`SETTLED_FOR`].
+    pub(super) fn settled(
+        &self,
+        inputs: &[MergeInput],
+        heard: &[HeardLink],
+        now: Duration,
+    ) -> Vec<PairReport> {
+        let small = |now: usize, then: usize| (now as f64) < then as f64 * SETTLED_GROWTH;
+        self.pairs(inputs)
+            .filter(|(i, j, r)| {
+                let (a, b) = (&inputs[*i], &inputs[*j]);
+                let grew = !(small(a.known_cells, r.known.0) && small(b.known_cells, r.known.1));
+                // Two peers' maps: their owners re-verify the pair as the maps grow, and
+                // while they find it where this node did, on maps at least as new as these,
+                // so would this node.
+                let confirmed = *i > 0
+                    && r.alignment.a_map_from_b_map.is_some_and(|t| {
+                        heard.iter().any(|l| {
+                            let (hi, hj, h, (ri, rj)) = if (l.hint.i, l.hint.j) == (*i, *j) {
+                                (l.hint.i, l.hint.j, l.hint.i_from_j, l.revisions)
+                            } else {
+                                let (ri, rj) = l.revisions;
+                                (l.hint.j, l.hint.i, l.hint.i_from_j.inverse(), (rj, ri))
+                            };
+                            (hi, hj) == (*i, *j)
+                                && ri >= a.revision
+                                && rj >= b.revision
+                                && super::same_link(&t, &h)
+                        })
+                    });
+                r.proven && (!grew || confirmed) && now.saturating_sub(r.at) < SETTLED_FOR
+            })
+            .map(|(i, j, r)| PairReport {
+                i,
+                j,
+                alignment: r.alignment,
+                on_probation: false,
+                dropped: false,
+            })
+            .collect()
+    }
+
+    /// Whether a link on probation has waited [`PROBATION_FOR`] since it was last checked:
+    /// an estimate is then due even if no map changed, to prove it.
+    pub(super) fn probation_due(&self, now: Duration) -> bool {
+        self.records
+            .values()
+            .any(|r| !r.proven && now.saturating_sub(r.at) >= PROBATION_FOR)
+    }
+
+    /// Peer maps whose pair with this node's map was a link of the last estimate: the links
+    /// this node publishes.
+    pub(super) fn direct(&self) -> &BTreeSet<MapKey> {
+        &self.direct
+    }
+
+    /// Takes an estimate's outcome; `known` gives each input's known cells at its start.
+    pub(super) fn update(
+        &mut self,
+        me: &MapKey,
+        outcome: &EstimateOutcome,
+        known: impl Fn(&MapKey) -> usize,
+        started: Duration,
+    ) {
+        for (a, b) in &outcome.failed_pairs {
+            self.records.remove(&(a.clone(), b.clone()));
+            self.records.remove(&(b.clone(), a.clone()));
+        }
+        for v in &outcome.verified {
+            let now_known = (known(&v.a), known(&v.b));
+            let old = self.get(&v.a, &v.b);
+            let same = |r: &PairRecord| {
+                r.alignment
+                    .a_map_from_b_map
+                    .zip(v.alignment.a_map_from_b_map)
+                    .is_some_and(|(x, y)| same_placement(&x, &y))
+            };
+            let (first_known, first_at) = old
+                .as_ref()
+                .filter(|r| same(r))
+                .map_or((now_known, started), |r| (r.first_known, r.first_at));
+            let rivals_known = if v.alignment.searched {
+                Some(now_known)
+            } else {
+                old.as_ref()
+                    .filter(|r| same(r))
+                    .and_then(|r| r.rivals_known)
+            };
+            self.records.remove(&(v.b.clone(), v.a.clone()));
+            self.records.insert(
+                (v.a.clone(), v.b.clone()),
+                PairRecord {
+                    known: now_known,
+                    at: started,
+                    alignment: v.alignment.clone(),
+                    first_known,
+                    first_at,
+                    proven: !v.on_probation,
+                    rivals_known,
+                },
+            );
+        }
+        let present: Vec<&MapKey> = outcome.inputs.iter().map(|(k, _)| k).collect();
+        self.records
+            .retain(|(a, b), _| present.contains(&a) && present.contains(&b));
+        self.direct = outcome
+            .usable_pairs
+            .iter()
+            .filter_map(|(a, b)| match (a == me, b == me) {
+                (true, false) => Some(b.clone()),
+                (false, true) => Some(a.clone()),
+                _ => None,
+            })
+            .collect();
+    }
+}
+
+impl Node {
+    /// Links peers published and still hold (heard within [`LINKS_EXPIRE`]), between inputs,
+    /// with the revisions they were verified on.
+    pub(super) fn heard_links(&self, inputs: &[MergeInput], now: Now) -> Vec<HeardLink> {
+        let index = |robot: &RobotId, epoch: u64| {
+            inputs
+                .iter()
+                .position(|i| i.key.robot == *robot && i.key.epoch == epoch)
+        };
+        let mut heard = Vec::new();
+        for (robot, peer) in self.peers.peers() {
+            let Some((epoch, links)) = &peer.links else {
+                continue;
+            };
+            let fresh = peer
+                .links_heard_at
+                .is_some_and(|t| now.mono.saturating_sub(t) < LINKS_EXPIRE);
+            let Some(i) = index(robot, *epoch).filter(|_| fresh) else {
+                continue;
+            };
+            for link in links {
+                if let Some(j) = index(&link.peer, link.peer_map_epoch) {
+                    if i != j {
+                        heard.push(HeardLink {
+                            hint: PairHint {
+                                i,
+                                j,
+                                i_from_j: convert::se2_of(&link.sender_map_from_peer_map),
+                            },
+                            revisions: (link.sender_grid_revision, link.peer_grid_revision),
+                        });
+                    }
+                }
+            }
+        }
+        heard
+    }
+
+    /// Links peers published, as hints between inputs.
+    pub(super) fn hints(&self, inputs: &[MergeInput], now: Now) -> Vec<PairHint> {
+        self.heard_links(inputs, now)
+            .into_iter()
+            .map(|l| l.hint)
+            .collect()
+    }
+
+    /// Every link peers published and still hold, as (sender, peer, `sender_map_from_peer_map`):
+    /// what a false merge's evidence records beside the maps.
+    pub fn heard_peer_links(&self, now: Now) -> Vec<(RobotId, RobotId, Se2)> {
+        let mut all = Vec::new();
+        for (robot, peer) in self.peers.peers() {
+            let fresh = peer
+                .links_heard_at
+                .is_some_and(|t| now.mono.saturating_sub(t) < LINKS_EXPIRE);
+            if let (Some((_, links)), true) = (&peer.links, fresh) {
+                for l in links {
+                    let t = convert::se2_of(&l.sender_map_from_peer_map);
+                    all.push((robot.clone(), l.peer.clone(), t));
+                }
+            }
+        }
+        all
+    }
+
+    /// Our links: where each peer map sits in mine, for the maps whose pair with mine this
+    /// node verified directly and that are proven (a map placed through a chain, or by a
+    /// link on probation, is not linked: a peer re-verifies what it is told, and should be
+    /// told only what was checked).
+    pub(super) fn links(&self) -> Vec<Link> {
+        let direct = self.merge.placements.direct();
+        self.merge
+            .placed
+            .iter()
+            .filter(|(k, _)| **k != self.me && direct.contains(*k))
+            .take(protocol::MAX_LINKS)
+            .map(|(k, p)| Link {
+                peer: k.robot.clone(),
+                sender_map_epoch: self.config.epoch,
+                peer_map_epoch: k.epoch,
+                sender_map_from_peer_map: convert::pose2_of(&p.my_from_map),
+                confidence: p.confidence as f32,
+                acceptance: p.acceptance as f32,
+                inliers: u32::try_from(p.agreeing_cells).unwrap_or(u32::MAX),
+                sender_grid_revision: self.merge.placed.get(&self.me).map_or(0, |me| me.revision),
+                peer_grid_revision: p.revision,
+            })
+            .collect()
+    }
+
+    /// Takes an estimate's outcome.
+    pub fn finish_estimate(&mut self, outcome: EstimateOutcome) {
+        self.merge.in_flight = false;
+        let started = self.merge.started_at.unwrap_or_default();
+        let started_known = &self.merge.started_known;
+        let known = |k: &MapKey| started_known.get(k).copied().unwrap_or(0);
+        for (a, b) in &outcome.failed_pairs {
+            let entry = (known(a), known(b), started);
+            let pair = if a <= b {
+                (a.clone(), b.clone())
+            } else {
+                (b.clone(), a.clone())
+            };
+            self.merge.failed.insert(pair, entry);
+        }
+        for (a, b) in &outcome.aligned_pairs {
+            self.merge.failed.remove(&(a.clone(), b.clone()));
+            self.merge.failed.remove(&(b.clone(), a.clone()));
+        }
+        let links_before = self.links();
+        self.merge
+            .placements
+            .update(&self.me, &outcome, known, started);
+        self.stats.estimates += 1;
+        self.stats.last_estimate = outcome.elapsed;
+        self.stats.last_pairs = (outcome.pairs, outcome.reverified_pairs);
+        self.stats.last_settled_pairs = outcome.settled_pairs;
+        for (k, p) in outcome.prepared {
+            if k == self.me && self.local.revision == p.revision {
+                if let Some(features) = p.map.features_at_hand() {
+                    self.local.features = Some((p.revision, Arc::new(features.clone())));
+                }
+            }
+            self.merge.cache.insert(k, p);
+        }
+        let present: Vec<MapKey> = outcome.inputs.iter().map(|(k, _)| k.clone()).collect();
+        self.merge.cache.retain(|k, _| present.contains(k));
+        self.merge
+            .failed
+            .retain(|(a, b), _| present.contains(a) && present.contains(b));
+        self.merge.estimated = outcome.inputs;
+        match outcome.placed {
+            Ok(placed) => {
+                // Re-verified placements wobble by a hair between rounds; only a real move
+                // is worth recomposing and telling the peers about.
+                let changed = placed.len() != self.merge.placed.len()
+                    || placed.iter().any(|(k, p)| {
+                        self.merge
+                            .placed
+                            .get(k)
+                            .is_none_or(|old| !same_pose(&old.my_from_map, &p.my_from_map))
+                    });
+                if !changed && !same_links(&links_before, &self.links()) {
+                    self.publisher.links_changed = true;
+                }
+                if changed {
+                    for k in placed.keys() {
+                        if !self.merge.placed.contains_key(k) && *k != self.me {
+                            tracing::info!(robot = %k.robot, epoch = k.epoch, "peer map merged");
+                        }
+                    }
+                    self.merge.compose_dirty = true;
+                    self.publisher.links_changed = true;
+                    self.merge.placed = placed;
+                }
+            }
+            Err(e) => tracing::warn!(error = %e, "estimate failed; keeping the last placements"),
+        }
+        tracing::debug!(
+            ms = merger::ms(self.stats.last_estimate),
+            pairs = self.stats.last_pairs.0,
+            reverified = self.stats.last_pairs.1,
+            settled = self.stats.last_settled_pairs,
+            placed = self.merge.placed.len(),
+            "estimate done"
+        );
+    }
+
+    /// Gives up on the estimate in flight, whose outcome will never come (its worker
+    /// panicked): the next may start when due, and the last placements stand.
+    pub fn abandon_estimate(&mut self) {
+        if self.merge.in_flight {
+            tracing::warn!("estimate abandoned; keeping the last placements");
+        }
+        self.merge.in_flight = false;
+    }
+
+    /// Whether an estimate is running.
+    pub fn estimate_in_flight(&self) -> bool {
+        self.merge.in_flight
+    }
+
+    /// The grid the last estimate aligned for `key` (at the merge's resolution), if any.
+    pub fn estimated_grid(&self, key: &MapKey) -> Option<&OccupancyGrid> {
+        self.merge.cache.get(key).map(|p| p.map.grid())
+    }
+}
+
+/// An alignment seen from the other map (only what a record uses is inverted).
+fn invert(a: &PairAlignment) -> PairAlignment {
+    PairAlignment {
+        a_map_from_b_map: a.a_map_from_b_map.map(|t| t.inverse()),
+        rivals: a.rivals.iter().map(Se2::inverse).collect(),
+        ..a.clone()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+    use crate::node::merger::VerifiedPair;
+    use engine::geometry::se2;
+    use engine::grid::{GridGeometry, OccupancyGrid};
+    use protocol::RobotId;
+    use std::sync::Arc;
+
+    fn key(name: &str) -> MapKey {
+        MapKey {
+            robot: RobotId::new(name).unwrap(),
+            epoch: 1,
+        }
+    }
+
+    fn input(name: &str, known_cells: usize, revision: u64) -> MergeInput {
+        let geometry = GridGeometry::new(2, 2, 0.05, Se2::identity()).unwrap();
+        MergeInput {
+            key: key(name),
+            grid: Arc::new(OccupancyGrid::filled(geometry, 0)),
+            revision,
+            features: None,
+            known_cells,
+        }
+    }
+
+    fn accepted(t: Se2, searched: bool) -> PairAlignment {
+        PairAlignment {
+            verdict: Ok(()),
+            a_map_from_b_map: Some(t),
+            agreement: Default::default(),
+            runner_up_ratio: 0.0,
+            confidence: 0.9,
+            keypoints: (0, 0),
+            matches: 0,
+            orb_inliers: 0,
+            candidates: 1,
+            rivals: vec![se2(3.0, 0.0, 0.0) * t],
+            contradicted: false,
+            searched,
+        }
+    }
+
+    fn outcome(inputs: &[MergeInput], verified: Vec<VerifiedPair>) -> EstimateOutcome {
+        let usable_pairs = verified
+            .iter()
+            .filter(|v| !v.on_probation)
+            .map(|v| (v.a.clone(), v.b.clone()))
+            .collect();
+        EstimateOutcome {
+            inputs: inputs.iter().map(|i| (i.key.clone(), i.revision)).collect(),
+            prepared: Vec::new(),
+            placed: Ok(BTreeMap::new()),
+            pairs: verified.len(),
+            reverified_pairs: 0,
+            failed_pairs: Vec::new(),
+            aligned_pairs: Vec::new(),
+            verified,
+            usable_pairs,
+            settled_pairs: 0,
+            elapsed: Duration::ZERO,
+        }
+    }
+
+    #[test]
+    fn a_new_link_is_proven_only_on_grown_maps_and_only_where_it_was() {
+        let mut p = Placements::default();
+        let t = se2(1.0, 2.0, 0.3);
+        let inputs = [input("a", 100, 1), input("b", 100, 1)];
+        let known = |k: &MapKey| inputs.iter().find(|i| i.key == *k).unwrap().known_cells;
+        let v = VerifiedPair {
+            a: key("a"),
+            b: key("b"),
+            alignment: accepted(t, true),
+            on_probation: true,
+        };
+        p.update(
+            &key("a"),
+            &outcome(&inputs, vec![v.clone()]),
+            known,
+            Duration::ZERO,
+        );
+        // On the same maps the pair is not proven yet, and settles nothing.
+        let soon = Duration::from_secs(2);
+        assert!(p.proven(&inputs, soon).is_empty());
+        assert!(p.settled(&inputs, &[], soon).is_empty());
+        assert!(p.direct().is_empty());
+        assert!(!p.probation_due(soon));
+        // On maps that stopped growing, after a while.
+        assert_eq!(p.proven(&inputs, PROBATION_FOR).len(), 1);
+        assert!(p.probation_due(PROBATION_FOR));
+        // One map grew: the same placement is proven there at once.
+        let grown = [input("a", 100, 1), input("b", 120, 2)];
+        let proven = p.proven(&grown, soon);
+        assert_eq!(proven.len(), 1);
+        assert!(same_placement(&proven[0].i_from_j, &t));
+        // The same search's rivals are checked again on maps grown by less than half...
+        assert_eq!(p.rivals(&grown).len(), 1);
+        // ...and not on maps grown by more: a new search then.
+        assert!(
+            p.rivals(&[input("a", 100, 1), input("b", 151, 3)])
+                .is_empty()
+        );
+        // Accepted elsewhere (a flip), the pair is on probation again from there.
+        let flipped = VerifiedPair {
+            alignment: accepted(se2(-5.0, 2.0, 3.0), true),
+            ..v
+        };
+        let known = |k: &MapKey| grown.iter().find(|i| i.key == *k).unwrap().known_cells;
+        p.update(&key("a"), &outcome(&grown, vec![flipped]), known, soon);
+        assert!(p.proven(&grown, soon).is_empty());
+        assert!(p.proven(&grown, PROBATION_FOR).is_empty());
+    }
+
+    #[test]
+    fn a_settled_peer_pair_is_confirmed_only_by_a_link_on_revisions_as_new() {
+        let mut p = Placements::default();
+        let t = se2(1.0, 2.0, 0.3);
+        let inputs = [input("me", 100, 1), input("a", 100, 4), input("b", 100, 7)];
+        let known = |k: &MapKey| inputs.iter().find(|i| i.key == *k).unwrap().known_cells;
+        let v = VerifiedPair {
+            a: key("a"),
+            b: key("b"),
+            alignment: accepted(t, true),
+            on_probation: false,
+        };
+        p.update(
+            &key("me"),
+            &outcome(&inputs, vec![v]),
+            known,
+            Duration::ZERO,
+        );
+        assert_eq!(p.settled(&inputs, &[], Duration::from_secs(1)).len(), 1);
+        // Map b grew by half: settled only if a's owner links it on b's revision or newer.
+        let grown = [input("me", 100, 1), input("a", 100, 4), input("b", 150, 9)];
+        let link = |revisions| HeardLink {
+            hint: PairHint {
+                i: 1,
+                j: 2,
+                i_from_j: t,
+            },
+            revisions,
+        };
+        let soon = Duration::from_secs(2);
+        assert!(p.settled(&grown, &[], soon).is_empty());
+        assert!(p.settled(&grown, &[link((4, 7))], soon).is_empty());
+        assert_eq!(p.settled(&grown, &[link((4, 9))], soon).len(), 1);
+        // And never past SETTLED_FOR.
+        assert!(p.settled(&grown, &[link((4, 9))], SETTLED_FOR).is_empty());
+    }
+}

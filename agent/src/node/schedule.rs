@@ -1,0 +1,304 @@
+//! When estimates run and on what: each map's rung (the revision estimates take), which pairs
+//! are not worth searching yet, and the job an estimate runs (with what the node knows of its
+//! pairs, from [`super::placements`]).
+
+use super::merger::{EstimateJob, MergeInput, PairKnowledge, PreparationPool};
+use super::peers::MapKey;
+use super::placements::SETTLED_FOR;
+use super::{Node, Now, same_link};
+use engine::features::FeatureSet;
+use engine::grid::OccupancyGrid;
+use engine::merge::PairHint;
+use std::sync::Arc;
+use std::time::Duration;
+
+/// The revision of a map that estimates align: the first revision seen whose known cells
+/// reached its rung of a ladder of [`RUNG_GROWTH`] steps, kept while later revisions stay on
+/// that rung. An estimate finds where a map's frame lies, which a map grown by a few percent
+/// does not move, while preparing each new revision (fields, features, a coarse copy) was the
+/// largest part of estimating. The rung depends only on the map's revisions, so every agent
+/// that heard them takes the same revision and the preparation is shared; composition still
+/// takes every new revision.
+#[derive(Debug, Clone)]
+pub(super) struct Rung {
+    pub(super) step: i64,
+    pub(super) revision: u64,
+    pub(super) grid: Arc<OccupancyGrid>,
+    pub(super) features: Option<Arc<FeatureSet>>,
+    pub(super) known_cells: usize,
+}
+
+/// Known cells grow by this factor from one rung to the next.
+pub(super) const RUNG_GROWTH: f64 = 1.05;
+
+/// The rung of a map that knows `known` cells.
+pub(super) fn rung_step(known: usize) -> i64 {
+    if known == 0 {
+        -1
+    } else {
+        ((known as f64).ln() / RUNG_GROWTH.ln()).floor() as i64
+    }
+}
+
+/// An input that grew by this factor of known cells since the last estimate is worth a new
+/// one...
+pub(super) const ESTIMATE_GROWTH: f64 = 1.2;
+/// ...and every map that changed at all gets one at least this often.
+pub(super) const ESTIMATE_REFRESH: Duration = SETTLED_FOR;
+
+/// A failed pair is searched again once either map knows this many times more cells...
+const SEARCH_AGAIN_GROWTH: f64 = 1.5;
+/// ...or this long after the failure, whichever comes first. Searches are the expensive part
+/// of an estimate; maps that did not overlap a moment ago rarely do until one has grown.
+const SEARCH_AGAIN_AFTER: Duration = Duration::from_secs(60);
+
+/// Whether a pair that failed with `(known_a, known_b)` cells at `failed_at` is worth
+/// searching again now that the maps know `(now_a, now_b)`.
+pub(super) fn search_again(
+    failed: (usize, usize, Duration),
+    now_a: usize,
+    now_b: usize,
+    now: Duration,
+) -> bool {
+    let grown = |now: usize, then: usize| now as f64 >= then as f64 * SEARCH_AGAIN_GROWTH;
+    grown(now_a, failed.0)
+        || grown(now_b, failed.1)
+        || now.saturating_sub(failed.2) >= SEARCH_AGAIN_AFTER
+}
+
+impl Node {
+    /// The maps an estimate can take, at their rungs: own map first, then every peer map
+    /// with a grid.
+    pub(super) fn mergeable(&self) -> impl Iterator<Item = (&MapKey, &Rung)> {
+        let own = self
+            .local
+            .grid
+            .as_ref()
+            .and_then(|_| self.merge.rungs.get_key_value(&self.me));
+        let peers = self.peers.maps().filter_map(|(k, m)| {
+            m.grid()?;
+            self.merge.rungs.get_key_value(k)
+        });
+        own.into_iter().chain(peers)
+    }
+
+    /// Puts the map `key` on its rung after a new revision or new features: a new rung when
+    /// its known cells climbed to one (or it had none), else the rung's revision stays, and
+    /// takes the owner's features for it if they came after the grid.
+    pub(super) fn climb(&mut self, key: &MapKey) {
+        let (grid, revision, features) = if *key == self.me {
+            let Some(grid) = self.local.grid.clone() else {
+                return;
+            };
+            (grid, self.local.revision, None)
+        } else {
+            let Some(map) = self.peers.map(key) else {
+                return;
+            };
+            let (Some(grid), Some(revision)) = (map.grid().cloned(), map.revision()) else {
+                return;
+            };
+            (grid, revision, map.features().cloned())
+        };
+        let known_cells = self.known_cells(key, revision, &grid);
+        let step = rung_step(known_cells);
+        match self.merge.rungs.get_mut(key) {
+            Some(rung) if rung.step == step && rung.revision <= revision => {
+                if rung.revision == revision && rung.features.is_none() {
+                    rung.features = features;
+                }
+            }
+            _ => {
+                self.merge.rungs.insert(
+                    key.clone(),
+                    Rung {
+                        step,
+                        revision,
+                        grid,
+                        features,
+                        known_cells,
+                    },
+                );
+            }
+        }
+    }
+
+    /// The maps an estimate would run on, own map first, at their rungs.
+    pub(super) fn inputs(&mut self) -> Vec<MergeInput> {
+        // Maps no longer heard of leave their rungs behind.
+        let live: Vec<MapKey> = self.mergeable().map(|(k, _)| k.clone()).collect();
+        self.merge.rungs.retain(|k, _| live.contains(k));
+        self.mergeable()
+            .map(|(key, rung)| MergeInput {
+                key: key.clone(),
+                grid: Arc::clone(&rung.grid),
+                revision: rung.revision,
+                features: rung.features.clone(),
+                known_cells: rung.known_cells,
+            })
+            .collect()
+    }
+
+    /// An estimate job, if one is due and none is running: a map not seen before arrived
+    /// (placed as soon as possible), or some map changed or a peer published new links and
+    /// the estimate interval has passed since the last start.
+    pub fn start_estimate(&mut self, now: Now) -> Option<EstimateJob> {
+        if self.merge.in_flight {
+            return None;
+        }
+        let new_map = self
+            .mergeable()
+            .any(|(k, ..)| !self.merge.estimated.iter().any(|(e, _)| e == k));
+        let interval = self.config.timing.estimate_interval;
+        let waited = self
+            .merge
+            .started_at
+            .is_none_or(|t| now.mono.saturating_sub(t) >= interval);
+        if !(new_map || waited) {
+            return None;
+        }
+        // Only now, as this counts the known cells of every new revision.
+        let inputs = self.inputs();
+        if inputs.first().map(|i| &i.key) != Some(&self.me) {
+            return None;
+        }
+        let revisions: Vec<(MapKey, u64)> =
+            inputs.iter().map(|i| (i.key.clone(), i.revision)).collect();
+        // New links matter only where they could change something: a pair joining a placed
+        // map to an unplaced one, or two placed maps this agent puts elsewhere.
+        let withdrawn = self.merge.withdrawn;
+        let new_hints = withdrawn
+            || self.merge.hints_version != self.merge.hints_seen
+                && self.hints(&inputs, now).iter().any(|h| {
+                    let placed =
+                        |k: usize| inputs.get(k).and_then(|i| self.merge.placed.get(&i.key));
+                    match (placed(h.i), placed(h.j)) {
+                        (Some(a), Some(b)) => {
+                            !same_link(&(a.my_from_map.inverse() * b.my_from_map), &h.i_from_j)
+                        }
+                        (Some(_), None) | (None, Some(_)) => true,
+                        (None, None) => false,
+                    }
+                });
+        // A link on probation on maps that stopped growing is proven by a later estimate.
+        let probation = self.merge.placements.probation_due(now.mono);
+        if revisions == self.merge.estimated && !new_hints && !probation {
+            return None;
+        }
+        // Maps that changed only a little keep their placements (the merged map still shows
+        // their new cells): an estimate is worth it for a new map, new links, a map that grew
+        // by a fifth, or now and then.
+        let refresh = self
+            .merge
+            .started_at
+            .is_none_or(|t| now.mono.saturating_sub(t) >= ESTIMATE_REFRESH);
+        let grew = self.grew_since_estimate(&inputs);
+        if !(new_map || new_hints || refresh || grew || probation) {
+            return None;
+        }
+        tracing::debug!(new_map, new_hints, refresh, grew, probation, "estimate due");
+        self.merge.in_flight = true;
+        self.merge.started_at = Some(now.mono);
+        self.merge.hints_seen = self.merge.hints_version;
+        self.merge.withdrawn = false;
+        let heard = self.heard_links(&inputs, now);
+        let hints: Vec<PairHint> = heard.iter().map(|l| l.hint).collect();
+        let knowledge = PairKnowledge {
+            skip: self.skipped_pairs(&inputs, now),
+            settled: self.merge.placements.settled(&inputs, &heard, now.mono),
+            rivals: self.merge.placements.rivals(&inputs),
+            proven: self.merge.placements.proven(&inputs, now.mono),
+        };
+        let placed = &self.merge.placed;
+        Some(
+            EstimateJob::new(
+                inputs,
+                &self.merge.cache,
+                |k| placed.get(k).map(|p| p.my_from_map),
+                hints,
+                knowledge,
+                self.config.merge,
+            )
+            .sharing(self.merge.pool.clone()),
+        )
+    }
+
+    /// Shares map preparations with the other nodes of this process that get the same pool
+    /// (a simulated swarm): see [`PreparationPool`]. Results are the same either way.
+    pub fn share_preparations(&mut self, pool: PreparationPool) {
+        self.merge.pool = Some(pool);
+    }
+
+    /// Known cells of a map's revision (counted once per revision).
+    pub(super) fn known_cells(
+        &mut self,
+        key: &MapKey,
+        revision: u64,
+        grid: &OccupancyGrid,
+    ) -> usize {
+        let cached = self
+            .merge
+            .known
+            .get(key)
+            .filter(|(r, _)| *r == revision)
+            .map(|(_, n)| *n);
+        let n = cached.unwrap_or_else(|| grid.known_cells());
+        self.merge.known.insert(key.clone(), (revision, n));
+        n
+    }
+
+    /// Whether some input knows [`ESTIMATE_GROWTH`] times the cells it knew at the last
+    /// estimate's start.
+    pub(super) fn grew_since_estimate(&self, inputs: &[MergeInput]) -> bool {
+        inputs.iter().any(|input| {
+            let then = self
+                .merge
+                .started_known
+                .get(&input.key)
+                .copied()
+                .unwrap_or(0);
+            input.known_cells as f64 >= then as f64 * ESTIMATE_GROWTH
+        })
+    }
+
+    /// Pairs of input indices not worth searching again yet; records the inputs' known cells.
+    pub(super) fn skipped_pairs(&mut self, inputs: &[MergeInput], now: Now) -> Vec<(usize, usize)> {
+        let known: Vec<usize> = inputs.iter().map(|i| i.known_cells).collect();
+        self.merge
+            .known
+            .retain(|k, _| inputs.iter().any(|i| i.key == *k));
+        self.merge.started_known = inputs
+            .iter()
+            .map(|i| i.key.clone())
+            .zip(known.iter().copied())
+            .collect();
+        let alive = |k: &MapKey| {
+            self.peers
+                .peer(&k.robot)
+                .is_some_and(|p| p.alive && p.epoch == Some(k.epoch))
+        };
+        // A peer that publishes links runs its own merge: it searches its pairs itself.
+        let merging =
+            |k: &MapKey| alive(k) && self.peers.peer(&k.robot).is_some_and(|p| p.links.is_some());
+        let mut skip = Vec::new();
+        for i in 0..inputs.len() {
+            for j in i + 1..inputs.len() {
+                // Two live peers, one of them merging, align their maps themselves and publish
+                // the link, which comes back here as a hint to re-verify: searching their pair
+                // too would make the swarm's work grow with the cube of its size. Pairs of
+                // peers that publish no links (yet) are searched here.
+                let (a, b) = (&inputs[i].key, &inputs[j].key);
+                if i > 0 && alive(a) && alive(b) && (merging(a) || merging(b)) {
+                    skip.push((i, j));
+                    continue;
+                }
+                let pair = (inputs[i].key.clone(), inputs[j].key.clone());
+                let failed = self.merge.failed.get(&pair).copied();
+                if failed.is_some_and(|f| !search_again(f, known[i], known[j], now.mono)) {
+                    skip.push((i, j));
+                }
+            }
+        }
+        skip
+    }
+}
