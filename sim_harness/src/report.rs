@@ -356,8 +356,15 @@ pub fn write_outputs(
 }
 
 /// Each pair's first false merge as a folder a developer can feed to `swarm-agent merge`:
-/// the two maps (map_server YAML + PGM) and what was estimated against the truth.
+/// the two maps as the agent's estimate aligned them, saved losslessly (map_server raw mode:
+/// the grey level is the cell value, so the mapper's weakly seen cells stay what they were),
+/// the links its peers had published then, and what was estimated against the truth. When a
+/// peer's link joined the two maps, the rerun takes it as a known pose, a prior that gets the
+/// verdict a link gets.
 fn write_evidence(dir: &Path, outcome: &Outcome) -> Result<(), ReportError> {
+    let lossless = SaveOptions {
+        mode: agent::mapfile::MapMode::Raw,
+    };
     for e in &outcome.false_merge_evidence {
         let (agent, peer) = (robot_id(e.agent), robot_id(e.peer));
         let sub = dir
@@ -366,7 +373,7 @@ fn write_evidence(dir: &Path, outcome: &Outcome) -> Result<(), ReportError> {
         std::fs::create_dir_all(&sub).map_err(|err| write_err(&sub, err))?;
         for (name, grid) in [("agent", &e.agent_map), ("peer", &e.peer_map)] {
             let yaml = sub.join(format!("{name}.yaml"));
-            save_map(grid, &yaml, &SaveOptions::default()).map_err(|err| write_err(&yaml, err))?;
+            save_map(grid, &yaml, &lossless).map_err(|err| write_err(&yaml, err))?;
         }
         let pose = |t: &Se2| {
             serde_json::json!({
@@ -375,6 +382,36 @@ fn write_evidence(dir: &Path, outcome: &Outcome) -> Result<(), ReportError> {
                 "theta": t.rotation.angle(),
             })
         };
+        // A link between the two maps, as agent_map_from_peer_map.
+        let hint = e.heard_links.iter().find_map(|(from, to, t)| {
+            if *from == agent && *to == peer {
+                Some(*t)
+            } else if *from == peer && *to == agent {
+                Some(t.inverse())
+            } else {
+                None
+            }
+        });
+        let rerun = match hint {
+            Some(t) => format!(
+                "swarm-agent merge -v --report r.json --known-pose 1={:.6},{:.6},{:.6} agent.yaml peer.yaml",
+                t.translation.x,
+                t.translation.y,
+                t.rotation.angle()
+            ),
+            None => "swarm-agent merge -v --report r.json agent.yaml peer.yaml".to_owned(),
+        };
+        let links: Vec<serde_json::Value> = e
+            .heard_links
+            .iter()
+            .map(|(from, to, t)| {
+                serde_json::json!({
+                    "sender": from.to_string(),
+                    "peer": to.to_string(),
+                    "sender_map_from_peer_map": pose(t),
+                })
+            })
+            .collect();
         let (error_m, error_deg) = metrics::transform_error(&e.estimate, &e.truth);
         let info = serde_json::json!({
             "t_s": e.t_s,
@@ -384,7 +421,9 @@ fn write_evidence(dir: &Path, outcome: &Outcome) -> Result<(), ReportError> {
             "truth": pose(&e.truth),
             "error_m": error_m,
             "error_deg": error_deg,
-            "rerun": "swarm-agent merge --report r.json agent.yaml peer.yaml",
+            "heard_links": links,
+            "hint_between_them": hint.as_ref().map(pose),
+            "rerun": rerun,
         });
         let path = sub.join("evidence.json");
         let json = serde_json::to_vec_pretty(&info).map_err(|err| write_err(&path, err))?;
@@ -516,4 +555,114 @@ fn charts(dir: &Path, outcome: &Outcome) -> Result<(), ReportError> {
         .map_err(|e| write_err(&path, e))?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+    use crate::metrics::Tolerance;
+    use crate::swarm::{FalseMergeEvidence, Profile};
+    use agent::mapfile::{LoadOptions, load_map};
+    use engine::align::PreparedMap;
+    use engine::geometry::se2;
+    use engine::grid::OccupancyGrid;
+    use engine::merge::{MergeOptions, Priors, estimate};
+    use std::sync::Arc;
+
+    fn fixture(name: &str) -> OccupancyGrid {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../fixtures/cases/pair_freiburg")
+            .join(name);
+        load_map(&path, &LoadOptions::default()).unwrap().grid
+    }
+
+    /// A mapper's map: every fifth free cell only weakly seen (26-64, which trinary files
+    /// turn into unknown).
+    fn weakly_seen(grid: &OccupancyGrid) -> OccupancyGrid {
+        let cells = grid
+            .cells()
+            .iter()
+            .enumerate()
+            .map(|(k, &v)| {
+                if v == 0 && k % 5 == 0 {
+                    26 + (k % 39) as i8
+                } else {
+                    v
+                }
+            })
+            .collect();
+        OccupancyGrid::new(*grid.geometry(), cells).unwrap()
+    }
+
+    fn placements(a: &OccupancyGrid, b: &OccupancyGrid, known: Option<Se2>) -> Vec<Option<Se2>> {
+        let opts = MergeOptions::default();
+        let maps = [
+            PreparedMap::new(a.clone(), &opts.align).unwrap(),
+            PreparedMap::new(b.clone(), &opts.align).unwrap(),
+        ];
+        let refs: Vec<&PreparedMap> = maps.iter().collect();
+        let known = [None, known];
+        let priors = Priors {
+            known: &known,
+            ..Priors::default()
+        };
+        let e = estimate(&refs, &priors, &opts).unwrap();
+        e.placements.iter().map(|p| p.map0_from_map).collect()
+    }
+
+    #[test]
+    fn false_merge_evidence_keeps_the_maps_exactly_and_reruns_to_the_same_verdict() {
+        let (agent_map, peer_map) = (
+            weakly_seen(&fixture("map_0.yaml")),
+            weakly_seen(&fixture("map_1.yaml")),
+        );
+        let hint = se2(0.3, -0.2, 0.05);
+        let evidence = FalseMergeEvidence {
+            t_s: 12.5,
+            agent: 0,
+            peer: 1,
+            estimate: hint,
+            truth: Se2::identity(),
+            agent_map: Arc::new(agent_map.clone()),
+            peer_map: Arc::new(peer_map.clone()),
+            heard_links: vec![(robot_id(1), robot_id(0), hint.inverse())],
+        };
+        let outcome = Outcome {
+            sim_s: 0.0,
+            wall_s: 0.0,
+            steps: 0,
+            samples: Vec::new(),
+            agents: Vec::new(),
+            tolerance: Tolerance::default(),
+            profile: Profile::default(),
+            false_merge_evidence: vec![evidence],
+        };
+        let dir = tempfile::tempdir().unwrap();
+        write_evidence(dir.path(), &outcome).unwrap();
+        let sub = dir.path().join("false_merges/r0_r1_t12.5");
+        let load = |name: &str| {
+            load_map(&sub.join(name), &LoadOptions::default())
+                .unwrap()
+                .grid
+        };
+        let (agent_back, peer_back) = (load("agent.yaml"), load("peer.yaml"));
+        // Cell for cell, the weakly seen ones included.
+        assert_eq!(agent_back, agent_map);
+        assert_eq!(peer_back, peer_map);
+        // The peer's link between the two is the rerun's known pose, agent_map_from_peer_map.
+        let info: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(sub.join("evidence.json")).unwrap()).unwrap();
+        let rerun = info["rerun"].as_str().unwrap();
+        assert!(
+            rerun.contains("--known-pose 1=0.300000,-0.200000,0.050000"),
+            "{rerun}"
+        );
+        assert_eq!(info["heard_links"].as_array().map(Vec::len), Some(1));
+        // And the merge of the saved files gives the verdict the maps themselves give.
+        assert_eq!(
+            placements(&agent_back, &peer_back, Some(hint)),
+            placements(&agent_map, &peer_map, Some(hint))
+        );
+    }
 }
