@@ -15,6 +15,10 @@ use std::process::ExitCode;
     about = "Swarm map stitching agent: one per robot, no master."
 )]
 struct Cli {
+    /// More log lines: `-v` adds each pair's alignment and the estimates' details, `-vv`
+    /// timings. `RUST_LOG` overrides it.
+    #[arg(short, long, global = true, action = clap::ArgAction::Count)]
+    verbose: u8,
     #[command(subcommand)]
     command: Command,
 }
@@ -139,8 +143,8 @@ fn parse_origin(s: &str) -> Result<[f64; 3], String> {
 }
 
 fn main() -> ExitCode {
-    init_logging();
     let cli = Cli::parse();
+    init_logging(cli.verbose);
     match run(cli) {
         Ok(code) => code,
         Err(e) => {
@@ -151,9 +155,14 @@ fn main() -> ExitCode {
     }
 }
 
-fn init_logging() {
+fn init_logging(verbose: u8) {
+    let level = match verbose {
+        0 => "info",
+        1 => "info,agent=debug,engine=debug",
+        _ => "info,agent=trace,engine=trace",
+    };
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(level));
     tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)

@@ -162,9 +162,10 @@ pub fn merge_files(request: &MergeRequest) -> Result<ReportJson, MergeFilesError
     let merged = merge::compose_placed(&refs, &estimate.placements, &request.options)?;
     let elapsed = started.elapsed();
     let elapsed_ms = elapsed.as_secs_f64() * 1e3;
+    // One line a pair: for `-v`; a user sees the placements below.
     for pair in &estimate.pairs {
         let a = &pair.alignment;
-        tracing::info!(
+        tracing::debug!(
             i = pair.i,
             j = pair.j,
             keypoints = ?a.keypoints,

@@ -245,3 +245,25 @@ fn a_known_pose_is_a_prior_not_the_truth() {
         ((t["x"].as_f64().unwrap() - tx).powi(2) + (t["y"].as_f64().unwrap() - ty).powi(2)).sqrt();
     assert!(err < 0.05, "placed {err} m from the truth");
 }
+
+#[test]
+fn each_pair_is_logged_only_with_verbose() {
+    let dir = case_dir("pair_freiburg");
+    let run = |extra: &[&str]| {
+        let out = Command::new(env!("CARGO_BIN_EXE_swarm-agent"))
+            .env_remove("RUST_LOG")
+            .args(extra)
+            .arg("merge")
+            .arg(dir.join("map_0.yaml"))
+            .arg(dir.join("map_1.yaml"))
+            .output()
+            .unwrap();
+        assert!(out.status.success());
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let quiet = run(&[]);
+    assert!(!quiet.contains("pair aligned"), "{quiet}");
+    assert!(quiet.contains("placed"), "{quiet}");
+    let verbose = run(&["-v"]);
+    assert!(verbose.contains("pair aligned"), "{verbose}");
+}
