@@ -1,10 +1,23 @@
-//! The merge engine and the types it works on: occupancy grids, SE(2) geometry and (as it lands)
-//! feature extraction, pairwise alignment, verification, global correction and composition.
+//! The merge engine and the types it works on: occupancy grids, SE(2) geometry, feature
+//! extraction, pairwise alignment, verification, global correction and composition (the
+//! stages of `DESIGN.md`).
 //!
 //! Layout:
 //! - [`geometry`]: SE(2) transforms named `a_from_b`, and angle helpers.
 //! - [`grid`]: [`OccupancyGrid`] (ROS values, row 0 at the lowest y), its [`GridGeometry`],
 //!   views, nearest resampling into another frame and rendering to 8-bit grey.
+//! - [`features`], [`matching`], [`ransac`]: ORB on a wall-only image, one-to-one matches,
+//!   rigid SE(2) fits (stages 1 to 4a).
+//! - [`orientation`], [`correlative`]: rotation windows from wall directions and the
+//!   branch-and-bound search over translations (stage 4b).
+//! - [`fields`], [`verify`]: per-grid distance and score fields, wall points with their free
+//!   sides; wall agreement, conflicts and overlap (stage 5).
+//! - [`align`]: one pair, from candidates to a verdict that is the same whether a placement
+//!   came from a search or from a prior (stages 3 to 6).
+//! - [`posegraph`]: cycle checks and the robust SE(2) solve over all links (stage 7).
+//! - [`merge`]: every pair of a set of maps, probation, chains checked against direct
+//!   evidence, and the global solve (stages 7 and 8).
+//! - [`compose`]: log-odds fusion into one grid, and the incremental `Compositor` (stage 9).
 //!
 //! This crate is pure and synchronous: no tokio, no zenoh, no file or network I/O, and time is
 //! an argument. The test command checks that `cargo tree -p engine -e normal` lists neither tokio
