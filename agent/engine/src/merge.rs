@@ -182,6 +182,16 @@ fn rivals_of(rivals: &[PairRivals], i: usize, j: usize) -> Option<Vec<Se2>> {
     })
 }
 
+/// A placement of a pair that a live caller holds as proven, or as ready to be: accepted there
+/// again with at least `min_agree` agreeing walls, the pair is a link (see [`Priors::proven`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ProvenLink {
+    /// The pair and its placement.
+    pub hint: PairHint,
+    /// Agreeing walls the acceptance must show (0: any).
+    pub min_agree: usize,
+}
+
 /// Two estimates of one pair's relation this close are the same placement (for probation
 /// and for a contradiction at or near a chain's relation): drift and refinement move a true
 /// placement by centimetres between rounds, a wrong one by metres.
@@ -219,11 +229,13 @@ pub struct Priors<'a> {
     /// pair is judged against them instead of a search's (see [`align::align_pair_knowing`]).
     pub rivals: &'a [PairRivals],
     /// Probation, for a live caller whose maps grow (`None`: none, as for files). A pair
-    /// accepted at a placement not in this list is new: it is reported, but it places no map
-    /// and is no link until a later round, on maps that grew, accepts it again (the caller
-    /// then lists it). A search that passes on thin margins once, for maps that do not
-    /// overlap, rarely passes again on grown maps.
-    pub proven: Option<&'a [PairHint]>,
+    /// accepted at a placement not in this list (or with fewer agreeing walls than its entry
+    /// asks) is new: it is reported, but it places no map and is no link until a later round
+    /// accepts it again as the caller's entry asks (the caller decides: on maps that grew,
+    /// with more agreeing walls than at first). A search that passes on thin margins once, for
+    /// maps that do not overlap, rarely keeps passing as the maps grow, and its agreement does
+    /// not grow with them.
+    pub proven: Option<&'a [ProvenLink]>,
 }
 
 /// Aligns every pair and solves for every map's pose in map 0's frame, from `priors`.
@@ -265,11 +277,18 @@ pub fn estimate(
             .map(PairPrior::Previous)
             .or_else(|| between(known).map(PairPrior::Guess))
     };
-    let is_proven = |i: usize, j: usize, t: Option<Se2>| {
-        proven.is_none_or(|p| {
-            hinted(p, i, j)
-                .zip(t)
-                .is_some_and(|(h, t)| same_placement(&h, &t))
+    let is_proven = |i: usize, j: usize, a: &PairAlignment| {
+        proven.is_none_or(|links| {
+            links.iter().any(|l| {
+                let h = match (l.hint.i, l.hint.j) {
+                    (x, y) if (x, y) == (i, j) => Some(l.hint.i_from_j),
+                    (x, y) if (x, y) == (j, i) => Some(l.hint.i_from_j.inverse()),
+                    _ => None,
+                };
+                h.zip(a.a_map_from_b_map)
+                    .is_some_and(|(h, t)| same_placement(&h, &t))
+                    && a.agreement.agree >= l.min_agree
+            })
         })
     };
     let all_pairs: Vec<(usize, usize)> = (0..n)
@@ -300,7 +319,7 @@ pub fn estimate(
             &align_options,
         )
         .map(|alignment| {
-            let on_probation = alignment.accepted() && !is_proven(i, j, alignment.a_map_from_b_map);
+            let on_probation = alignment.accepted() && !is_proven(i, j, &alignment);
             let checked = match prior {
                 Some(PairPrior::Previous(t) | PairPrior::Implied(t)) => Some(t),
                 _ => None,

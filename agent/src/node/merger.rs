@@ -7,7 +7,7 @@ use engine::features::FeatureSet;
 use engine::geometry::Se2;
 use engine::grid::OccupancyGrid;
 use engine::merge::{
-    self, Estimate, MergeError, MergeOptions, PairHint, PairReport, PairRivals, Priors,
+    self, Estimate, MergeError, MergeOptions, PairHint, PairReport, PairRivals, Priors, ProvenLink,
 };
 use nalgebra::Vector3;
 use std::collections::BTreeMap;
@@ -93,7 +93,7 @@ pub struct EstimateJob {
     skip: Vec<(usize, usize)>,
     settled: Vec<PairReport>,
     rivals: Vec<PairRivals>,
-    proven: Vec<PairHint>,
+    proven: Vec<ProvenLink>,
     options: MergeOptions,
     pool: Option<PreparationPool>,
 }
@@ -110,7 +110,7 @@ pub struct PairKnowledge {
     pub rivals: Vec<PairRivals>,
     /// Pairs whose placement passed on smaller maps: accepted there again, they are links;
     /// any other accepted pair is on probation (see [`Priors::proven`]).
-    pub proven: Vec<PairHint>,
+    pub proven: Vec<ProvenLink>,
 }
 
 /// A pair an estimate aligned and accepted (not taken as settled).
@@ -319,7 +319,20 @@ impl EstimateJob {
                     .collect()
             };
             let hints = remap(&self.hints);
-            let proven = remap(&self.proven);
+            let proven: Vec<ProvenLink> = self
+                .proven
+                .iter()
+                .filter_map(|l| {
+                    Some(ProvenLink {
+                        hint: PairHint {
+                            i: index_of(l.hint.i)?,
+                            j: index_of(l.hint.j)?,
+                            i_from_j: l.hint.i_from_j,
+                        },
+                        min_agree: l.min_agree,
+                    })
+                })
+                .collect();
             let rivals: Vec<PairRivals> = self
                 .rivals
                 .iter()

@@ -14,7 +14,7 @@ use crate::convert;
 use engine::align::PairAlignment;
 use engine::geometry::Se2;
 use engine::grid::OccupancyGrid;
-use engine::merge::{PairHint, PairReport, PairRivals, same_placement};
+use engine::merge::{PairHint, PairReport, PairRivals, ProvenLink, same_placement};
 use protocol::{Link, RobotId};
 use std::collections::{BTreeMap, BTreeSet};
 use std::sync::Arc;
@@ -34,6 +34,9 @@ struct PairRecord {
     first_known: (usize, usize),
     /// ...and so does one [`PROBATION_FOR`] after that, for maps that stopped growing.
     first_at: Duration,
+    /// Agreeing walls when it was first accepted here: on grown maps, a proof must show
+    /// [`PROOF_AGREE_GROWTH`] times as many.
+    first_agree: usize,
     /// Accepted again on grown maps (else on probation).
     proven: bool,
     /// Known cells at the search that found `alignment.rivals` (`None`: none did).
@@ -49,10 +52,16 @@ pub struct HeardLink {
     pub revisions: (u64, u64),
 }
 
-/// A new link on maps that do not grow is proven by an acceptance this long after the first:
-/// a robot that stopped mapping, or a map file that no longer changes, gives the verdict
-/// `swarm-agent merge` gives, a little later. Growing maps prove their links sooner.
+/// A new link is proven by an acceptance at its placement this long after the first: it held
+/// while the maps grew (or, for a robot that stopped mapping or a map file that no longer
+/// changes, it gives the verdict `swarm-agent merge` gives, a little later)...
 pub(super) const PROBATION_FOR: Duration = Duration::from_secs(10);
+/// ...or sooner, once either map knows this factor of the cells it knew then...
+const PROOF_GROWTH: f64 = 1.5;
+/// ...and the acceptance shows this factor of the agreeing walls it first had: the walls of a
+/// true overlap grow with the maps. On the belgioioso log a fit of two maps of a few scans,
+/// 62 m off, passed again 2 s later on maps a little larger, with 1.33 times the walls.
+const PROOF_AGREE_GROWTH: f64 = 1.25;
 
 /// A verified pair stays settled until one of its maps has this factor of known cells...
 const SETTLED_GROWTH: f64 = 1.1;
@@ -101,21 +110,31 @@ impl Placements {
         })
     }
 
-    /// Pairs accepted at their placement on maps smaller than these, or [`PROBATION_FOR`]
-    /// ago: accepted there again, they are links (see [`engine::merge::Priors::proven`]).
-    pub(super) fn proven(&self, inputs: &[MergeInput], now: Duration) -> Vec<PairHint> {
+    /// Pairs whose placement a new acceptance proves (see [`engine::merge::Priors::proven`]):
+    /// proven ones; ones first accepted [`PROBATION_FOR`] ago; and ones first accepted when
+    /// one of the maps knew [`PROOF_GROWTH`] times fewer cells, with [`PROOF_AGREE_GROWTH`]
+    /// times the agreeing walls.
+    pub(super) fn proven(&self, inputs: &[MergeInput], now: Duration) -> Vec<ProvenLink> {
         self.pairs(inputs)
-            .filter(|(i, j, r)| {
-                r.proven
-                    || inputs[*i].known_cells > r.first_known.0
-                    || inputs[*j].known_cells > r.first_known.1
-                    || now.saturating_sub(r.first_at) >= PROBATION_FOR
-            })
             .filter_map(|(i, j, r)| {
-                Some(PairHint {
-                    i,
-                    j,
-                    i_from_j: r.alignment.a_map_from_b_map?,
+                let grew = |now: usize, then: usize| now as f64 >= then as f64 * PROOF_GROWTH;
+                let grown = grew(inputs[i].known_cells, r.first_known.0)
+                    || grew(inputs[j].known_cells, r.first_known.1);
+                let waited = now.saturating_sub(r.first_at) >= PROBATION_FOR;
+                let min_agree = if r.proven || waited {
+                    0
+                } else if grown {
+                    (r.first_agree as f64 * PROOF_AGREE_GROWTH).ceil() as usize
+                } else {
+                    return None;
+                };
+                Some(ProvenLink {
+                    hint: PairHint {
+                        i,
+                        j,
+                        i_from_j: r.alignment.a_map_from_b_map?,
+                    },
+                    min_agree,
                 })
             })
             .collect()
@@ -218,10 +237,12 @@ impl Placements {
                     .zip(v.alignment.a_map_from_b_map)
                     .is_some_and(|(x, y)| same_placement(&x, &y))
             };
-            let (first_known, first_at) = old
+            let (first_known, first_at, first_agree) = old
                 .as_ref()
                 .filter(|r| same(r))
-                .map_or((now_known, started), |r| (r.first_known, r.first_at));
+                .map_or((now_known, started, v.alignment.agreement.agree), |r| {
+                    (r.first_known, r.first_at, r.first_agree)
+                });
             let rivals_known = if v.alignment.searched {
                 Some(now_known)
             } else {
@@ -238,6 +259,7 @@ impl Placements {
                     alignment: v.alignment.clone(),
                     first_known,
                     first_at,
+                    first_agree,
                     proven: !v.on_probation,
                     rivals_known,
                 },
@@ -486,13 +508,16 @@ mod tests {
         PairAlignment {
             verdict: Ok(()),
             a_map_from_b_map: Some(t),
-            agreement: Default::default(),
             runner_up_ratio: 0.0,
             confidence: 0.9,
             keypoints: (0, 0),
             matches: 0,
             orb_inliers: 0,
             candidates: 1,
+            agreement: engine::verify::Agreement {
+                agree: 100,
+                ..Default::default()
+            },
             rivals: vec![se2(3.0, 0.0, 0.0) * t],
             contradicted: false,
             searched,
@@ -547,14 +572,22 @@ mod tests {
         // On maps that stopped growing, after a while.
         assert_eq!(p.proven(&inputs, PROBATION_FOR).len(), 1);
         assert!(p.probation_due(PROBATION_FOR));
-        // One map grew: the same placement is proven there at once.
-        let grown = [input("a", 100, 1), input("b", 120, 2)];
+        // The same search's rivals are checked again on maps grown by less than half...
+        assert_eq!(p.rivals(&[input("a", 100, 1), input("b", 120, 2)]).len(), 1);
+        // ...and that growth proves nothing.
+        assert!(
+            p.proven(&[input("a", 100, 1), input("b", 120, 2)], soon)
+                .is_empty()
+        );
+        // One map grew by half: the same placement is proven there at once...
+        let grown = [input("a", 100, 1), input("b", 150, 2)];
         let proven = p.proven(&grown, soon);
         assert_eq!(proven.len(), 1);
-        assert!(same_placement(&proven[0].i_from_j, &t));
-        // The same search's rivals are checked again on maps grown by less than half...
-        assert_eq!(p.rivals(&grown).len(), 1);
-        // ...and not on maps grown by more: a new search then.
+        assert!(same_placement(&proven[0].hint.i_from_j, &t));
+        // With more agreeing walls than at first: a coincidental fit's do not grow.
+        assert_eq!(proven[0].min_agree, 125);
+        // ...but its rivals are no longer enough: a new search then.
+        assert!(p.rivals(&grown).is_empty());
         assert!(
             p.rivals(&[input("a", 100, 1), input("b", 151, 3)])
                 .is_empty()

@@ -775,12 +775,12 @@ fn a_chain_that_a_direct_check_contradicts_loses_its_weakest_link() {
 
 #[test]
 fn a_new_link_on_probation_places_nothing() {
-    use crate::merge::{MergeOptions, PairHint, Priors, estimate};
+    use crate::merge::{MergeOptions, PairHint, Priors, ProvenLink, estimate};
     let (maps, truths) = three_in_a_row();
     let refs: Vec<&PreparedMap> = maps.iter().collect();
     let opts = MergeOptions::default();
     // Nothing proven yet: every accepted pair is on probation, and nothing is placed.
-    let none: [PairHint; 0] = [];
+    let none: [ProvenLink; 0] = [];
     let new = Priors {
         proven: Some(&none),
         ..Priors::default()
@@ -792,11 +792,15 @@ fn a_new_link_on_probation_places_nothing() {
     assert_eq!(e.placements[2].map0_from_map, None);
     // Proven at the true placement of 0 and 1 only: map 1 is placed, and map 2, whose only
     // link is still on probation, is not placed through it.
-    let proven = [PairHint {
-        i: 0,
-        j: 1,
-        i_from_j: truths[1],
-    }];
+    let at = |i_from_j: Se2, min_agree: usize| ProvenLink {
+        hint: PairHint {
+            i: 0,
+            j: 1,
+            i_from_j,
+        },
+        min_agree,
+    };
+    let proven = [at(truths[1], 0)];
     let some = Priors {
         proven: Some(&proven),
         ..Priors::default()
@@ -809,16 +813,20 @@ fn a_new_link_on_probation_places_nothing() {
     );
     assert_eq!(e.placements[2].map0_from_map, None, "{:?}", e.pairs);
     // Proven at another placement, the pair is new again.
-    let elsewhere = [PairHint {
-        i: 0,
-        j: 1,
-        i_from_j: se2(3.0, 0.0, 0.0) * truths[1],
-    }];
+    let elsewhere = [at(se2(3.0, 0.0, 0.0) * truths[1], 0)];
     let moved = Priors {
         proven: Some(&elsewhere),
         ..Priors::default()
     };
     let e = estimate(&refs, &moved, &opts).unwrap();
+    assert_eq!(e.placements[1].map0_from_map, None);
+    // At the right placement but asking for more agreeing walls than the maps show: new.
+    let more = [at(truths[1], 1_000_000)];
+    let demanding = Priors {
+        proven: Some(&more),
+        ..Priors::default()
+    };
+    let e = estimate(&refs, &demanding, &opts).unwrap();
     assert_eq!(e.placements[1].map0_from_map, None);
 }
 
