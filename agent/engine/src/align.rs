@@ -798,6 +798,7 @@ fn align_directed(
                         matches: 0,
                         orb_inliers: 0,
                     };
+                    // The known rivals include the slides the search tried.
                     return Ok(refiner.judge(verified, counts, false, false));
                 }
             }
@@ -968,26 +969,14 @@ impl Refiner<'_> {
                 options.perturbation_rad,
             )
         };
-        // The rivals worth keeping are the hypotheses found so far, not the slides below,
-        // which every verdict tries afresh.
-        let mut kept: Vec<(Se2, f64)> = verified
-            .iter()
-            .enumerate()
-            .filter(|(k, (t, agr, rank))| {
-                *k != winner
-                    && agr.overlap_share() >= options.min_overlap_share
-                    && *rank >= options.keep_rival_ratio * best_rank
-                    && distinct(t)
-            })
-            .map(|(_, (t, _, rank))| (*t, *rank))
-            .collect();
-        kept.truncate(options.keep_rivals);
         // Rivals along the weak direction: the search keeps few hits and may have found only
         // one of a hallway's many equally good places, so the winner slid along it is tried
         // too, as far as the maps' walls still overlap that way for a hallway, and a little
         // beyond a perturbation for any winner.
         let anisotropic = agr.cross_agree < options.slide_below_ratio * agr.agree as f64;
-        if absolute_verdict(&agr, res, options).is_ok() && options.slide_step_m > 0.0 {
+        // A search slides its winner; a re-verification with known rivals checks the slides
+        // that search kept among them, until the maps grow enough for a new search.
+        if searched && absolute_verdict(&agr, res, options).is_ok() && options.slide_step_m > 0.0 {
             let (sin, cos) = agr.weak_axis.sin_cos();
             let (ahead, behind) = self.overlap_along(&best, Vector2::new(cos, sin));
             let reach = if anisotropic {
@@ -1033,6 +1022,20 @@ impl Refiner<'_> {
             },
         );
         let confidence = (agr.acceptance() * (1.0 - runner_up_ratio)).clamp(0.0, 1.0);
+        // The rivals worth keeping, slides included, strongest first.
+        let mut kept: Vec<(Se2, f64)> = verified
+            .iter()
+            .enumerate()
+            .filter(|(k, (t, agr, rank))| {
+                *k != winner
+                    && agr.overlap_share() >= options.min_overlap_share
+                    && *rank >= options.keep_rival_ratio * best_rank
+                    && distinct(t)
+            })
+            .map(|(_, (t, _, rank))| (*t, *rank))
+            .collect();
+        kept.sort_by(|x, y| y.1.total_cmp(&x.1));
+        kept.truncate(options.keep_rivals);
         PairAlignment {
             verdict,
             a_map_from_b_map: Some(map_from_cells(&a.grid, &b.grid, &best, res)),

@@ -604,8 +604,8 @@ fn a_partition_seen_from_its_two_rooms_does_not_pull_the_maps_apart() {
 fn a_prior_gets_the_verdict_of_a_search() {
     // The hallway piece that fits as well one door along: a search finds it ambiguous. Given
     // the search's own winner as a prior (a peer's link, say), the same verdict comes back,
-    // whether the pair's rivals must come from a search or are known to be none (the slide
-    // along the hallway then finds the rival).
+    // whether the pair's rivals must come from a search or are the ones that search kept
+    // (its slide along the hallway found the rival).
     let opts = single_hit_options();
     let a = hallway(1200, Some(60));
     let b = piece(&a, rect(400, 0, 240, 80), &se2(1.0, -2.0, 0.7), 4);
@@ -616,7 +616,8 @@ fn a_prior_gets_the_verdict_of_a_search() {
     let hinted = align_pair(&pa, &pb, Some(&prior), &opts).unwrap();
     assert_eq!(hinted.verdict, Err(Rejection::Ambiguous), "{hinted:?}");
     assert!(hinted.searched);
-    let known = align_pair_knowing(&pa, &pb, Some(&prior), Some(&[]), &opts).unwrap();
+    assert!(!searched.rivals.is_empty());
+    let known = align_pair_knowing(&pa, &pb, Some(&prior), Some(&searched.rivals), &opts).unwrap();
     assert_eq!(known.verdict, Err(Rejection::Ambiguous), "{known:?}");
     assert!(!known.searched);
 }
