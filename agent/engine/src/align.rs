@@ -593,6 +593,23 @@ impl<'a> Refiner<'a> {
         self.refine_within(c, 2, self.angle_steps.min(2))
     }
 
+    /// [`reverify`](Self::reverify) a given relation and say what the walls make of it.
+    fn check(&self, c: &Se2, what: &'static str) -> ((Se2, Agreement, f64), RelationCheck) {
+        let reverified = self.reverify(c);
+        let agr = &reverified.1;
+        let res = self.a.grid.geometry().res_m_per_cell();
+        let check = RelationCheck::of(agr, res, self.options);
+        tracing::debug!(
+            what,
+            ?check,
+            agree = agr.agree,
+            conflict = agr.conflict,
+            overlap = format_args!("{:.3}", agr.overlap_share()),
+            "relation checked"
+        );
+        (reverified, check)
+    }
+
     /// Like `refine_and_verify` for a candidate already at the right angle and within a cell
     /// or two across (the winner slid along its weak direction): a much smaller window.
     fn touch_up_and_verify(&self, c: &Se2) -> (Se2, Agreement, f64) {
@@ -716,11 +733,7 @@ pub fn check_relation(
     a_map_from_b_map: &Se2,
     options: &AlignOptions,
 ) -> Result<(RelationCheck, Agreement), AlignError> {
-    let res = a.grid.geometry().res_m_per_cell();
-    let res_b = b.grid.geometry().res_m_per_cell();
-    if (res - res_b).abs() > 1e-9 * res {
-        return Err(AlignError::ResolutionMismatch(res, res_b));
-    }
+    let res = one_resolution(a, b)?;
     if a.fine.walls.is_empty() || b.fine.walls.is_empty() {
         return Ok((RelationCheck::Apart, Agreement::default()));
     }
@@ -731,16 +744,19 @@ pub fn check_relation(
         (a, b, *a_map_from_b_map)
     };
     let refiner = Refiner::new(a, b, options);
-    let (_, agr, _) = refiner.reverify(&cells_from_map(&a.grid, &b.grid, &t, res));
-    let check = RelationCheck::of(&agr, res, options);
-    tracing::debug!(
-        ?check,
-        agree = agr.agree,
-        conflict = agr.conflict,
-        overlap = format_args!("{:.3}", agr.overlap_share()),
-        "relation checked"
-    );
+    let ((_, agr, _), check) =
+        refiner.check(&cells_from_map(&a.grid, &b.grid, &t, res), "relation");
     Ok((check, agr))
+}
+
+/// The resolution both maps are at, or why they cannot be aligned as they are.
+fn one_resolution(a: &PreparedMap, b: &PreparedMap) -> Result<f64, AlignError> {
+    let res = a.grid.geometry().res_m_per_cell();
+    let res_b = b.grid.geometry().res_m_per_cell();
+    if (res - res_b).abs() > 1e-9 * res {
+        return Err(AlignError::ResolutionMismatch(res, res_b));
+    }
+    Ok(res)
 }
 
 fn align_directed(
@@ -750,11 +766,7 @@ fn align_directed(
     rivals: Option<&[Se2]>,
     options: &AlignOptions,
 ) -> Result<PairAlignment, AlignError> {
-    let res = a.grid.geometry().res_m_per_cell();
-    let res_b = b.grid.geometry().res_m_per_cell();
-    if (res - res_b).abs() > 1e-9 * res {
-        return Err(AlignError::ResolutionMismatch(res, res_b));
-    }
+    let res = one_resolution(a, b)?;
     let refiner = Refiner::new(a, b, options);
     let nothing = |keypoints, matches, orb_inliers, contradicted| PairAlignment {
         verdict: Err(Rejection::NoCandidate),
@@ -779,15 +791,7 @@ fn align_directed(
     // in place of a search; if the maps are apart there, there is nothing to search for.
     let mut contradicted = false;
     if let Some(PairPrior::Previous(p) | PairPrior::Implied(p)) = prior {
-        let (t, agr, rank) = refiner.reverify(&to_cells(p));
-        let check = RelationCheck::of(&agr, res, options);
-        tracing::debug!(
-            ?check,
-            agree = agr.agree,
-            conflict = agr.conflict,
-            overlap = format_args!("{:.3}", agr.overlap_share()),
-            "prior re-verified"
-        );
+        let ((t, agr, rank), check) = refiner.check(&to_cells(p), "prior");
         match check {
             RelationCheck::Agrees => {
                 if let Some(rivals) = rivals {

@@ -280,12 +280,8 @@ pub fn estimate(
     let is_proven = |i: usize, j: usize, a: &PairAlignment| {
         proven.is_none_or(|links| {
             links.iter().any(|l| {
-                let h = match (l.hint.i, l.hint.j) {
-                    (x, y) if (x, y) == (i, j) => Some(l.hint.i_from_j),
-                    (x, y) if (x, y) == (j, i) => Some(l.hint.i_from_j.inverse()),
-                    _ => None,
-                };
-                h.zip(a.a_map_from_b_map)
+                hinted(std::slice::from_ref(&l.hint), i, j)
+                    .zip(a.a_map_from_b_map)
                     .is_some_and(|(h, t)| same_placement(&h, &t))
                     && a.agreement.agree >= l.min_agree
             })

@@ -532,9 +532,7 @@ impl Node {
             Body::Links(body) if peer.fresh(epoch, STREAM_LINKS, seq) => {
                 // Links are re-sent now and then; only news is worth a new estimate, and a
                 // link withdrawn (or one that expired unheard) is news whatever else came.
-                let expired = peer
-                    .links_heard_at
-                    .is_some_and(|t| now.mono.saturating_sub(t) >= LINKS_EXPIRE);
+                let expired = peer.held_links(now.mono, LINKS_EXPIRE).is_none();
                 let withdrawn = peer.links.as_ref().is_some_and(|(e, old)| {
                     !old.is_empty()
                         && (*e != epoch
@@ -1076,40 +1074,41 @@ mod tests {
         node.publisher.links_changed = true;
         assert_eq!(links_sent(&node.poll(now())), None);
         // Verified directly and proven: its link goes out.
-        let outcome = EstimateOutcome {
-            inputs: vec![(node.me().clone(), 1), (peer.clone(), 1)],
-            prepared: Vec::new(),
-            placed: Ok(node.merge.placed.clone()),
-            pairs: 1,
-            reverified_pairs: 0,
-            failed_pairs: Vec::new(),
-            aligned_pairs: Vec::new(),
-            verified: Vec::new(),
-            usable_pairs: vec![(node.me().clone(), peer.clone())],
-            settled_pairs: 0,
-            elapsed: Duration::ZERO,
+        let me = node.me().clone();
+        // An estimate of my map and the peer's that placed `placed` with these pairs.
+        let finish = |node: &mut Node, placed, usable_pairs, failed_pairs| {
+            node.merge.in_flight = true;
+            node.finish_estimate(EstimateOutcome {
+                inputs: vec![(me.clone(), 1), (peer.clone(), 1)],
+                prepared: Vec::new(),
+                placed: Ok(placed),
+                pairs: 1,
+                reverified_pairs: 0,
+                failed_pairs,
+                aligned_pairs: Vec::new(),
+                verified: Vec::new(),
+                usable_pairs,
+                settled_pairs: 0,
+                elapsed: Duration::ZERO,
+            });
         };
-        node.merge.in_flight = true;
-        node.finish_estimate(outcome);
+        let placed_now = node.merge.placed.clone();
+        finish(
+            &mut node,
+            placed_now,
+            vec![(me.clone(), peer.clone())],
+            Vec::new(),
+        );
         clock.advance(Duration::from_secs(1));
         let sent = links_sent(&node.poll(now())).unwrap();
         assert_eq!(sent.len(), 1);
         // Placed nowhere any more: the empty list goes out, as a withdrawal.
-        let outcome = EstimateOutcome {
-            inputs: vec![(node.me().clone(), 1), (peer.clone(), 1)],
-            prepared: Vec::new(),
-            placed: Ok(BTreeMap::new()),
-            pairs: 1,
-            reverified_pairs: 0,
-            failed_pairs: vec![(node.me().clone(), peer)],
-            aligned_pairs: Vec::new(),
-            verified: Vec::new(),
-            usable_pairs: Vec::new(),
-            settled_pairs: 0,
-            elapsed: Duration::ZERO,
-        };
-        node.merge.in_flight = true;
-        node.finish_estimate(outcome);
+        finish(
+            &mut node,
+            BTreeMap::new(),
+            Vec::new(),
+            vec![(me.clone(), peer.clone())],
+        );
         clock.advance(Duration::from_secs(1));
         assert_eq!(links_sent(&node.poll(now())), Some(Vec::new()));
     }

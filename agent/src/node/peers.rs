@@ -195,6 +195,14 @@ impl Peer {
         }
     }
 
+    /// Its links with the epoch of the map they start from, if heard within `expire` before
+    /// `now` (monotonic).
+    pub fn held_links(&self, now: Duration, expire: Duration) -> Option<(u64, &[Link])> {
+        let heard = self.links_heard_at?;
+        let (epoch, links) = self.links.as_ref()?;
+        (now.saturating_sub(heard) < expire).then_some((*epoch, links.as_slice()))
+    }
+
     /// Whether message `seq` of stream `stream` (pose, links, features) from `epoch` is newer
     /// than what we have; records it if so.
     pub fn fresh(&mut self, epoch: u64, stream: u8, seq: u64) -> bool {

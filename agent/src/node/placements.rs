@@ -291,13 +291,10 @@ impl Node {
         };
         let mut heard = Vec::new();
         for (robot, peer) in self.peers.peers() {
-            let Some((epoch, links)) = &peer.links else {
+            let Some((epoch, links)) = peer.held_links(now.mono, LINKS_EXPIRE) else {
                 continue;
             };
-            let fresh = peer
-                .links_heard_at
-                .is_some_and(|t| now.mono.saturating_sub(t) < LINKS_EXPIRE);
-            let Some(i) = index(robot, *epoch).filter(|_| fresh) else {
+            let Some(i) = index(robot, epoch) else {
                 continue;
             };
             for link in links {
@@ -331,10 +328,7 @@ impl Node {
     pub fn heard_peer_links(&self, now: Now) -> Vec<(RobotId, RobotId, Se2)> {
         let mut all = Vec::new();
         for (robot, peer) in self.peers.peers() {
-            let fresh = peer
-                .links_heard_at
-                .is_some_and(|t| now.mono.saturating_sub(t) < LINKS_EXPIRE);
-            if let (Some((_, links)), true) = (&peer.links, fresh) {
+            if let Some((_, links)) = peer.held_links(now.mono, LINKS_EXPIRE) {
                 for l in links {
                     let t = convert::se2_of(&l.sender_map_from_peer_map);
                     all.push((robot.clone(), l.peer.clone(), t));
