@@ -390,12 +390,15 @@ fn simulate(
     )?;
     writeln!(
         stdout,
-        "coverage {:.1}% (team {:.1}%), pairs merged {}/{}, false merges {}",
+        "coverage {:.1}% (team {:.1}%), pairs merged {}/{}, false merges {}, \
+         overlapping pairs merged {}/{}",
         100.0 * report.coverage_final,
         100.0 * report.team_coverage_final,
         report.pairs_merged.0,
         report.pairs_merged.1,
-        report.false_merges
+        report.false_merges,
+        report.pairs_overlapping.0,
+        report.pairs_overlapping.1
     )?;
     for a in &report.agents {
         let worst = a

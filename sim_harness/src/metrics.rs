@@ -7,7 +7,7 @@
 
 use crate::world::{FREE, WALL, World};
 use engine::geometry::{Se2, wrap_angle};
-use engine::grid::OccupancyGrid;
+use engine::grid::{OccupancyGrid, UNKNOWN};
 use nalgebra::{Point2, Vector2};
 
 /// A cell value at or above this is occupied in a map being scored (as the engine reads it).
@@ -128,6 +128,42 @@ pub fn accuracy(
         }
     }
     acc
+}
+
+/// What two robots' own maps both know, each in its true place: the area of `a`'s known cells
+/// whose centres fall on known cells of `b` (square metres), and that as a share of the
+/// smaller map's known area. Every `stride`-th cell of `a` each way is checked.
+pub fn known_overlap(
+    a: &OccupancyGrid,
+    world_from_a: &Se2,
+    b: &OccupancyGrid,
+    world_from_b: &Se2,
+    stride: usize,
+) -> (f64, f64) {
+    let (ga, gb) = (a.geometry(), b.geometry());
+    let (w, h) = (ga.width() as usize, ga.height() as usize);
+    let stride = stride.max(1);
+    let b_from_a = world_from_b.inverse() * world_from_a;
+    let (cells_a, cells_b) = (a.cells(), b.cells());
+    let mut both = 0usize;
+    for row in (0..h).step_by(stride) {
+        for col in (0..w).step_by(stride) {
+            if cells_a[row * w + col] == UNKNOWN {
+                continue;
+            }
+            let p = b_from_a * ga.cell_centre_m(col as i64, row as i64);
+            let known = gb
+                .cell_of(p)
+                .and_then(|(c, r)| gb.index(c, r))
+                .is_some_and(|i| cells_b[i] != UNKNOWN);
+            both += usize::from(known);
+        }
+    }
+    let cell_m2 = |g: &engine::grid::GridGeometry| g.res_m_per_cell() * g.res_m_per_cell();
+    let area = both as f64 * (stride * stride) as f64 * cell_m2(ga);
+    let smaller = (a.known_cells() as f64 * cell_m2(ga)).min(b.known_cells() as f64 * cell_m2(gb));
+    let share = if smaller > 0.0 { area / smaller } else { 0.0 };
+    (area, share.min(1.0))
 }
 
 /// Error of an estimated `a_from_b` against the truth: translation (metres, where the estimate
@@ -256,6 +292,37 @@ mod tests {
         // The same map put in the wrong place covers less (here: nothing).
         let wrong = se2(1.0, 3.0, std::f64::consts::FRAC_PI_2);
         assert_eq!(coverage(&world, &g, &wrong, 1), 0.0);
+    }
+
+    #[test]
+    fn known_overlap_is_the_area_both_maps_know_in_their_true_places() {
+        // Two 4 m x 4 m maps at 0.1 m, known everywhere.
+        let known = |origin| {
+            let geo = GridGeometry::new(40, 40, 0.1, origin).unwrap();
+            OccupancyGrid::filled(geo, 0)
+        };
+        let a = known(Se2::identity());
+        let b = known(se2(-4.0, -4.0, 0.0));
+        // b's cells are at map x, y in [-4, 0]; turned by pi about (1, 0), in the world they
+        // are at x in [1, 5], y in [0, 4]: 3 m x 4 m of a's 4 m x 4 m.
+        let world_from_b = se2(1.0, 0.0, std::f64::consts::PI);
+        let (area, share) = known_overlap(&a, &Se2::identity(), &b, &world_from_b, 1);
+        assert!((area - 12.0).abs() < 0.5, "{area}");
+        assert!((share - 0.75).abs() < 0.03, "{share}");
+        // The same from b's side.
+        let (back, _) = known_overlap(&b, &world_from_b, &a, &Se2::identity(), 1);
+        assert!((back - area).abs() < 0.5, "{back} against {area}");
+        // Placed apart, nothing; and an unknown map shares nothing.
+        let apart = se2(20.0, 0.0, 0.0);
+        assert_eq!(
+            known_overlap(&a, &Se2::identity(), &b, &apart, 1),
+            (0.0, 0.0)
+        );
+        let blank = OccupancyGrid::filled(*a.geometry(), UNKNOWN);
+        assert_eq!(
+            known_overlap(&a, &Se2::identity(), &blank, &Se2::identity(), 1),
+            (0.0, 0.0)
+        );
     }
 
     /// Coverage as the definition reads: each sampled world cell's centre into the map, one

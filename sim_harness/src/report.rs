@@ -11,6 +11,7 @@ use crate::world::World;
 use agent::mapfile::{SaveOptions, save_map};
 use engine::geometry::Se2;
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 /// Writing the outputs failed.
@@ -59,6 +60,9 @@ pub struct Report {
     pub false_merges: usize,
     /// Pairs (agent, peer) placed correctly at the end, and how many pairs there are.
     pub pairs_merged: (usize, usize),
+    /// The same for the pairs whose robots' own maps overlap, each in its true place, by at
+    /// least [`OVERLAP_M2`] and [`OVERLAP_SHARE`] of the smaller: pairs that should merge.
+    pub pairs_overlapping: (usize, usize),
     /// First sampled times at which coverage thresholds were reached, seconds.
     pub time_to_coverage_s: TimesJson,
     /// How placements were judged.
@@ -190,7 +194,17 @@ pub struct PeerJson {
     pub first_false_s: Option<f64>,
     /// The largest translation error sampled while placed, metres.
     pub worst_error_m: Option<f64>,
+    /// Area the two robots' own maps both know at the end, each in its true place, m².
+    pub overlap_m2: f64,
+    /// That as a share of the smaller map's known area.
+    pub overlap_share: f64,
 }
+
+/// Two robots' maps overlap enough to be merged when they both know at least this area...
+pub const OVERLAP_M2: f64 = 12.0;
+/// ...and this share of the smaller map (the merge engine's own floors are 12 m² and 0.08; a
+/// true placement of maps that must merge shares 0.15 or more).
+pub const OVERLAP_SHARE: f64 = 0.15;
 
 /// Summarises a run.
 pub fn report(world: &World, world_name: &str, scenario: &Scenario, outcome: &Outcome) -> Report {
@@ -199,6 +213,23 @@ pub fn report(world: &World, world_name: &str, scenario: &Scenario, outcome: &Ou
     let sim_s = outcome.sim_s.max(f64::MIN_POSITIVE);
     let tol = &outcome.tolerance;
     let mut pairs_merged = (0, 0);
+    let mut pairs_overlapping = (0, 0);
+    // What each pair of robots' own maps both know, by robot index (either order).
+    let overlaps: BTreeMap<(usize, usize), (f64, f64)> = (0..outcome.agents.len())
+        .flat_map(|i| (i + 1..outcome.agents.len()).map(move |j| (i, j)))
+        .filter_map(|(i, j)| {
+            let (a, b) = (&outcome.agents[i], &outcome.agents[j]);
+            let (la, lb) = (a.local.as_deref()?, b.local.as_deref()?);
+            let overlap = metrics::known_overlap(la, &a.world_from_map, lb, &b.world_from_map, 2);
+            Some(((i, j), overlap))
+        })
+        .collect();
+    let overlap_of = |i: usize, j: usize| {
+        overlaps
+            .get(&(i.min(j), i.max(j)))
+            .copied()
+            .unwrap_or((0.0, 0.0))
+    };
     let agents: Vec<AgentJson> = outcome
         .agents
         .iter()
@@ -216,9 +247,14 @@ pub fn report(world: &World, world_name: &str, scenario: &Scenario, outcome: &Ou
                 .filter(|(j, _)| *j != k)
                 .map(|(j, p)| {
                     let err = p.last_error;
+                    let right =
+                        err.is_some_and(|(m, d)| m <= tol.correct_m && d <= tol.correct_deg);
                     pairs_merged.1 += 1;
-                    if err.is_some_and(|(m, d)| m <= tol.correct_m && d <= tol.correct_deg) {
-                        pairs_merged.0 += 1;
+                    pairs_merged.0 += usize::from(right);
+                    let (overlap_m2, overlap_share) = overlap_of(k, j);
+                    if overlap_m2 >= OVERLAP_M2 && overlap_share >= OVERLAP_SHARE {
+                        pairs_overlapping.1 += 1;
+                        pairs_overlapping.0 += usize::from(right);
                     }
                     PeerJson {
                         id: outcome.agents[j].robot.to_string(),
@@ -233,6 +269,8 @@ pub fn report(world: &World, world_name: &str, scenario: &Scenario, outcome: &Ou
                             .iter()
                             .filter_map(|(_, e)| e.map(|e| e.0))
                             .reduce(f64::max),
+                        overlap_m2,
+                        overlap_share,
                     }
                 })
                 .collect();
@@ -286,6 +324,7 @@ pub fn report(world: &World, world_name: &str, scenario: &Scenario, outcome: &Ou
         team_coverage_final: last.map_or(0.0, |s| s.team_coverage),
         false_merges: outcome.false_merges(),
         pairs_merged,
+        pairs_overlapping,
         time_to_coverage_s: TimesJson {
             team_90: outcome.team_time_to(0.90),
             team_95: outcome.team_time_to(0.95),

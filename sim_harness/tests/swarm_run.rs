@@ -54,6 +54,15 @@ fn a_short_seeded_run_meets_the_demo_targets_and_writes_its_outputs() {
     );
     assert_all_merged_within(&report, 0.1, 1.0);
     assert_eq!(report.pairs_merged, (6, 6));
+    // Robots that explore one small world together all overlap (coverage is above 90%), and
+    // every such pair merged.
+    assert_eq!(report.pairs_overlapping, (6, 6));
+    for peer in report.agents.iter().flat_map(|a| &a.peers) {
+        assert!(
+            peer.overlap_m2 >= 12.0 && peer.overlap_share > 0.15,
+            "{peer:?}"
+        );
+    }
     assert!((report.loop_hz - 20.0).abs() < 1e-9);
     for agent in &report.agents {
         assert!(
