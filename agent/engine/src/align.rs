@@ -74,6 +74,11 @@ pub struct AlignOptions {
     /// How far the slide goes each way at most, metres; within that, as far as the two maps'
     /// walls still overlap along the weak direction (a corridor repeats its doors all along).
     pub slide_max_m: f64,
+    /// Of the slides, only those whose integer score reaches this share of the winner's are
+    /// verified...
+    pub slide_screen_share: f64,
+    /// ...and at most this many, the best first (see `Refiner::slides`).
+    pub slide_checks: usize,
     /// Every winner, weak direction or not, is slid this far beyond `perturbation_m` along
     /// its least constrained direction: a corridor with windows or pillars every metre or so
     /// fits as well one period along, and the search, whose hits are a coarse cell apart and
@@ -141,6 +146,8 @@ impl Default for AlignOptions {
             slide_step_m: 0.25,
             slide_max_m: 15.0,
             near_slide_m: 1.25,
+            slide_screen_share: 0.5,
+            slide_checks: 6,
             max_runner_up_ratio: 0.8,
             perturbation_m: 1.0,
             perturbation_rad: 0.12,
@@ -988,18 +995,8 @@ impl Refiner<'_> {
             } else {
                 (options.perturbation_m + options.near_slide_m).min(options.slide_max_m)
             };
-            let mut d = options.perturbation_m + options.slide_step_m;
-            while d <= reach + 1e-9 {
-                for signed in [d, -d] {
-                    let reach = if signed > 0.0 { ahead } else { behind };
-                    if d / res > reach {
-                        continue;
-                    }
-                    let cells = signed / res;
-                    let slid = Isometry2::translation(cells * cos, cells * sin) * best;
-                    verified.push(self.touch_up_and_verify(&slid));
-                }
-                d += options.slide_step_m;
+            for slid in self.slides(&best, Vector2::new(cos, sin), reach) {
+                verified.push(self.touch_up_and_verify(&slid));
             }
         }
         // Rivals are other real placements (enough overlap to be true), whatever their
@@ -1057,6 +1054,77 @@ impl Refiner<'_> {
             contradicted,
             searched,
         }
+    }
+
+    /// The places along the unit direction `dir` (cells of A) where the winner `best` (cells
+    /// of B into cells of A), slid there, might rival it: every step of `slide_step_m` from
+    /// one beyond `perturbation_m` to `reach_m` each way, as far as the maps' walls overlap
+    /// that way, is screened on the integer score field (the winner's walls shifted by whole
+    /// cells, the best offset within the step along and two cells across), and at most
+    /// `slide_checks` of them whose score reaches `slide_screen_share` of the winner's own go
+    /// on to be verified. Verifying every step was most of a search's work in hallways (up to
+    /// 112 touch-ups), and steps that score far below the winner never rank near it.
+    fn slides(&self, best: &Se2, dir: Vector2<f64>, reach_m: f64) -> Vec<Se2> {
+        let options = self.options;
+        let res = self.a.grid.geometry().res_m_per_cell();
+        let (ahead, behind) = self.overlap_along(best, dir);
+        let across = Vector2::new(-dir.y, dir.x);
+        let mut cells = Vec::with_capacity(self.refine_points.len());
+        cells_under(&self.refine_points, best, &mut cells);
+        let field = &self.a.fine.score;
+        // Best score with the walls shifted `along` cells along `dir`, within two across.
+        let score_at = |along: f64| -> (i64, Vector2<f64>) {
+            (-2..=2)
+                .map(|k| {
+                    let shift = along * dir + f64::from(k) * across;
+                    let (dx, dy) = (shift.x.round() as i32, shift.y.round() as i32);
+                    (
+                        score_shifted(field, &cells, dx, dy),
+                        Vector2::new(f64::from(dx), f64::from(dy)),
+                    )
+                })
+                .max_by_key(|(score, _)| *score)
+                .unwrap_or((i64::MIN, Vector2::zeros()))
+        };
+        let own = (-1..=1)
+            .map(|a| score_at(f64::from(a)).0)
+            .max()
+            .unwrap_or(0);
+        let step = options.slide_step_m / res;
+        let half = (step / 2.0).floor() as i32;
+        let mut screened: Vec<(i64, f64, Vector2<f64>)> = Vec::new();
+        let mut d = options.perturbation_m + options.slide_step_m;
+        while d <= reach_m + 1e-9 {
+            for signed in [d / res, -d / res] {
+                let room = if signed > 0.0 { ahead } else { behind };
+                if signed.abs() > room {
+                    continue;
+                }
+                let (score, shift) = (-half..=half)
+                    .map(|o| score_at(signed + f64::from(o)))
+                    .max_by_key(|(score, _)| *score)
+                    .unwrap_or((i64::MIN, Vector2::zeros()));
+                screened.push((score, signed, shift));
+            }
+            d += options.slide_step_m;
+        }
+        let floor = if own > 0 {
+            (options.slide_screen_share * own as f64).ceil() as i64
+        } else {
+            i64::MIN
+        };
+        screened.retain(|(score, ..)| *score >= floor);
+        // Best first; ties nearer first, then ahead first (deterministic).
+        screened.sort_by(|x, y| {
+            y.0.cmp(&x.0)
+                .then(x.1.abs().total_cmp(&y.1.abs()))
+                .then(y.1.total_cmp(&x.1))
+        });
+        screened
+            .iter()
+            .take(options.slide_checks)
+            .map(|(_, _, shift)| Isometry2::translation(shift.x, shift.y) * best)
+            .collect()
     }
 
     /// How far B, placed by `t` (cells of B into cells of A), can slide along the unit
