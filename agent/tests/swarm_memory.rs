@@ -496,7 +496,7 @@ fn a_new_link_is_on_probation_unpublished_and_placing_nothing_until_proven() {
             .peers()
             .peer(&robot(from))
             .and_then(|p| p.links.as_ref())
-            .map(|(_, links)| links.len())
+            .map(|(_, links)| links.links.len())
     };
     assert_eq!(links_of(&swarm, 1, 0).unwrap_or(0), 0);
     // These maps do not grow: a later estimate proves the link after its probation.
@@ -507,4 +507,13 @@ fn a_new_link_is_on_probation_unpublished_and_placing_nothing_until_proven() {
     swarm.assert_correct(1, 0);
     swarm.run_for(Duration::from_secs(1));
     assert_eq!(links_of(&swarm, 1, 0), Some(1));
+    // The link carries the rivals of the search that found it, for peers to judge it by.
+    let rivals = swarm.agents[1]
+        .node
+        .peers()
+        .peer(&robot(0))
+        .and_then(|p| p.links.as_ref())
+        .and_then(|(_, links)| links.rivals_of(0).cloned());
+    let rivals = rivals.expect("the link's rivals");
+    assert!(rivals.sender_known_cells > 0 && rivals.peer_known_cells > 0);
 }

@@ -5,7 +5,7 @@
 
 use protocol::{
     Body, Feature, FeaturesBody, GridEncoder, GridEncoderConfig, GridSnapshot, Keypoint, Link,
-    LinksBody, Meta, Pose2, PoseBody, RobotId, SnapshotBody, encode,
+    LinkRivals, LinksBody, Meta, Pose2, PoseBody, RobotId, SnapshotBody, encode,
 };
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
@@ -66,6 +66,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 inliers: 9,
                 sender_grid_revision: 1,
                 peer_grid_revision: 2,
+            }],
+            rivals: vec![LinkRivals {
+                link: 0,
+                sender_known_cells: 100,
+                peer_known_cells: 200,
+                sender_map_from_peer_map: vec![Pose2::new(1.0, 0.0, 0.0)],
             }],
         }),
         Body::Snapshot(Box::new(SnapshotBody {

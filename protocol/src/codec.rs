@@ -26,6 +26,8 @@ pub const MAX_TILES: usize = 4352;
 pub const MAX_FEATURES: usize = 16_384;
 /// Most links in one links body.
 pub const MAX_LINKS: usize = 256;
+/// Most rivals given for one link.
+pub const MAX_RIVALS: usize = 16;
 /// Largest body once decompressed: a keyframe of [`MAX_TILES`] tiles plus room for features
 /// (20 MiB). Also the bincode decode limit.
 pub const MAX_DECOMPRESSED_BYTES: usize = 20 * 1024 * 1024;

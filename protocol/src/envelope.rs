@@ -30,7 +30,7 @@ use crate::features::FeaturesBody;
 use crate::goal::GoalBody;
 use crate::grid::GridBody;
 use crate::keys::{MAX_ID_LEN, RobotId};
-use crate::links::LinksBody;
+use crate::links::{LinksBody, LinksBodyV1};
 use crate::pose::PoseBody;
 use serde::{Deserialize, Serialize};
 
@@ -39,8 +39,9 @@ pub const MAGIC: [u8; 4] = *b"SWRM";
 /// Major version: messages of another major are refused ([`DecodeError::UnsupportedVersion`]).
 pub const PROTOCOL_MAJOR: u8 = 1;
 /// Minor version: a newer minor may append fields at the end of a body, which this version
-/// ignores, or add a body kind, which this version reports as unknown. Minor 1 added goals.
-pub const PROTOCOL_MINOR: u16 = 1;
+/// ignores, or add a body kind, which this version reports as unknown. Minor 1 added goals;
+/// minor 2 appended the links' rivals.
+pub const PROTOCOL_MINOR: u16 = 2;
 /// Bytes of the header before the sender id.
 const FIXED_PREFIX: usize = 10;
 /// Bytes of the header after the sender id.
@@ -415,6 +416,10 @@ pub fn decode(bytes: &[u8]) -> Result<Message, DecodeError> {
         BodyKind::Grid => from_bytes(raw).map(|(b, n)| (Body::Grid(b), n))?,
         BodyKind::Features => from_bytes(raw).map(|(b, n)| (Body::Features(b), n))?,
         BodyKind::Pose => from_bytes(raw).map(|(b, n)| (Body::Pose(b), n))?,
+        // Before minor 2 a links body ended after the links.
+        BodyKind::Links if header.minor < 2 => {
+            from_bytes::<LinksBodyV1>(raw).map(|(b, n)| (Body::Links(LinksBody::from(b)), n))?
+        }
         BodyKind::Links => from_bytes(raw).map(|(b, n)| (Body::Links(b), n))?,
         BodyKind::Snapshot => {
             from_bytes::<SnapshotBody>(raw).map(|(b, n)| (Body::Snapshot(Box::new(b)), n))?

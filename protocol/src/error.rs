@@ -117,6 +117,12 @@ pub enum InvalidBody {
         /// Tile row.
         ty: i32,
     },
+    /// Two rival entries for one link.
+    #[error("link {link} has two rival entries")]
+    DuplicateRivals {
+        /// The link's index.
+        link: u16,
+    },
     /// A snapshot whose cell vector does not hold `width · height` cells.
     #[error("grid has {got} cells, expected {expected}")]
     CellCount {

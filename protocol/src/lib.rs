@@ -59,7 +59,7 @@ pub mod pose;
 
 pub use codec::{
     Compression, MAX_DECOMPRESSED_BYTES, MAX_FEATURES, MAX_GRID_CELLS, MAX_GRID_SIDE, MAX_LINKS,
-    MAX_MESSAGE_BYTES, MAX_TILES, TILE_CELLS, TILE_SIZE,
+    MAX_MESSAGE_BYTES, MAX_RIVALS, MAX_TILES, TILE_CELLS, TILE_SIZE,
 };
 pub use envelope::{
     Body, BodyKind, Header, MAGIC, Message, Meta, PROTOCOL_MAJOR, PROTOCOL_MINOR, SnapshotBody,
@@ -75,5 +75,5 @@ pub use grid::{
     GridUpdate, TileEncoding, TileEntry, TileIndex, UNKNOWN,
 };
 pub use keys::{KeyKind, MAX_ID_LEN, ParsedKey, RobotId, SwarmId, key, parse_key, swarm_wildcard};
-pub use links::{Link, LinksBody};
+pub use links::{Link, LinkRivals, LinksBody};
 pub use pose::{Pose2, PoseBody};

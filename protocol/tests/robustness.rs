@@ -8,8 +8,8 @@ use proptest::prelude::*;
 use protocol::codec::crc32;
 use protocol::{
     Body, DecodeError, Feature, FeaturesBody, GridEncoder, GridEncoderConfig, GridSnapshot,
-    Keypoint, Link, LinksBody, MAX_DECOMPRESSED_BYTES, Meta, PROTOCOL_MAJOR, PROTOCOL_MINOR, Pose2,
-    PoseBody, RobotId, SnapshotBody, decode, encode,
+    Keypoint, Link, LinkRivals, LinksBody, MAX_DECOMPRESSED_BYTES, Meta, PROTOCOL_MAJOR,
+    PROTOCOL_MINOR, Pose2, PoseBody, RobotId, SnapshotBody, decode, encode,
 };
 use support::{frame_raw, raw_body_of};
 
@@ -82,6 +82,15 @@ fn valid_messages() -> Vec<Vec<u8>> {
         }),
         Body::Links(LinksBody {
             links: vec![link; 3],
+            rivals: vec![LinkRivals {
+                link: 1,
+                sender_known_cells: 12_000,
+                peer_known_cells: 9_000,
+                sender_map_from_peer_map: vec![
+                    Pose2::new(1.5, 0.0, 0.1),
+                    Pose2::new(-3.0, 0.2, 0.0),
+                ],
+            }],
         }),
         Body::Snapshot(Box::new(SnapshotBody {
             grid: keyframe,
@@ -181,6 +190,43 @@ fn a_newer_minor_may_append_fields_an_older_one_may_not() {
     assert_eq!(decode(&same), Err(DecodeError::TrailingBytes { len: 3 }));
 }
 
+#[test]
+fn a_links_body_of_minor_1_decodes_without_rivals() {
+    let message = valid_messages().remove(4);
+    let Body::Links(body) = decode(&message).unwrap().body else {
+        panic!("not links")
+    };
+    assert_eq!(body.rivals.len(), 1);
+    // Minor 1 sent the links alone: the same links, framed as minor 1, decode with no rivals.
+    let raw = raw_body_of(&message);
+    let links_only = &raw[..raw.len() - rivals_bytes(&body)];
+    let old = frame(4, links_only, false, PROTOCOL_MAJOR, 1);
+    let Body::Links(decoded) = decode(&old).unwrap().body else {
+        panic!("not links")
+    };
+    assert_eq!(decoded.links, body.links);
+    assert!(decoded.rivals.is_empty());
+    // The same bytes as minor 2 lack the rivals: a truncated body.
+    let truncated = frame(4, links_only, false, PROTOCOL_MAJOR, PROTOCOL_MINOR);
+    assert!(decode(&truncated).is_err());
+    // And a minor-2 body as minor 1 has trailing bytes.
+    let trailing = frame(4, &raw, false, PROTOCOL_MAJOR, 1);
+    assert!(matches!(
+        decode(&trailing),
+        Err(DecodeError::TrailingBytes { .. })
+    ));
+}
+
+/// Bytes the rival entries of `body` take at the end of its raw encoding.
+fn rivals_bytes(body: &LinksBody) -> usize {
+    let full = raw_body_of(&encode(&meta(), &Body::Links(body.clone())).unwrap()).len();
+    let bare =
+        raw_body_of(&encode(&meta(), &Body::Links(LinksBody::of(body.links.clone()))).unwrap())
+            .len();
+    // The bare body still ends with an empty rivals list: one byte.
+    full - bare + 1
+}
+
 fn varint_u64(value: u64) -> Vec<u8> {
     let mut out = vec![253];
     out.extend_from_slice(&value.to_le_bytes());
@@ -198,7 +244,7 @@ fn hostile_length_prefixes_are_refused() {
     let head = &raw[..raw.len() - 3];
     let claims = [1u64 << 32, u64::from(u32::MAX), 1 << 62, u64::MAX];
     for claim in claims {
-        let cases: [(u8, Vec<u8>); 6] = [
+        let cases: [(u8, Vec<u8>); 7] = [
             // 2^32 tiles.
             (1, [head, &varint_u64(claim), &[0, 0]].concat()),
             // 2^32 bytes of tile data.
@@ -211,6 +257,8 @@ fn hostile_length_prefixes_are_refused() {
             (4, varint_u64(claim)),
             // One link whose peer id claims 2^32 bytes.
             (4, [&[1u8][..], &varint_u64(claim)].concat()),
+            // No links and 2^32 rival entries.
+            (4, [&[0u8][..], &varint_u64(claim)].concat()),
         ];
         for (kind, raw) in cases {
             for zstd in [false, true] {

@@ -5,8 +5,8 @@
 use proptest::prelude::*;
 use protocol::{
     ApplyError, Body, Feature, FeaturesBody, GoalBody, GridAssembler, GridBody, GridEncoder,
-    GridEncoderConfig, GridSnapshot, Keypoint, Link, LinksBody, Meta, NeedKeyframe, Pose2,
-    PoseBody, RobotId, SnapshotBody, decode, decode_header, encode,
+    GridEncoderConfig, GridSnapshot, Keypoint, Link, LinkRivals, LinksBody, Meta, NeedKeyframe,
+    Pose2, PoseBody, RobotId, SnapshotBody, decode, decode_header, encode,
 };
 
 fn robot_id() -> impl Strategy<Value = RobotId> {
@@ -97,7 +97,28 @@ fn links_body() -> impl Strategy<Value = LinksBody> {
                 peer_grid_revision: r2,
             },
         );
-    proptest::collection::vec(link, 0..10).prop_map(|links| LinksBody { links })
+    let rivals = (
+        any::<(u64, u64)>(),
+        proptest::collection::vec(pose2(), 0..=protocol::MAX_RIVALS),
+    );
+    (
+        proptest::collection::vec(link, 0..10),
+        proptest::collection::vec(rivals, 0..10),
+    )
+        .prop_map(|(links, rivals)| {
+            // One entry per link at most, for links that exist.
+            let rivals = rivals
+                .into_iter()
+                .zip(0..links.len())
+                .map(|(((s, p), poses), k)| LinkRivals {
+                    link: k as u16,
+                    sender_known_cells: s,
+                    peer_known_cells: p,
+                    sender_map_from_peer_map: poses,
+                })
+                .collect();
+            LinksBody { links, rivals }
+        })
 }
 
 /// A grid with rectangles of random values (trinary or not).

@@ -250,9 +250,12 @@ fn run(cli: Cli) -> Result<()> {
                 p.explore_s,
                 std::thread::available_parallelism().map_or(1, std::num::NonZero::get)
             )?;
+            let (searches, alignments) = outcome.agents.iter().fold((0, 0), |(s, n), a| {
+                (s + a.stats.searches, n + a.stats.alignments)
+            });
             writeln!(
                 stdout,
-                "estimates:        {:.1} s of CPU on worker threads, alongside the rest",
+                "estimates:        {:.1} s of CPU on worker threads, alongside the rest; {searches} searches in {alignments} pair alignments",
                 p.estimates_s
             )?;
             for a in &outcome.agents {

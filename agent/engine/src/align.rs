@@ -311,6 +311,9 @@ pub enum Rejection {
     Degenerate,
     /// Another, different hypothesis is nearly as good: ambiguous.
     Ambiguous,
+    /// A prior holds on its own, but nothing was there to judge it against: no search ran
+    /// ([`Rivals::NotNow`]) and no rivals were known. Not a merge until it is judged.
+    Unjudged,
 }
 
 /// The result of aligning map B to map A.
@@ -693,6 +696,20 @@ impl PairAlignment {
     }
 }
 
+/// What a prior that holds is judged against (see [`align_pair_knowing`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Rivals<'a> {
+    /// The rivals a search of this pair on nearly these maps kept
+    /// ([`PairAlignment::rivals`], `a_map_from_b_map`): re-verified in place of a search.
+    Known(&'a [Se2]),
+    /// A search's: it runs, with the prior as one more candidate.
+    Search,
+    /// None: the pair is not searched now (the caller searches it later, or others do and
+    /// send its rivals). A prior that holds is reported [`Rejection::Unjudged`], one that
+    /// does not is reported as it was checked, and nothing is searched.
+    NotNow,
+}
+
 /// Aligns B to A, optionally starting from a prior (see [`PairPrior`]), with nothing known
 /// of the pair's rivals: see [`align_pair_knowing`].
 pub fn align_pair(
@@ -701,16 +718,16 @@ pub fn align_pair(
     prior: Option<&PairPrior>,
     options: &AlignOptions,
 ) -> Result<PairAlignment, AlignError> {
-    align_pair_knowing(a, b, prior, None, options)
+    align_pair_knowing(a, b, prior, Rivals::Search, options)
 }
 
 /// Aligns B to A, optionally starting from a prior (see [`PairPrior`]).
 ///
 /// Every path gets one verdict: a placement that arrives by a prior passes the same checks
 /// as a searched one, its rivals and the slide along a weak direction included. A prior only
-/// makes it cheaper: `rivals` (`a_map_from_b_map`, as a search of this pair on nearly these
-/// maps returned them in [`PairAlignment::rivals`]) are re-verified in place of a search.
-/// Without them (`None`), a prior that still holds is checked against a search's rivals.
+/// makes it cheaper: known `rivals` are re-verified in place of a search; otherwise a prior
+/// that still holds is checked against a search's rivals, or (for [`Rivals::NotNow`]) not
+/// accepted at all.
 ///
 /// The map with fewer walls is moved over the other, whichever way round the pair was given:
 /// its smaller reach means fewer rotations to try and fewer points to score, and the verdict
@@ -719,14 +736,20 @@ pub fn align_pair_knowing(
     a: &PreparedMap,
     b: &PreparedMap,
     prior: Option<&PairPrior>,
-    rivals: Option<&[Se2]>,
+    rivals: Rivals<'_>,
     options: &AlignOptions,
 ) -> Result<PairAlignment, AlignError> {
     if b.fine.walls.len() > a.fine.walls.len() {
         let prior = prior.map(PairPrior::inverse);
-        let rivals: Option<Vec<Se2>> = rivals.map(|r| r.iter().map(Se2::inverse).collect());
-        return align_directed(b, a, prior.as_ref(), rivals.as_deref(), options)
-            .map(PairAlignment::inverse);
+        let inverted: Vec<Se2>;
+        let rivals = match rivals {
+            Rivals::Known(r) => {
+                inverted = r.iter().map(Se2::inverse).collect();
+                Rivals::Known(&inverted)
+            }
+            other => other,
+        };
+        return align_directed(b, a, prior.as_ref(), rivals, options).map(PairAlignment::inverse);
     }
     align_directed(a, b, prior, rivals, options)
 }
@@ -770,7 +793,7 @@ fn align_directed(
     a: &PreparedMap,
     b: &PreparedMap,
     prior: Option<&PairPrior>,
-    rivals: Option<&[Se2]>,
+    rivals: Rivals<'_>,
     options: &AlignOptions,
 ) -> Result<PairAlignment, AlignError> {
     let res = one_resolution(a, b)?;
@@ -799,39 +822,52 @@ fn align_directed(
     let mut contradicted = false;
     if let Some(PairPrior::Previous(p) | PairPrior::Implied(p)) = prior {
         let ((t, agr, rank), check) = refiner.check(&to_cells(p), "prior");
-        match check {
-            RelationCheck::Agrees => {
-                if let Some(rivals) = rivals {
-                    let mut verified = vec![(t, agr, rank)];
-                    verified.extend(rivals.iter().map(|r| refiner.reverify(&to_cells(r))));
-                    let counts = Counts {
-                        keypoints: (0, 0),
-                        matches: 0,
-                        orb_inliers: 0,
-                    };
-                    // The known rivals include the slides the search tried.
-                    return Ok(refiner.judge(verified, counts, false, false));
-                }
-            }
-            RelationCheck::Apart => {
-                return Ok(PairAlignment {
-                    verdict: absolute_verdict(&agr, res, options),
-                    a_map_from_b_map: Some(map_from_cells(&a.grid, &b.grid, &t, res)),
-                    agreement: agr,
-                    runner_up_ratio: 0.0,
-                    confidence: 0.0,
+        // The prior as checked, for a result without a search.
+        let checked = |verdict, contradicted| PairAlignment {
+            verdict,
+            a_map_from_b_map: Some(map_from_cells(&a.grid, &b.grid, &t, res)),
+            agreement: agr,
+            runner_up_ratio: 0.0,
+            confidence: 0.0,
+            keypoints: (0, 0),
+            matches: 0,
+            orb_inliers: 0,
+            candidates: 1,
+            rivals: Vec::new(),
+            contradicted,
+            searched: false,
+        };
+        match (check, rivals) {
+            (RelationCheck::Agrees, Rivals::Known(rivals)) => {
+                let mut verified = vec![(t, agr, rank)];
+                verified.extend(rivals.iter().map(|r| refiner.reverify(&to_cells(r))));
+                let counts = Counts {
                     keypoints: (0, 0),
                     matches: 0,
                     orb_inliers: 0,
-                    candidates: 1,
-                    rivals: Vec::new(),
-                    contradicted: false,
-                    searched: false,
-                });
+                };
+                // The known rivals include the slides the search tried.
+                return Ok(refiner.judge(verified, counts, false, false));
             }
-            RelationCheck::Contradicted => contradicted = true,
-            RelationCheck::Unclear => {}
+            (RelationCheck::Agrees, Rivals::NotNow) => {
+                return Ok(checked(Err(Rejection::Unjudged), false));
+            }
+            (RelationCheck::Apart, _) => {
+                return Ok(checked(absolute_verdict(&agr, res, options), false));
+            }
+            (RelationCheck::Contradicted, Rivals::NotNow) => {
+                return Ok(checked(absolute_verdict(&agr, res, options), true));
+            }
+            (RelationCheck::Unclear, Rivals::NotNow) => {
+                return Ok(checked(absolute_verdict(&agr, res, options), false));
+            }
+            (RelationCheck::Contradicted, _) => contradicted = true,
+            (RelationCheck::Agrees | RelationCheck::Unclear, _) => {}
         }
+    }
+    if rivals == Rivals::NotNow {
+        // Nothing to re-verify (no prior, or only a guess) and no search now.
+        return Ok(nothing((0, 0), 0, 0, false));
     }
     let mut candidates: Vec<Se2> = Vec::new();
     if let Some(PairPrior::Previous(p) | PairPrior::Guess(p) | PairPrior::Implied(p)) = prior {
@@ -989,7 +1025,6 @@ impl Refiner<'_> {
         // that search kept among them, until the maps grow enough for a new search.
         if searched && absolute_verdict(&agr, res, options).is_ok() && options.slide_step_m > 0.0 {
             let (sin, cos) = agr.weak_axis.sin_cos();
-            let (ahead, behind) = self.overlap_along(&best, Vector2::new(cos, sin));
             let reach = if anisotropic {
                 options.slide_max_m
             } else {

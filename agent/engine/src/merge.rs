@@ -7,7 +7,7 @@
 //! searched one. A map that no verified link places is not placed, whatever its prior says.
 
 use crate::align::{
-    self, AlignError, AlignOptions, PairAlignment, PairPrior, PreparedMap, RelationCheck,
+    self, AlignError, AlignOptions, PairAlignment, PairPrior, PreparedMap, RelationCheck, Rivals,
 };
 use crate::compose::{self, ComposeError, ComposeInput, ComposeOptions};
 use crate::geometry::Se2;
@@ -215,9 +215,11 @@ pub struct Priors<'a> {
     pub previous: &'a [Option<Se2>],
     /// Pairs verified elsewhere (re-verified instead of searched, like `previous`).
     pub pair_hints: &'a [PairHint],
-    /// Pairs `(i, j)`, `i < j`, whose search failed lately on nearly the same maps: they are
-    /// not searched again (a prior for them is still re-verified). The caller decides when a
-    /// map has grown enough to be worth another search.
+    /// Pairs `(i, j)`, `i < j`, not to search now: their search failed lately on nearly the
+    /// same maps (the caller decides when a map has grown enough to be worth another), or
+    /// others search them (a live caller's pairs of two peers, whose links carry the rivals).
+    /// A prior for them is still re-verified and judged against known `rivals`; with none
+    /// known it is checked but not accepted ([`align::Rivals::NotNow`]).
     pub skip_search: &'a [(usize, usize)],
     /// Pairs `(i, j)`, `i < j`, that this caller verified in an earlier round on nearly the
     /// same maps (the caller decides how near, and how long that holds): their accepted
@@ -307,29 +309,28 @@ pub fn estimate(
         let mut align_options = options.align;
         align_options.search.threads = threads;
         let known_rivals = rivals_of(rivals, i, j);
-        align::align_pair_knowing(
-            maps[i],
-            maps[j],
-            prior.as_ref(),
-            known_rivals.as_deref(),
-            &align_options,
-        )
-        .map(|alignment| {
-            let on_probation = alignment.accepted() && !is_proven(i, j, &alignment);
-            let checked = match prior {
-                Some(PairPrior::Previous(t) | PairPrior::Implied(t)) => Some(t),
-                _ => None,
-            };
-            let report = PairReport {
-                i,
-                j,
-                alignment,
-                on_probation,
-                dropped: false,
-            };
-            (report, checked)
-        })
-        .map_err(MergeError::from)
+        let judge_by = match &known_rivals {
+            Some(r) => Rivals::Known(r),
+            None if skip_search.contains(&(i, j)) => Rivals::NotNow,
+            None => Rivals::Search,
+        };
+        align::align_pair_knowing(maps[i], maps[j], prior.as_ref(), judge_by, &align_options)
+            .map(|alignment| {
+                let on_probation = alignment.accepted() && !is_proven(i, j, &alignment);
+                let checked = match prior {
+                    Some(PairPrior::Previous(t) | PairPrior::Implied(t)) => Some(t),
+                    _ => None,
+                };
+                let report = PairReport {
+                    i,
+                    j,
+                    alignment,
+                    on_probation,
+                    dropped: false,
+                };
+                (report, checked)
+            })
+            .map_err(MergeError::from)
     };
     let mut checked_at: BTreeMap<(usize, usize), Se2> = BTreeMap::new();
     let mut keep = |done: Vec<(PairReport, Option<Se2>)>| -> Vec<PairReport> {

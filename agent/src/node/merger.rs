@@ -2,7 +2,7 @@
 //! can run on any thread, and composition of the merged map from the current placements.
 
 use super::peers::MapKey;
-use engine::align::{AlignOptions, PairAlignment, PreparedMap};
+use engine::align::{AlignOptions, PairAlignment, PreparedMap, Rejection};
 use engine::features::FeatureSet;
 use engine::geometry::Se2;
 use engine::grid::OccupancyGrid;
@@ -92,7 +92,7 @@ pub struct EstimateJob {
     hints: Vec<PairHint>,
     skip: Vec<(usize, usize)>,
     settled: Vec<PairReport>,
-    rivals: Vec<PairRivals>,
+    rivals: Vec<KnownRivals>,
     proven: Vec<ProvenLink>,
     options: MergeOptions,
     pool: Option<PreparationPool>,
@@ -106,11 +106,33 @@ pub struct PairKnowledge {
     pub skip: Vec<(usize, usize)>,
     /// Pairs taken as they stand (`i < j`).
     pub settled: Vec<PairReport>,
-    /// Rivals a search of the pair found on nearly these maps.
-    pub rivals: Vec<PairRivals>,
+    /// Rivals a search of the pair found on nearly these maps (this node's or a peer's).
+    pub rivals: Vec<KnownRivals>,
     /// Pairs whose placement passed on smaller maps: accepted there again, they are links;
     /// any other accepted pair is on probation (see [`Priors::proven`]).
     pub proven: Vec<ProvenLink>,
+}
+
+/// Rivals of a pair that a search found, with the maps' known cells at that search (for how
+/// long they stand in for a new search: see [`super::placements`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct KnownRivals {
+    /// The rivals, by input index.
+    pub rivals: PairRivals,
+    /// Known cells of map `rivals.i` and map `rivals.j` at the search.
+    pub searched_known: (usize, usize),
+}
+
+/// Where the rivals an accepted pair was judged against came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RivalsFrom {
+    /// This estimate searched the pair.
+    Searched,
+    /// Given ([`PairKnowledge::rivals`]): found by a search when the maps (`a`, `b`) knew
+    /// these many cells.
+    Given((usize, usize)),
+    /// Neither.
+    Unknown,
 }
 
 /// A pair an estimate aligned and accepted (not taken as settled).
@@ -124,6 +146,8 @@ pub struct VerifiedPair {
     pub alignment: PairAlignment,
     /// New: it placed nothing (see [`Priors::proven`]).
     pub on_probation: bool,
+    /// Where the rivals it was judged against came from.
+    pub rivals_from: RivalsFrom,
 }
 
 /// Where one map was placed.
@@ -157,6 +181,8 @@ pub struct EstimateOutcome {
     /// Pairs settled by re-verifying a prior (previous round or a peer's link), without a
     /// search.
     pub reverified_pairs: usize,
+    /// Pairs searched (ORB and the coarse search), the expensive part of an estimate.
+    pub searched_pairs: usize,
     /// Pairs tried that did not align.
     pub failed_pairs: Vec<(MapKey, MapKey)>,
     /// Pairs that aligned.
@@ -290,7 +316,7 @@ impl EstimateJob {
         let slots: Vec<usize> = (0..prepared.len())
             .filter(|&k| prepared.get(k).is_some_and(Option::is_some))
             .collect();
-        let (mut pairs, mut reverified_pairs) = (0, 0);
+        let (mut pairs, mut reverified_pairs, mut searched_pairs) = (0, 0, 0);
         let (mut failed_pairs, mut aligned_pairs) = (Vec::new(), Vec::new());
         let (mut verified, mut settled_pairs) = (Vec::new(), 0);
         let mut usable_pairs = Vec::new();
@@ -333,17 +359,31 @@ impl EstimateJob {
                     })
                 })
                 .collect();
-            let rivals: Vec<PairRivals> = self
+            let (rivals, rivals_known): (Vec<PairRivals>, Vec<(usize, usize)>) = self
                 .rivals
                 .iter()
-                .filter_map(|r| {
-                    Some(PairRivals {
+                .filter_map(|k| {
+                    let r = &k.rivals;
+                    let rivals = PairRivals {
                         i: index_of(r.i)?,
                         j: index_of(r.j)?,
                         i_from_j: r.i_from_j.clone(),
-                    })
+                    };
+                    Some((rivals, k.searched_known))
                 })
-                .collect();
+                .unzip();
+            // Known cells of maps (i, j) at the search whose rivals were given for the pair.
+            let given = |i: usize, j: usize| {
+                rivals.iter().zip(&rivals_known).find_map(|(r, &(ki, kj))| {
+                    if (r.i, r.j) == (i, j) {
+                        Some((ki, kj))
+                    } else if (r.j, r.i) == (i, j) {
+                        Some((kj, ki))
+                    } else {
+                        None
+                    }
+                })
+            };
             let skip: Vec<(usize, usize)> = self
                 .skip
                 .iter()
@@ -388,28 +428,37 @@ impl EstimateJob {
                                 if settled.iter().any(|s| (s.i, s.j) == (p.i, p.j)) {
                                     settled_pairs += 1;
                                 } else {
+                                    let rivals_from = if p.alignment.searched {
+                                        RivalsFrom::Searched
+                                    } else {
+                                        given(p.i, p.j)
+                                            .map_or(RivalsFrom::Unknown, RivalsFrom::Given)
+                                    };
                                     verified.push(VerifiedPair {
                                         a: a.clone(),
                                         b: b.clone(),
                                         alignment: p.alignment.clone(),
                                         on_probation: p.on_probation,
+                                        rivals_from,
                                     });
                                 }
                                 aligned_pairs.push((a, b));
-                            } else {
+                            } else if p.alignment.verdict != Err(Rejection::Unjudged) {
+                                // Unjudged is no failure: nothing was searched.
                                 failed_pairs.push((a, b));
                             }
                         }
                     }
-                    reverified_pairs = estimate
-                        .pairs
-                        .iter()
-                        .filter(|p| {
-                            let a = &p.alignment;
-                            let settled = settled.iter().any(|s| (s.i, s.j) == (p.i, p.j));
-                            !settled && !a.searched && a.a_map_from_b_map.is_some()
-                        })
+                    let unsettled = || {
+                        estimate
+                            .pairs
+                            .iter()
+                            .filter(|p| !settled.iter().any(|s| (s.i, s.j) == (p.i, p.j)))
+                    };
+                    reverified_pairs = unsettled()
+                        .filter(|p| !p.alignment.searched && p.alignment.a_map_from_b_map.is_some())
                         .count();
+                    searched_pairs = unsettled().filter(|p| p.alignment.searched).count();
                     placements(&estimate, &slots, &keys)
                 })
                 .map_err(|e: MergeError| e.to_string())
@@ -424,6 +473,7 @@ impl EstimateJob {
             placed,
             pairs,
             reverified_pairs,
+            searched_pairs,
             failed_pairs,
             aligned_pairs,
             verified,

@@ -30,8 +30,8 @@ use peers::{GridOutcome, MapKey, PeerGoal, PeerPose, PeerTable};
 pub use placements::HeardLink;
 use placements::Placements;
 use protocol::{
-    Body, GoalBody, GridEncoder, GridEncoderConfig, KeyKind, Link, LinksBody, Meta, PoseBody,
-    RobotId, SnapshotBody, SwarmId, key, parse_key, swarm_wildcard,
+    Body, GoalBody, GridEncoder, GridEncoderConfig, KeyKind, Link, Meta, PoseBody, RobotId,
+    SnapshotBody, SwarmId, key, parse_key, swarm_wildcard,
 };
 use schedule::Rung;
 use std::collections::BTreeMap;
@@ -143,6 +143,10 @@ pub struct NodeStats {
     /// Pairs of the last estimate taken as settled: verified lately on nearly the same maps,
     /// neither searched nor re-verified.
     pub last_settled_pairs: usize,
+    /// Pairs searched, over all estimates...
+    pub searches: u64,
+    /// ...of the pairs aligned (searched or re-verified; settled pairs are not aligned).
+    pub alignments: u64,
     /// Compositions of the merged map.
     pub compositions: u64,
     /// Duration of the last composition.
@@ -193,8 +197,6 @@ struct Publisher {
     goal_sent_at: Option<Duration>,
     goal_changed: bool,
     links_sent_at: Option<Duration>,
-    /// Whether links were ever sent: from then on an empty list goes out too (a withdrawal).
-    links_ever: bool,
     features_sent: Option<u64>,
     links_changed: bool,
     asked_everyone: bool,
@@ -294,7 +296,6 @@ impl Node {
                 goal_sent_at: None,
                 goal_changed: false,
                 links_sent_at: None,
-                links_ever: false,
                 features_sent: None,
                 links_changed: false,
                 asked_everyone: false,
@@ -534,10 +535,10 @@ impl Node {
                 // link withdrawn (or one that expired unheard) is news whatever else came.
                 let expired = peer.held_links(now.mono, LINKS_EXPIRE).is_none();
                 let withdrawn = peer.links.as_ref().is_some_and(|(e, old)| {
-                    !old.is_empty()
+                    !old.links.is_empty()
                         && (*e != epoch
                             || expired
-                            || old.iter().any(|o| {
+                            || old.links.iter().any(|o| {
                                 !body.links.iter().any(|l| {
                                     l.peer == o.peer && l.peer_map_epoch == o.peer_map_epoch
                                 })
@@ -547,8 +548,8 @@ impl Node {
                     || peer
                         .links
                         .as_ref()
-                        .is_none_or(|(e, old)| *e != epoch || !same_links(old, &body.links));
-                peer.links = Some((epoch, body.links));
+                        .is_none_or(|(e, old)| *e != epoch || !same_links(&old.links, &body.links));
+                peer.links = Some((epoch, body));
                 peer.links_heard_at = Some(now.mono);
                 if news {
                     self.merge.hints_version += 1;
@@ -665,22 +666,18 @@ impl Node {
                 self.put(KeyKind::Goal, &body, now, &mut out);
             }
         }
-        // Links: when they change, and now and then for late joiners; once some were sent,
-        // an empty list goes out too, as a withdrawal.
+        // Links: when they change, and now and then for late joiners, from the first estimate
+        // on. An empty list goes out too: it withdraws what was linked before, and it tells
+        // peers that this agent merges, so they leave its pairs to it (and wait for its links
+        // with their rivals) instead of searching them too.
         let links = self.links();
-        if (!links.is_empty() || self.publisher.links_ever)
+        if self.stats.estimates > 0
             && (self.publisher.links_changed
                 || due(self.publisher.links_sent_at, timing.links_interval))
         {
-            self.publisher.links_ever = true;
             self.publisher.links_changed = false;
             self.publisher.links_sent_at = Some(now.mono);
-            self.put(
-                KeyKind::Links,
-                &Body::Links(LinksBody { links }),
-                now,
-                &mut out,
-            );
+            self.put(KeyKind::Links, &Body::Links(links), now, &mut out);
         }
         // Snapshots of peers whose streams we cannot follow.
         let mut asked: Vec<RobotId> = std::mem::take(&mut self.want_snapshot);
@@ -987,7 +984,8 @@ mod tests {
             seq,
             stamp_nanos: 0,
         };
-        let payload = protocol::encode(&meta, &Body::Links(LinksBody { links })).unwrap();
+        let payload =
+            protocol::encode(&meta, &Body::Links(protocol::LinksBody::of(links))).unwrap();
         MeshEvent::Sample {
             key: key(&SwarmId::new("test").unwrap(), &robot, KeyKind::Links),
             payload,
@@ -1069,7 +1067,7 @@ mod tests {
             agreeing_cells: 100,
             revision: 1,
         };
-        // Placed (through a chain, say) but not verified directly: nothing goes out.
+        // Before any estimate, nothing goes out.
         node.merge.placed.insert(peer.clone(), placed);
         node.publisher.links_changed = true;
         assert_eq!(links_sent(&node.poll(now())), None);
@@ -1084,6 +1082,7 @@ mod tests {
                 placed: Ok(placed),
                 pairs: 1,
                 reverified_pairs: 0,
+                searched_pairs: 0,
                 failed_pairs,
                 aligned_pairs: Vec::new(),
                 verified: Vec::new(),
@@ -1093,6 +1092,12 @@ mod tests {
             });
         };
         let placed_now = node.merge.placed.clone();
+        // Placed (through a chain, say) but not verified directly: an empty list goes out
+        // (this agent merges).
+        finish(&mut node, placed_now.clone(), Vec::new(), Vec::new());
+        clock.advance(Duration::from_secs(1));
+        node.publisher.links_changed = true;
+        assert_eq!(links_sent(&node.poll(now())), Some(Vec::new()));
         finish(
             &mut node,
             placed_now,

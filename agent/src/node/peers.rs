@@ -10,7 +10,7 @@ use engine::features::FeatureSet;
 use engine::geometry::Se2;
 use engine::grid::OccupancyGrid;
 use nalgebra::Point2;
-use protocol::{ApplyError, FeaturesBody, GridAssembler, GridBody, Link, RobotId};
+use protocol::{ApplyError, FeaturesBody, GridAssembler, GridBody, LinksBody, RobotId};
 use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::time::Duration;
@@ -169,9 +169,9 @@ pub struct Peer {
     pub pose: Option<PeerPose>,
     /// Its last exploration goal.
     pub goal: Option<PeerGoal>,
-    /// Its last published links, with the epoch of the map they start from. An empty list
-    /// is news too: the peer withdrew what it linked before.
-    pub links: Option<(u64, Vec<Link>)>,
+    /// Its last published links (and their rivals), with the epoch of the map they start
+    /// from. An empty list is news too: the peer withdrew what it linked before.
+    pub links: Option<(u64, LinksBody)>,
     /// When those links were last heard (links are re-sent now and then; unheard, they
     /// expire).
     pub links_heard_at: Option<Duration>,
@@ -197,10 +197,10 @@ impl Peer {
 
     /// Its links with the epoch of the map they start from, if heard within `expire` before
     /// `now` (monotonic).
-    pub fn held_links(&self, now: Duration, expire: Duration) -> Option<(u64, &[Link])> {
+    pub fn held_links(&self, now: Duration, expire: Duration) -> Option<(u64, &LinksBody)> {
         let heard = self.links_heard_at?;
         let (epoch, links) = self.links.as_ref()?;
-        (now.saturating_sub(heard) < expire).then_some((*epoch, links.as_slice()))
+        (now.saturating_sub(heard) < expire).then_some((*epoch, links))
     }
 
     /// Whether message `seq` of stream `stream` (pose, links, features) from `epoch` is newer

@@ -7,7 +7,7 @@
 //! on it goes. A peer's link, a chain of links or a settled pair saves work; none of them
 //! weakens a check.
 
-use super::merger::{self, EstimateOutcome, MergeInput};
+use super::merger::{self, EstimateOutcome, KnownRivals, MergeInput, RivalsFrom};
 use super::peers::MapKey;
 use super::{LINKS_EXPIRE, Node, Now, same_links, same_pose};
 use crate::convert;
@@ -15,7 +15,7 @@ use engine::align::PairAlignment;
 use engine::geometry::Se2;
 use engine::grid::OccupancyGrid;
 use engine::merge::{PairHint, PairReport, PairRivals, ProvenLink, same_placement};
-use protocol::{Link, RobotId};
+use protocol::{Link, LinkRivals, LinksBody, RobotId};
 use std::collections::{BTreeMap, BTreeSet};
 use std::sync::Arc;
 use std::time::Duration;
@@ -44,12 +44,15 @@ struct PairRecord {
 }
 
 /// A link a peer published, between two inputs, with the revisions it was verified on.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct HeardLink {
     /// The relation.
     pub hint: PairHint,
     /// Revisions of map `hint.i` and map `hint.j` the sender verified it on.
     pub revisions: (u64, u64),
+    /// The rivals the sender's last search of the pair found (`hint.i_from_j`), with the
+    /// known cells of map `hint.i` and map `hint.j` at that search, if the sender gave them.
+    pub rivals: Option<(Vec<Se2>, (usize, usize))>,
 }
 
 /// A new link is proven by an acceptance at its placement this long after the first: it held
@@ -65,12 +68,33 @@ const PROOF_AGREE_GROWTH: f64 = 1.25;
 
 /// A verified pair stays settled until one of its maps has this factor of known cells...
 const SETTLED_GROWTH: f64 = 1.1;
-/// ...or for this long.
+/// ...or, for two peers' maps that their owners still link where this node put them, until
+/// one has this factor...
+const OWNERS_SETTLED_GROWTH: f64 = 1.25;
+/// ...and for this long at most.
 pub(super) const SETTLED_FOR: Duration = Duration::from_secs(20);
 /// Rivals a search found are checked again in place of a search until either map knows this
-/// factor of the cells it knew then: a map grown by half may hold a look-alike the search
-/// never saw.
-const RIVALS_GROWTH: f64 = 1.5;
+/// factor of the cells it knew then: a map grown that much may hold a look-alike the search
+/// never saw. Searches are most of an estimate's cost, and each doubling is one more.
+const RIVALS_GROWTH: f64 = 2.0;
+/// The second owner of a pair (see [`Refresh::OtherOwnerFirst`]) waits this factor more.
+const SECOND_OWNER_WAITS: f64 = 1.5;
+
+/// Who searches a pair again once the rivals its last search found are too old: a swarm's
+/// agents would otherwise all search each pair at once, as soon as its maps grew enough.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Refresh {
+    /// This node, once either map knows [`RIVALS_GROWTH`] times the cells of that search.
+    Here,
+    /// The pair's other owner first (of this node's map and a peer's, the one with the
+    /// smaller robot id searches): this node takes the rivals its link gives and searches
+    /// itself only at [`RIVALS_GROWTH`] times [`SECOND_OWNER_WAITS`] (the other is slow,
+    /// gone, or sends none).
+    OtherOwnerFirst,
+    /// Its owners (two peers' maps that they search themselves): their last search's rivals
+    /// stand however old, as their links bring new ones.
+    Owners,
+}
 
 /// The pairs this node verified; see the [module docs](self).
 #[derive(Debug, Default)]
@@ -140,57 +164,150 @@ impl Placements {
             .collect()
     }
 
-    /// Rivals of pairs searched on nearly these maps (see [`RIVALS_GROWTH`]).
-    pub(super) fn rivals(&self, inputs: &[MergeInput]) -> Vec<PairRivals> {
-        let small = |now: usize, then: usize| (now as f64) < then as f64 * RIVALS_GROWTH;
+    /// Every pair's last accepted placement, as a hint: a pair whose maps are not both placed
+    /// (a new link on probation places nothing) is then re-verified and judged against its
+    /// known rivals, like a placed pair, instead of searched again at every estimate.
+    pub(super) fn hints(&self, inputs: &[MergeInput]) -> Vec<PairHint> {
         self.pairs(inputs)
             .filter_map(|(i, j, r)| {
-                let (ka, kb) = r.rivals_known?;
-                (small(inputs[i].known_cells, ka) && small(inputs[j].known_cells, kb)).then(|| {
-                    PairRivals {
-                        i,
-                        j,
-                        i_from_j: r.alignment.rivals.clone(),
-                    }
+                Some(PairHint {
+                    i,
+                    j,
+                    i_from_j: r.alignment.a_map_from_b_map?,
                 })
             })
             .collect()
     }
 
+    /// Rivals of pairs searched on nearly these maps, by this node or by a peer whose link
+    /// gave them; of two, the later search's (the one on more cells). How near is the pair's
+    /// [`Refresh`]: a pair without rivals this near is searched again.
+    pub(super) fn rivals(
+        &self,
+        inputs: &[MergeInput],
+        heard: &[HeardLink],
+        refresh: impl Fn(usize, usize) -> Refresh,
+    ) -> Vec<KnownRivals> {
+        let fresh = |i: usize, j: usize, (ki, kj): (usize, usize)| {
+            let growth = match refresh(i, j) {
+                Refresh::Here => RIVALS_GROWTH,
+                Refresh::OtherOwnerFirst => RIVALS_GROWTH * SECOND_OWNER_WAITS,
+                Refresh::Owners => return true,
+            };
+            let small = |now: usize, then: usize| (now as f64) < then as f64 * growth;
+            small(inputs[i].known_cells, ki) && small(inputs[j].known_cells, kj)
+        };
+        let mut best: BTreeMap<(usize, usize), KnownRivals> = BTreeMap::new();
+        let mut offer = |k: KnownRivals| {
+            let (i, j) = (k.rivals.i, k.rivals.j);
+            if !fresh(i, j, k.searched_known) {
+                return;
+            }
+            let cells = |k: &KnownRivals| k.searched_known.0 + k.searched_known.1;
+            if best.get(&(i, j)).is_none_or(|b| cells(&k) > cells(b)) {
+                best.insert((i, j), k);
+            }
+        };
+        for (i, j, r) in self.pairs(inputs) {
+            if let Some(known) = r.rivals_known {
+                offer(KnownRivals {
+                    rivals: PairRivals {
+                        i,
+                        j,
+                        i_from_j: r.alignment.rivals.clone(),
+                    },
+                    searched_known: known,
+                });
+            }
+        }
+        for l in heard {
+            let Some((rivals, (ki, kj))) = &l.rivals else {
+                continue;
+            };
+            // The sender's own placement is a rival of any other this node may hold.
+            let all = std::iter::once(l.hint.i_from_j).chain(rivals.iter().copied());
+            let (i, j) = (l.hint.i, l.hint.j);
+            offer(if i < j {
+                KnownRivals {
+                    rivals: PairRivals {
+                        i,
+                        j,
+                        i_from_j: all.collect(),
+                    },
+                    searched_known: (*ki, *kj),
+                }
+            } else {
+                KnownRivals {
+                    rivals: PairRivals {
+                        i: j,
+                        j: i,
+                        i_from_j: all.map(|t| t.inverse()).collect(),
+                    },
+                    searched_known: (*kj, *ki),
+                }
+            });
+        }
+        best.into_values().collect()
+    }
+
+    /// The rivals this node holds for its pair of maps `(a, b)` (`a_map_from_b_map`), with the
+    /// known cells of both maps at the search that found them: what its link for the pair
+    /// carries.
+    pub(super) fn rivals_of(&self, a: &MapKey, b: &MapKey) -> Option<(Vec<Se2>, (usize, usize))> {
+        let r = self.get(a, b)?;
+        Some((r.alignment.rivals, r.rivals_known?))
+    }
+
     /// Proven pairs verified lately on nearly the same maps, to take as they stand: neither
     /// map grew by [`SETTLED_GROWTH`] since, or (for two peers' maps) a peer's link confirms
-    /// the placement on revisions at least as new as the inputs'; and for at most
-    /// [`SETTLED_FOR`].
+    /// the placement on revisions at least as new as the inputs', or their owners' links still
+    /// put the maps there and neither grew by [`OWNERS_SETTLED_GROWTH`]; never while an owner
+    /// links them elsewhere; and for at most [`SETTLED_FOR`].
     pub(super) fn settled(
         &self,
         inputs: &[MergeInput],
         heard: &[HeardLink],
         now: Duration,
     ) -> Vec<PairReport> {
-        let small = |now: usize, then: usize| (now as f64) < then as f64 * SETTLED_GROWTH;
+        let grew_by = |factor: f64, i: usize, j: usize, r: &PairRecord| {
+            let small = |now: usize, then: usize| (now as f64) < then as f64 * factor;
+            !(small(inputs[i].known_cells, r.known.0) && small(inputs[j].known_cells, r.known.1))
+        };
         self.pairs(inputs)
             .filter(|(i, j, r)| {
                 let (a, b) = (&inputs[*i], &inputs[*j]);
-                let grew = !(small(a.known_cells, r.known.0) && small(b.known_cells, r.known.1));
-                // Two peers' maps: their owners re-verify the pair as the maps grow, and
-                // while they find it where this node did, on maps at least as new as these,
-                // so would this node.
-                let confirmed = *i > 0
-                    && r.alignment.a_map_from_b_map.is_some_and(|t| {
-                        heard.iter().any(|l| {
-                            let (hi, hj, h, (ri, rj)) = if (l.hint.i, l.hint.j) == (*i, *j) {
-                                (l.hint.i, l.hint.j, l.hint.i_from_j, l.revisions)
-                            } else {
+                // Two peers' maps: their owners re-verify the pair as the maps grow; what
+                // their links say of it, as (same place as here, on revisions as new as these).
+                let owners: Vec<(bool, bool)> = match r.alignment.a_map_from_b_map {
+                    Some(t) if *i > 0 => heard
+                        .iter()
+                        .filter_map(|l| {
+                            let (h, (ri, rj)) = if (l.hint.i, l.hint.j) == (*i, *j) {
+                                (l.hint.i_from_j, l.revisions)
+                            } else if (l.hint.j, l.hint.i) == (*i, *j) {
                                 let (ri, rj) = l.revisions;
-                                (l.hint.j, l.hint.i, l.hint.i_from_j.inverse(), (rj, ri))
+                                (l.hint.i_from_j.inverse(), (rj, ri))
+                            } else {
+                                return None;
                             };
-                            (hi, hj) == (*i, *j)
-                                && ri >= a.revision
-                                && rj >= b.revision
-                                && super::same_link(&t, &h)
+                            Some((
+                                super::same_link(&t, &h),
+                                ri >= a.revision && rj >= b.revision,
+                            ))
                         })
-                    });
-                r.proven && (!grew || confirmed) && now.saturating_sub(r.at) < SETTLED_FOR
+                        .collect(),
+                    _ => Vec::new(),
+                };
+                // An owner that puts the maps elsewhere than this node did is news.
+                let moved = owners.iter().any(|(same, _)| !same);
+                // While they find it where this node did on maps at least as new as these, so
+                // would this node...
+                let confirmed = owners.iter().any(|&(same, newer)| same && newer);
+                // ...and while they still link it there, on maps a little older, this node
+                // leaves the re-verification to them until the maps grew by a quarter.
+                let held = !owners.is_empty() && !grew_by(OWNERS_SETTLED_GROWTH, *i, *j, r);
+                let settled = !grew_by(SETTLED_GROWTH, *i, *j, r) || confirmed || held;
+                r.proven && !moved && settled && now.saturating_sub(r.at) < SETTLED_FOR
             })
             .map(|(i, j, r)| PairReport {
                 i,
@@ -243,12 +360,13 @@ impl Placements {
                 .map_or((now_known, started, v.alignment.agreement.agree), |r| {
                     (r.first_known, r.first_at, r.first_agree)
                 });
-            let rivals_known = if v.alignment.searched {
-                Some(now_known)
-            } else {
-                old.as_ref()
+            let rivals_known = match v.rivals_from {
+                RivalsFrom::Searched => Some(now_known),
+                RivalsFrom::Given(known) => Some(known),
+                RivalsFrom::Unknown => old
+                    .as_ref()
                     .filter(|r| same(r))
-                    .and_then(|r| r.rivals_known)
+                    .and_then(|r| r.rivals_known),
             };
             self.records.remove(&(v.b.clone(), v.a.clone()));
             self.records.insert(
@@ -291,15 +409,21 @@ impl Node {
         };
         let mut heard = Vec::new();
         for (robot, peer) in self.peers.peers() {
-            let Some((epoch, links)) = peer.held_links(now.mono, LINKS_EXPIRE) else {
+            let Some((epoch, body)) = peer.held_links(now.mono, LINKS_EXPIRE) else {
                 continue;
             };
             let Some(i) = index(robot, epoch) else {
                 continue;
             };
-            for link in links {
+            for (k, link) in body.links.iter().enumerate() {
                 if let Some(j) = index(&link.peer, link.peer_map_epoch) {
                     if i != j {
+                        let cells = |n: u64| usize::try_from(n).unwrap_or(usize::MAX);
+                        let rivals = body.rivals_of(k).map(|r| {
+                            let poses = r.sender_map_from_peer_map.iter().map(convert::se2_of);
+                            let known = (cells(r.sender_known_cells), cells(r.peer_known_cells));
+                            (poses.collect(), known)
+                        });
                         heard.push(HeardLink {
                             hint: PairHint {
                                 i,
@@ -307,6 +431,7 @@ impl Node {
                                 i_from_j: convert::se2_of(&link.sender_map_from_peer_map),
                             },
                             revisions: (link.sender_grid_revision, link.peer_grid_revision),
+                            rivals,
                         });
                     }
                 }
@@ -328,8 +453,8 @@ impl Node {
     pub fn heard_peer_links(&self, now: Now) -> Vec<(RobotId, RobotId, Se2)> {
         let mut all = Vec::new();
         for (robot, peer) in self.peers.peers() {
-            if let Some((_, links)) = peer.held_links(now.mono, LINKS_EXPIRE) {
-                for l in links {
+            if let Some((_, body)) = peer.held_links(now.mono, LINKS_EXPIRE) {
+                for l in &body.links {
                     let t = convert::se2_of(&l.sender_map_from_peer_map);
                     all.push((robot.clone(), l.peer.clone(), t));
                 }
@@ -342,14 +467,20 @@ impl Node {
     /// node verified directly and that are proven (a map placed through a chain, or by a
     /// link on probation, is not linked: a peer re-verifies what it is told, and should be
     /// told only what was checked).
-    pub(super) fn links(&self) -> Vec<Link> {
+    /// Each link carries the rivals this node's last search of the pair found (or was given),
+    /// so that a peer judges it against them instead of searching the pair itself.
+    pub(super) fn links(&self) -> LinksBody {
         let direct = self.merge.placements.direct();
-        self.merge
+        let mut body = LinksBody::default();
+        let linked = self
+            .merge
             .placed
             .iter()
             .filter(|(k, _)| **k != self.me && direct.contains(*k))
-            .take(protocol::MAX_LINKS)
-            .map(|(k, p)| Link {
+            .take(protocol::MAX_LINKS);
+        for (k, p) in linked {
+            let index = u16::try_from(body.links.len()).unwrap_or(u16::MAX);
+            body.links.push(Link {
                 peer: k.robot.clone(),
                 sender_map_epoch: self.config.epoch,
                 peer_map_epoch: k.epoch,
@@ -359,8 +490,21 @@ impl Node {
                 inliers: u32::try_from(p.agreeing_cells).unwrap_or(u32::MAX),
                 sender_grid_revision: self.merge.placed.get(&self.me).map_or(0, |me| me.revision),
                 peer_grid_revision: p.revision,
-            })
-            .collect()
+            });
+            if let Some((rivals, (mine, theirs))) = self.merge.placements.rivals_of(&self.me, k) {
+                body.rivals.push(LinkRivals {
+                    link: index,
+                    sender_known_cells: mine as u64,
+                    peer_known_cells: theirs as u64,
+                    sender_map_from_peer_map: rivals
+                        .iter()
+                        .take(protocol::MAX_RIVALS)
+                        .map(convert::pose2_of)
+                        .collect(),
+                });
+            }
+        }
+        body
     }
 
     /// Takes an estimate's outcome.
@@ -389,6 +533,8 @@ impl Node {
         self.stats.estimates += 1;
         self.stats.last_estimate = outcome.elapsed;
         self.stats.last_pairs = (outcome.pairs, outcome.reverified_pairs);
+        self.stats.searches += outcome.searched_pairs as u64;
+        self.stats.alignments += outcome.pairs.saturating_sub(outcome.settled_pairs) as u64;
         self.stats.last_settled_pairs = outcome.settled_pairs;
         for (k, p) in outcome.prepared {
             if k == self.me && self.local.revision == p.revision {
@@ -415,7 +561,7 @@ impl Node {
                             .get(k)
                             .is_none_or(|old| !same_pose(&old.my_from_map, &p.my_from_map))
                     });
-                if !changed && !same_links(&links_before, &self.links()) {
+                if !changed && !same_links(&links_before.links, &self.links().links) {
                     self.publisher.links_changed = true;
                 }
                 if changed {
@@ -530,6 +676,7 @@ mod tests {
             placed: Ok(BTreeMap::new()),
             pairs: verified.len(),
             reverified_pairs: 0,
+            searched_pairs: 0,
             failed_pairs: Vec::new(),
             aligned_pairs: Vec::new(),
             verified,
@@ -550,6 +697,7 @@ mod tests {
             b: key("b"),
             alignment: accepted(t, true),
             on_probation: true,
+            rivals_from: RivalsFrom::Searched,
         };
         p.update(
             &key("a"),
@@ -566,8 +714,13 @@ mod tests {
         // On maps that stopped growing, after a while.
         assert_eq!(p.proven(&inputs, PROBATION_FOR).len(), 1);
         assert!(p.probation_due(PROBATION_FOR));
-        // The same search's rivals are checked again on maps grown by less than half...
-        assert_eq!(p.rivals(&[input("a", 100, 1), input("b", 120, 2)]).len(), 1);
+        // The same search's rivals are checked again on maps grown less than twofold...
+        let here = |_, _| Refresh::Here;
+        assert_eq!(
+            p.rivals(&[input("a", 100, 1), input("b", 199, 2)], &[], here)
+                .len(),
+            1
+        );
         // ...and that growth proves nothing.
         assert!(
             p.proven(&[input("a", 100, 1), input("b", 120, 2)], soon)
@@ -580,10 +733,13 @@ mod tests {
         assert!(same_placement(&proven[0].hint.i_from_j, &t));
         // With more agreeing walls than at first: a coincidental fit's do not grow.
         assert_eq!(proven[0].min_agree, 125);
-        // ...but its rivals are no longer enough: a new search then.
-        assert!(p.rivals(&grown).is_empty());
+        // ...and once one has doubled, its rivals are no longer enough: a new search then.
         assert!(
-            p.rivals(&[input("a", 100, 1), input("b", 151, 3)])
+            p.rivals(&[input("a", 100, 1), input("b", 200, 3)], &[], here)
+                .is_empty()
+        );
+        assert!(
+            p.rivals(&[input("a", 201, 1), input("b", 100, 3)], &[], here)
                 .is_empty()
         );
         // Accepted elsewhere (a flip), the pair is on probation again from there.
@@ -608,6 +764,7 @@ mod tests {
             b: key("b"),
             alignment: accepted(t, true),
             on_probation: false,
+            rivals_from: RivalsFrom::Searched,
         };
         p.update(
             &key("me"),
@@ -625,6 +782,7 @@ mod tests {
                 i_from_j: t,
             },
             revisions,
+            rivals: None,
         };
         let soon = Duration::from_secs(2);
         assert!(p.settled(&grown, &[], soon).is_empty());
@@ -632,5 +790,100 @@ mod tests {
         assert_eq!(p.settled(&grown, &[link((4, 9))], soon).len(), 1);
         // And never past SETTLED_FOR.
         assert!(p.settled(&grown, &[link((4, 9))], SETTLED_FOR).is_empty());
+        // Grown by less than a quarter: an owner's link on older revisions that still puts
+        // the maps there leaves the pair settled (its owners re-verify it)...
+        let a_little = [input("me", 100, 1), input("a", 100, 4), input("b", 120, 8)];
+        assert!(p.settled(&a_little, &[], soon).is_empty());
+        assert_eq!(p.settled(&a_little, &[link((4, 7))], soon).len(), 1);
+        // ...and an owner that links them elsewhere unsettles it, grown or not.
+        let elsewhere = HeardLink {
+            hint: PairHint {
+                i: 2,
+                j: 1,
+                i_from_j: (se2(2.0, 0.0, 0.0) * t).inverse(),
+            },
+            revisions: (7, 4),
+            rivals: None,
+        };
+        assert!(
+            p.settled(&inputs, std::slice::from_ref(&elsewhere), soon)
+                .is_empty()
+        );
+        assert!(
+            p.settled(&a_little, &[link((4, 7)), elsewhere], soon)
+                .is_empty()
+        );
+    }
+
+    #[test]
+    fn a_links_rivals_stand_in_for_a_search_while_fresh_and_are_passed_on() {
+        let mut p = Placements::default();
+        let t = se2(1.0, 2.0, 0.3);
+        let rival = se2(3.0, 0.0, 0.0) * t;
+        let inputs = [input("me", 100, 1), input("a", 100, 4), input("b", 200, 7)];
+        // A's link to b, with the rivals of a search on 90 and 180 cells, heard the other way
+        // round (b before a in the inputs would invert it: here a is input 1, b input 2).
+        let heard = |known| HeardLink {
+            hint: PairHint {
+                i: 2,
+                j: 1,
+                i_from_j: t.inverse(),
+            },
+            revisions: (7, 4),
+            rivals: Some((vec![rival.inverse()], known)),
+        };
+        let given = p.rivals(&inputs, &[heard((180, 90))], |_, _| Refresh::Here);
+        assert_eq!(given.len(), 1);
+        let g = &given[0];
+        assert_eq!(
+            (g.rivals.i, g.rivals.j, g.searched_known),
+            (1, 2, (90, 180))
+        );
+        // The link's own placement is a rival too, and all come in input order.
+        assert_eq!(g.rivals.i_from_j.len(), 2);
+        assert!(same_placement(&g.rivals.i_from_j[0], &t));
+        assert!(same_placement(&g.rivals.i_from_j[1], &rival));
+        // A search on maps half the size is too old to stand in.
+        assert!(
+            p.rivals(&inputs, &[heard((100, 50))], |_, _| Refresh::Here)
+                .is_empty()
+        );
+        // Unless the pair is its owners' to search: then their last search stands.
+        let owners = p.rivals(&inputs, &[heard((20, 10))], |_, _| Refresh::Owners);
+        assert_eq!(owners[0].searched_known, (10, 20));
+        // The second owner of a pair waits for the first's search until growth 3.
+        let second = |_, _| Refresh::OtherOwnerFirst;
+        assert_eq!(p.rivals(&inputs, &[heard((80, 40))], second).len(), 1);
+        assert!(p.rivals(&inputs, &[heard((60, 30))], second).is_empty());
+        // A link without rivals (a sender of minor 1, or one that never searched) gives none.
+        let bare = HeardLink {
+            rivals: None,
+            ..heard((180, 90))
+        };
+        assert!(p.rivals(&inputs, &[bare], |_, _| Refresh::Here).is_empty());
+        // Judged against them, the pair keeps that search's cells, and this node's own
+        // link for a pair with its map would carry them on.
+        let known = |k: &MapKey| inputs.iter().find(|i| i.key == *k).unwrap().known_cells;
+        let v = VerifiedPair {
+            a: key("a"),
+            b: key("b"),
+            alignment: accepted(t, false),
+            on_probation: false,
+            rivals_from: RivalsFrom::Given((90, 180)),
+        };
+        p.update(
+            &key("me"),
+            &outcome(&inputs, vec![v]),
+            known,
+            Duration::ZERO,
+        );
+        let (rivals, cells) = p.rivals_of(&key("b"), &key("a")).unwrap();
+        assert_eq!(cells, (180, 90));
+        assert!(same_placement(&rivals[0], &rival.inverse()));
+        // Of this node's rivals and a link's, the later search's (on more cells) stand.
+        let newer = p.rivals(&inputs, &[heard((190, 95))], |_, _| Refresh::Here);
+        assert_eq!(newer[0].searched_known, (95, 190));
+        let older = p.rivals(&inputs, &[heard((170, 85))], |_, _| Refresh::Here);
+        assert_eq!(older[0].searched_known, (90, 180));
     }
 }

@@ -4,7 +4,7 @@
 
 use super::merger::{EstimateJob, MergeInput, PairKnowledge, PreparationPool};
 use super::peers::MapKey;
-use super::placements::SETTLED_FOR;
+use super::placements::{Refresh, SETTLED_FOR};
 use super::{Node, Now, same_link};
 use engine::features::FeatureSet;
 use engine::grid::OccupancyGrid;
@@ -202,11 +202,19 @@ impl Node {
         self.merge.hints_seen = self.merge.hints_version;
         self.merge.withdrawn = false;
         let heard = self.heard_links(&inputs, now);
-        let hints: Vec<PairHint> = heard.iter().map(|l| l.hint).collect();
+        // This node's own last placements of its pairs first, then its peers' links.
+        let own = self.merge.placements.hints(&inputs);
+        let hints: Vec<PairHint> = own
+            .into_iter()
+            .chain(heard.iter().map(|l| l.hint))
+            .collect();
         let knowledge = PairKnowledge {
             skip: self.skipped_pairs(&inputs, now),
             settled: self.merge.placements.settled(&inputs, &heard, now.mono),
-            rivals: self.merge.placements.rivals(&inputs),
+            rivals: self
+                .merge
+                .placements
+                .rivals(&inputs, &heard, |i, j| self.rivals_refresh(&inputs, i, j)),
             proven: self.merge.placements.proven(&inputs, now.mono),
         };
         let placed = &self.merge.placed;
@@ -261,6 +269,38 @@ impl Node {
         })
     }
 
+    /// Whether inputs `i` and `j` are two live peers' maps, one of them merging: they align
+    /// their maps themselves and publish the link with its rivals, which comes back here as a
+    /// hint to judge against them. Searching their pair too would make the swarm's work grow
+    /// with the cube of its size. Pairs of peers that publish no links (yet) are searched here.
+    pub(super) fn left_to_owners(&self, inputs: &[MergeInput], i: usize, j: usize) -> bool {
+        let alive = |k: &MapKey| {
+            self.peers
+                .peer(&k.robot)
+                .is_some_and(|p| p.alive && p.epoch == Some(k.epoch))
+        };
+        // A peer that publishes links runs its own merge: it searches its pairs itself.
+        let merging =
+            |k: &MapKey| alive(k) && self.peers.peer(&k.robot).is_some_and(|p| p.links.is_some());
+        let (Some(a), Some(b)) = (inputs.get(i), inputs.get(j)) else {
+            return false;
+        };
+        i > 0 && j > 0 && alive(&a.key) && alive(&b.key) && (merging(&a.key) || merging(&b.key))
+    }
+
+    /// Who searches the pair of inputs `i` and `j` again when its rivals grow old.
+    fn rivals_refresh(&self, inputs: &[MergeInput], i: usize, j: usize) -> Refresh {
+        if self.left_to_owners(inputs, i, j) {
+            return Refresh::Owners;
+        }
+        let other = inputs.get(if i == 0 { j } else { i }).map(|o| &o.key.robot);
+        let mine = i == 0 || j == 0;
+        match other {
+            Some(robot) if mine && *robot < self.me.robot => Refresh::OtherOwnerFirst,
+            _ => Refresh::Here,
+        }
+    }
+
     /// Pairs of input indices not worth searching again yet; records the inputs' known cells.
     pub(super) fn skipped_pairs(&mut self, inputs: &[MergeInput], now: Now) -> Vec<(usize, usize)> {
         let known: Vec<usize> = inputs.iter().map(|i| i.known_cells).collect();
@@ -272,23 +312,10 @@ impl Node {
             .map(|i| i.key.clone())
             .zip(known.iter().copied())
             .collect();
-        let alive = |k: &MapKey| {
-            self.peers
-                .peer(&k.robot)
-                .is_some_and(|p| p.alive && p.epoch == Some(k.epoch))
-        };
-        // A peer that publishes links runs its own merge: it searches its pairs itself.
-        let merging =
-            |k: &MapKey| alive(k) && self.peers.peer(&k.robot).is_some_and(|p| p.links.is_some());
         let mut skip = Vec::new();
         for i in 0..inputs.len() {
             for j in i + 1..inputs.len() {
-                // Two live peers, one of them merging, align their maps themselves and publish
-                // the link, which comes back here as a hint to re-verify: searching their pair
-                // too would make the swarm's work grow with the cube of its size. Pairs of
-                // peers that publish no links (yet) are searched here.
-                let (a, b) = (&inputs[i].key, &inputs[j].key);
-                if i > 0 && alive(a) && alive(b) && (merging(a) || merging(b)) {
+                if self.left_to_owners(inputs, i, j) {
                     skip.push((i, j));
                     continue;
                 }

@@ -190,7 +190,7 @@ fn a_previous_estimate_is_reverified_without_searching() {
     let nudged = se2(0.08, -0.05, 0.01) * wb;
     // With the pair's rivals known (here: none worth checking), no search.
     let prior = PairPrior::Previous(nudged);
-    let r = align_pair_knowing(&pa, &pb, Some(&prior), Some(&[]), &opts).unwrap();
+    let r = align_pair_knowing(&pa, &pb, Some(&prior), Rivals::Known(&[]), &opts).unwrap();
     assert!(r.accepted(), "{r:?}");
     assert!(!r.searched, "searched although the prior held");
     check_placed(&r.a_map_from_b_map.unwrap(), &wb, &b);
@@ -617,7 +617,14 @@ fn a_prior_gets_the_verdict_of_a_search() {
     assert_eq!(hinted.verdict, Err(Rejection::Ambiguous), "{hinted:?}");
     assert!(hinted.searched);
     assert!(!searched.rivals.is_empty());
-    let known = align_pair_knowing(&pa, &pb, Some(&prior), Some(&searched.rivals), &opts).unwrap();
+    let known = align_pair_knowing(
+        &pa,
+        &pb,
+        Some(&prior),
+        Rivals::Known(&searched.rivals),
+        &opts,
+    )
+    .unwrap();
     assert_eq!(known.verdict, Err(Rejection::Ambiguous), "{known:?}");
     assert!(!known.searched);
 }
@@ -639,9 +646,9 @@ fn a_known_rival_is_checked_again_without_a_search() {
     // The rival three metres along the hallway (one door spacing), in A's map frame.
     let rival = se2(3.0, 0.0, 0.0) * winner;
     let prior = PairPrior::Previous(winner);
-    let without = align_pair_knowing(&pa, &pb, Some(&prior), Some(&[]), &opts).unwrap();
+    let without = align_pair_knowing(&pa, &pb, Some(&prior), Rivals::Known(&[]), &opts).unwrap();
     assert!(without.accepted(), "{without:?}");
-    let with = align_pair_knowing(&pa, &pb, Some(&prior), Some(&[rival]), &opts).unwrap();
+    let with = align_pair_knowing(&pa, &pb, Some(&prior), Rivals::Known(&[rival]), &opts).unwrap();
     assert_eq!(with.verdict, Err(Rejection::Ambiguous), "{with:?}");
     assert!(!with.searched);
 }
@@ -675,6 +682,32 @@ fn a_relation_with_many_conflicts_is_contradicted_however_little_overlaps() {
         check_relation(&pa, &pb, &strip, &opts).unwrap().0,
         RelationCheck::Contradicted
     );
+}
+
+#[test]
+fn a_pair_not_searched_now_is_checked_but_not_accepted_without_rivals() {
+    let world = floor(600, 420, 8);
+    let opts = AlignOptions::default();
+    let wb = se2(-2.0, 4.0, 0.9);
+    let a = piece(&world, rect(0, 0, 400, 320), &se2(0.0, 0.0, 0.0), 1);
+    let b = piece(&world, rect(150, 80, 420, 320), &wb, 2);
+    let (pa, pb) = prepare(a, b, &opts);
+    // The true relation holds, but nothing was there to judge it against.
+    let prior = PairPrior::Implied(wb);
+    let unjudged = align_pair_knowing(&pa, &pb, Some(&prior), Rivals::NotNow, &opts).unwrap();
+    assert_eq!(unjudged.verdict, Err(Rejection::Unjudged), "{unjudged:?}");
+    assert!(!unjudged.searched && !unjudged.contradicted);
+    // With rivals known (none, here), the same prior is judged and accepted.
+    let judged = align_pair_knowing(&pa, &pb, Some(&prior), Rivals::Known(&[]), &opts).unwrap();
+    assert!(judged.accepted(), "{judged:?}");
+    // A contradicted relation still says so, without a search.
+    let strip = PairPrior::Implied(se2(11.0, 0.0, 0.0) * wb);
+    let r = align_pair_knowing(&pa, &pb, Some(&strip), Rivals::NotNow, &opts).unwrap();
+    assert!(r.contradicted && !r.searched && !r.accepted(), "{r:?}");
+    // And without a prior there is nothing to do.
+    let none = align_pair_knowing(&pa, &pb, None, Rivals::NotNow, &opts).unwrap();
+    assert_eq!(none.verdict, Err(Rejection::NoCandidate));
+    assert!(!none.searched);
 }
 
 /// Three maps of a long floor from left to right: 0 and 1 overlap, 1 and 2 overlap, 0 and 2
