@@ -164,21 +164,6 @@ impl Placements {
             .collect()
     }
 
-    /// Every pair's last accepted placement, as a hint: a pair whose maps are not both placed
-    /// (a new link on probation places nothing) is then re-verified and judged against its
-    /// known rivals, like a placed pair, instead of searched again at every estimate.
-    pub(super) fn hints(&self, inputs: &[MergeInput]) -> Vec<PairHint> {
-        self.pairs(inputs)
-            .filter_map(|(i, j, r)| {
-                Some(PairHint {
-                    i,
-                    j,
-                    i_from_j: r.alignment.a_map_from_b_map?,
-                })
-            })
-            .collect()
-    }
-
     /// Rivals of pairs searched on nearly these maps, by this node or by a peer whose link
     /// gave them; of two, the later search's (the one on more cells). How near is the pair's
     /// [`Refresh`]: a pair without rivals this near is searched again.

@@ -202,12 +202,11 @@ impl Node {
         self.merge.hints_seen = self.merge.hints_version;
         self.merge.withdrawn = false;
         let heard = self.heard_links(&inputs, now);
-        // This node's own last placements of its pairs first, then its peers' links.
-        let own = self.merge.placements.hints(&inputs);
-        let hints: Vec<PairHint> = own
-            .into_iter()
-            .chain(heard.iter().map(|l| l.hint))
-            .collect();
+        // A pair on probation whose maps are placed by nothing else has no prior here, and is
+        // searched again: re-verified from its first placement instead, it stayed where that
+        // placement's refinement first put it (on the fhw log, 2 degrees off, while a search
+        // on the grown maps found the placement the walls agree with).
+        let hints: Vec<PairHint> = heard.iter().map(|l| l.hint).collect();
         let knowledge = PairKnowledge {
             skip: self.skipped_pairs(&inputs, now),
             settled: self.merge.placements.settled(&inputs, &heard, now.mono),
