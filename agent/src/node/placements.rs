@@ -5,7 +5,9 @@
 //!
 //! One rule runs through it: a placement is believed only as far as this node's own verdict
 //! on it goes. A peer's link, a chain of links or a settled pair saves work; none of them
-//! weakens a check.
+//! weakens a check. A peer's link also brings the rivals of the peer's search of that pair,
+//! which this node checks again on its own copies of the maps in place of searching the same
+//! maps itself: the one thing taken on a peer's word, as its map is.
 
 use super::merger::{self, EstimateOutcome, KnownRivals, MergeInput, RivalsFrom};
 use super::peers::MapKey;
