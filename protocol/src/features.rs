@@ -4,7 +4,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::codec::{MAX_FEATURES, bounded_vec};
 use crate::error::InvalidBody;
-use crate::pose::finite;
+use crate::pose::{at_most, finite};
 
 /// Length of an ORB descriptor, bytes.
 pub const DESCRIPTOR_BYTES: usize = 32;
@@ -53,13 +53,7 @@ impl FeaturesBody {
     /// Checks the protocol's rules: count within [`MAX_FEATURES`], finite values, octave in
     /// `0..=MAX_OCTAVE`, non-negative size.
     pub fn validate(&self) -> Result<(), InvalidBody> {
-        if self.features.len() > MAX_FEATURES {
-            return Err(InvalidBody::TooMany {
-                what: "features",
-                len: self.features.len() as u64,
-                max: MAX_FEATURES as u64,
-            });
-        }
+        at_most("features", self.features.len(), MAX_FEATURES)?;
         for feature in &self.features {
             let k = &feature.keypoint;
             for value in [k.x_cells, k.y_cells, k.angle_deg, k.size_cells, k.response] {

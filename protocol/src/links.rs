@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 use crate::codec::{MAX_LINKS, MAX_RIVALS, bounded_vec};
 use crate::error::InvalidBody;
 use crate::keys::RobotId;
-use crate::pose::{Pose2, finite};
+use crate::pose::{Pose2, at_most, finite};
 
 /// One pairwise alignment result of the sender about one peer.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -95,13 +95,7 @@ impl LinksBody {
     /// transforms, confidence and acceptance in `[0, 1]`, rivals of existing links, one entry
     /// per link at most.
     pub fn validate(&self) -> Result<(), InvalidBody> {
-        if self.links.len() > MAX_LINKS {
-            return Err(InvalidBody::TooMany {
-                what: "links",
-                len: self.links.len() as u64,
-                max: MAX_LINKS as u64,
-            });
-        }
+        at_most("links", self.links.len(), MAX_LINKS)?;
         for link in &self.links {
             link.sender_map_from_peer_map
                 .validate("link.sender_map_from_peer_map")?;
@@ -118,13 +112,7 @@ impl LinksBody {
                 }
             }
         }
-        if self.rivals.len() > self.links.len() {
-            return Err(InvalidBody::TooMany {
-                what: "link rivals",
-                len: self.rivals.len() as u64,
-                max: self.links.len() as u64,
-            });
-        }
+        at_most("link rivals", self.rivals.len(), self.links.len())?;
         for (k, entry) in self.rivals.iter().enumerate() {
             if usize::from(entry.link) >= self.links.len() {
                 return Err(InvalidBody::OutOfRange {
@@ -135,13 +123,11 @@ impl LinksBody {
             if self.rivals[..k].iter().any(|e| e.link == entry.link) {
                 return Err(InvalidBody::DuplicateRivals { link: entry.link });
             }
-            if entry.sender_map_from_peer_map.len() > MAX_RIVALS {
-                return Err(InvalidBody::TooMany {
-                    what: "rivals of a link",
-                    len: entry.sender_map_from_peer_map.len() as u64,
-                    max: MAX_RIVALS as u64,
-                });
-            }
+            at_most(
+                "rivals of a link",
+                entry.sender_map_from_peer_map.len(),
+                MAX_RIVALS,
+            )?;
             for pose in &entry.sender_map_from_peer_map {
                 pose.validate("rivals.sender_map_from_peer_map")?;
             }

@@ -37,6 +37,18 @@ pub(crate) fn finite(field: &'static str, value: f64) -> Result<(), InvalidBody>
     }
 }
 
+/// At most `max` items of `what`.
+pub(crate) fn at_most(what: &'static str, len: usize, max: usize) -> Result<(), InvalidBody> {
+    if len > max {
+        return Err(InvalidBody::TooMany {
+            what,
+            len: len as u64,
+            max: max as u64,
+        });
+    }
+    Ok(())
+}
+
 /// A finite, strictly positive number (a resolution, say).
 pub(crate) fn positive(field: &'static str, value: f64) -> Result<(), InvalidBody> {
     finite(field, value)?;

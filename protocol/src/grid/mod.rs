@@ -32,7 +32,7 @@ use crate::codec::{
     MAX_GRID_CELLS, MAX_GRID_SIDE, MAX_TILES, TILE_CELLS, TILE_SIZE, blob, bounded_vec,
 };
 use crate::error::InvalidBody;
-use crate::pose::{Pose2, positive};
+use crate::pose::{Pose2, at_most, positive};
 
 /// Cell value of an unknown cell.
 pub const UNKNOWN: i8 = -1;
@@ -287,13 +287,7 @@ impl GridBody {
     pub fn validate(&self) -> Result<(), InvalidBody> {
         self.geometry.validate()?;
         for len in [self.tiles.len(), self.cleared.len()] {
-            if len > MAX_TILES {
-                return Err(InvalidBody::TooMany {
-                    what: "tiles",
-                    len: len as u64,
-                    max: MAX_TILES as u64,
-                });
-            }
+            at_most("tiles", len, MAX_TILES)?;
         }
         check_tile_list(&self.geometry, self.tiles.iter().map(|entry| entry.index))?;
         check_tile_list(&self.geometry, self.cleared.iter().copied())?;
