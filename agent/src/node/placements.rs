@@ -57,6 +57,34 @@ pub struct HeardLink {
     pub rivals: Option<(Vec<Se2>, (usize, usize))>,
 }
 
+impl HeardLink {
+    /// The same link seen from map `hint.j`: relation, revisions and rivals inverted.
+    fn inverse(&self) -> Self {
+        let (ri, rj) = self.revisions;
+        HeardLink {
+            hint: PairHint {
+                i: self.hint.j,
+                j: self.hint.i,
+                i_from_j: self.hint.i_from_j.inverse(),
+            },
+            revisions: (rj, ri),
+            rivals: self
+                .rivals
+                .as_ref()
+                .map(|(poses, (ki, kj))| (poses.iter().map(Se2::inverse).collect(), (*kj, *ki))),
+        }
+    }
+
+    /// This link as one from input `i` to input `j`, if it is about that pair.
+    fn between(&self, i: usize, j: usize) -> Option<Self> {
+        match (self.hint.i, self.hint.j) {
+            (a, b) if (a, b) == (i, j) => Some(self.clone()),
+            (a, b) if (a, b) == (j, i) => Some(self.inverse()),
+            _ => None,
+        }
+    }
+}
+
 /// A new link is proven by an acceptance at its placement this long after the first: it held
 /// while the maps grew (or, for a robot that stopped mapping or a map file that no longer
 /// changes, it gives the verdict `swarm-agent merge` gives, a little later)...
@@ -208,30 +236,25 @@ impl Placements {
             }
         }
         for l in heard {
-            let Some((rivals, (ki, kj))) = &l.rivals else {
+            // In input order, as the pairs are kept.
+            let (i, j) = (l.hint.i.min(l.hint.j), l.hint.i.max(l.hint.j));
+            let Some(HeardLink {
+                hint,
+                rivals: Some((rivals, known)),
+                ..
+            }) = l.between(i, j)
+            else {
                 continue;
             };
             // The sender's own placement is a rival of any other this node may hold.
-            let all = std::iter::once(l.hint.i_from_j).chain(rivals.iter().copied());
-            let (i, j) = (l.hint.i, l.hint.j);
-            offer(if i < j {
-                KnownRivals {
-                    rivals: PairRivals {
-                        i,
-                        j,
-                        i_from_j: all.collect(),
-                    },
-                    searched_known: (*ki, *kj),
-                }
-            } else {
-                KnownRivals {
-                    rivals: PairRivals {
-                        i: j,
-                        j: i,
-                        i_from_j: all.map(|t| t.inverse()).collect(),
-                    },
-                    searched_known: (*kj, *ki),
-                }
+            let all = std::iter::once(hint.i_from_j).chain(rivals);
+            offer(KnownRivals {
+                rivals: PairRivals {
+                    i,
+                    j,
+                    i_from_j: all.collect(),
+                },
+                searched_known: known,
             });
         }
         best.into_values().collect()
@@ -269,16 +292,10 @@ impl Placements {
                     Some(t) if *i > 0 => heard
                         .iter()
                         .filter_map(|l| {
-                            let (h, (ri, rj)) = if (l.hint.i, l.hint.j) == (*i, *j) {
-                                (l.hint.i_from_j, l.revisions)
-                            } else if (l.hint.j, l.hint.i) == (*i, *j) {
-                                let (ri, rj) = l.revisions;
-                                (l.hint.i_from_j.inverse(), (rj, ri))
-                            } else {
-                                return None;
-                            };
+                            let l = l.between(*i, *j)?;
+                            let (ri, rj) = l.revisions;
                             Some((
-                                super::same_link(&t, &h),
+                                super::same_link(&t, &l.hint.i_from_j),
                                 ri >= a.revision && rj >= b.revision,
                             ))
                         })
