@@ -162,10 +162,7 @@ fn main() {
             .map(|(k, ((_, g), t))| ComposeItem {
                 id: k as u64,
                 revision: if k == 8 { revision } else { 0 },
-                input: ComposeInput {
-                    grid: g,
-                    merged_from_map: *t,
-                },
+                input: ComposeInput::rigid(g, *t),
             })
             .collect()
     };

@@ -159,7 +159,7 @@ pub fn merge_files(request: &MergeRequest) -> Result<ReportJson, MergeFilesError
         &request.options,
     )?;
     let estimated_at = started.elapsed();
-    let merged = merge::compose_placed(&refs, &estimate.placements, &request.options)?;
+    let merged = merge::compose_placed(&refs, &estimate.placements, &[], &request.options)?;
     let elapsed = started.elapsed();
     let elapsed_ms = elapsed.as_secs_f64() * 1e3;
     // One line a pair: for `-v`; a user sees the placements below.

@@ -93,14 +93,8 @@ fn benches(c: &mut Criterion) {
     });
     group.finish();
     let inputs = [
-        ComposeInput {
-            grid: &a,
-            merged_from_map: se2(0.0, 0.0, 0.0),
-        },
-        ComposeInput {
-            grid: &b,
-            merged_from_map: found.a_map_from_b_map.unwrap(),
-        },
+        ComposeInput::rigid(&a, se2(0.0, 0.0, 0.0)),
+        ComposeInput::rigid(&b, found.a_map_from_b_map.unwrap()),
     ];
     c.bench_function("compose two 1000x1000", |bench| {
         bench.iter(|| compose(black_box(&inputs), &ComposeOptions::default()).unwrap())

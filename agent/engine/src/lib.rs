@@ -17,7 +17,9 @@
 //! - [`posegraph`]: cycle checks and the robust SE(2) solve over all links (stage 7).
 //! - [`merge`]: every pair of a set of maps, probation, chains checked against direct
 //!   evidence, and the global solve (stages 7 and 8).
-//! - [`compose`]: log-odds fusion into one grid, and the incremental `Compositor` (stage 9).
+//! - [`warp`]: maps that bend: a smooth warp over a lattice of pieces.
+//! - [`compose`]: log-odds fusion into one grid (rigid or through a warp), and the
+//!   incremental `Compositor` (stage 9).
 //!
 //! This crate is pure and synchronous: no tokio, no zenoh, no file or network I/O, and time is
 //! an argument. The test command checks that `cargo tree -p engine -e normal` lists neither tokio
@@ -50,6 +52,7 @@ mod parallel;
 pub mod posegraph;
 pub mod ransac;
 pub mod verify;
+pub mod warp;
 
 pub use geometry::Se2;
 pub use grid::{GridGeometry, OccupancyGrid};

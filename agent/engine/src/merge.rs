@@ -15,6 +15,7 @@ use crate::grid::{GridGeometry, OccupancyGrid};
 use crate::matching;
 use crate::parallel;
 use crate::posegraph::{self, Link, PoseGraphError, PoseGraphOptions, Prior, Solution};
+use crate::warp::Warp;
 use nalgebra::Vector3;
 use std::collections::{BTreeMap, BTreeSet};
 
@@ -764,19 +765,23 @@ fn in_parallel<J: Sync, R: Send>(
         .collect()
 }
 
-/// Composes the placed maps into one grid in map 0's frame.
+/// Composes the placed maps into one grid in map 0's frame, each through its warp where
+/// `warps` gives one (see [`crate::bend`]; an empty slice composes every map rigidly).
 pub fn compose_placed(
     grids: &[&OccupancyGrid],
     placements: &[Placement],
+    warps: &[Option<&Warp>],
     options: &MergeOptions,
 ) -> Result<OccupancyGrid, MergeError> {
     let inputs: Vec<ComposeInput<'_>> = grids
         .iter()
         .zip(placements)
-        .filter_map(|(g, p)| {
+        .enumerate()
+        .filter_map(|(i, (g, p))| {
             p.map0_from_map.map(|t| ComposeInput {
                 grid: g,
                 merged_from_map: t,
+                warp: warps.get(i).copied().flatten(),
             })
         })
         .collect();

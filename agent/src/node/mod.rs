@@ -757,10 +757,7 @@ impl Node {
             .map(|((_, revision, grid, t), &id)| ComposeItem {
                 id,
                 revision: *revision,
-                input: ComposeInput {
-                    grid,
-                    merged_from_map: *t,
-                },
+                input: ComposeInput::rigid(grid, *t),
             })
             .collect();
         let compositor = match &mut self.merge.compositor {

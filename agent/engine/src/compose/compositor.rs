@@ -18,11 +18,12 @@
 
 use super::sample::sample;
 use super::{
-    ComposeError, ComposeInput, ComposeOptions, LogOdds, cell_box, check_size, extent, known_rect,
+    ComposeError, ComposeInput, ComposeOptions, LogOdds, check_size, extent, input_box, known_rect,
     lattice_rect,
 };
 use crate::geometry::Se2;
 use crate::grid::{CellRect, GridGeometry, OccupancyGrid, UNKNOWN};
+use crate::warp::Warp;
 use nalgebra::{Point2, Vector2};
 use std::collections::BTreeMap;
 
@@ -89,6 +90,8 @@ struct Layer {
     revision: u64,
     geometry: GridGeometry,
     merged_from_map: Se2,
+    /// The warp it was sampled through, if it bends.
+    warp: Option<Warp>,
     known: Option<CellRect>,
     /// The cells sampled, to find what a later revision changed.
     source: Vec<i8>,
@@ -117,6 +120,7 @@ impl Layer {
             revision: item.revision,
             geometry: *item.input.grid.geometry(),
             merged_from_map: item.input.merged_from_map,
+            warp: item.input.bent().cloned(),
             known,
             source: item.input.grid.cells().to_vec(),
             area,
@@ -194,7 +198,9 @@ impl Layer {
     ) -> bool {
         let grid = item.input.grid;
         let g = grid.geometry();
-        if !same(&self.merged_from_map, &item.input.merged_from_map) {
+        if !same(&self.merged_from_map, &item.input.merged_from_map)
+            || self.warp.as_ref() != item.input.bent()
+        {
             return false;
         }
         let Some((dc, dr)) = cell_offset(&self.geometry, g) else {
@@ -507,7 +513,9 @@ impl Compositor {
         // old cells and in with the new.
         for (item, known) in items.iter().zip(known) {
             let unchanged = self.layers.get(&item.id).is_some_and(|l| {
-                l.holds(item) && same(&l.merged_from_map, &item.input.merged_from_map)
+                l.holds(item)
+                    && same(&l.merged_from_map, &item.input.merged_from_map)
+                    && l.warp.as_ref() == item.input.bent()
             });
             if unchanged {
                 continue;
@@ -641,13 +649,10 @@ impl Canvas {
     /// The canvas cells that samples of `rect` (input cells of `input`) can land on: the
     /// bounding box of its corners, a cell of slack on every side, within the canvas.
     fn reach(&self, input: &ComposeInput<'_>, rect: CellRect) -> Area {
-        let g = input.grid.geometry();
-        let canvas_from_grid =
-            self.geometry.map_from_grid().inverse() * input.merged_from_map * g.map_from_grid();
-        let (lo, hi) = cell_box(
+        let (lo, hi) = input_box(
+            input,
             &rect,
-            g.res_m_per_cell(),
-            &canvas_from_grid,
+            &self.geometry.map_from_grid().inverse(),
             self.geometry.res_m_per_cell(),
         );
         let (w, h) = (

@@ -38,15 +38,37 @@ pub use compositor::{ComposeItem, Compositor};
 
 use crate::geometry::Se2;
 use crate::grid::{CellRect, GridError, GridGeometry, OccupancyGrid, UNKNOWN};
-use nalgebra::Point2;
+use crate::warp::Warp;
+use nalgebra::{Point2, Vector2};
 
 /// One grid to compose and where it goes.
 #[derive(Clone, Copy, Debug)]
 pub struct ComposeInput<'a> {
     /// The input map.
     pub grid: &'a OccupancyGrid,
-    /// Takes the input's map-frame points into the merged frame.
+    /// Takes the input's map-frame points into the merged frame (for a map that bends, its
+    /// best rigid fit: the reference input's lattice follows it).
     pub merged_from_map: Se2,
+    /// A map that bends: the warp that carries it instead of `merged_from_map` (see
+    /// [`crate::warp`]). Each output cell is read through the warp's inverse, so pieces meet
+    /// without tears or steps.
+    pub warp: Option<&'a Warp>,
+}
+
+impl<'a> ComposeInput<'a> {
+    /// A grid placed by one rigid transform.
+    pub fn rigid(grid: &'a OccupancyGrid, merged_from_map: Se2) -> Self {
+        Self {
+            grid,
+            merged_from_map,
+            warp: None,
+        }
+    }
+
+    /// The warp, unless it is one rigid transform (then `merged_from_map` carries the map).
+    fn bent(&self) -> Option<&'a Warp> {
+        self.warp.filter(|w| !w.is_rigid())
+    }
 }
 
 /// Fusion clamps and size limits of [`compose`].
@@ -211,6 +233,52 @@ fn cell_box(
     (lo, hi)
 }
 
+/// The bounding box, in cells of `res_out` of the frame `out_from_merged` leads to, of the
+/// input cells `rect` of `input` where it is placed, rigid or through its warp (whose image of
+/// the rectangle is bounded by the image of its border, sampled every few cells, with a cell
+/// of slack for the curve between samples).
+fn input_box(
+    input: &ComposeInput<'_>,
+    rect: &CellRect,
+    out_from_merged: &Se2,
+    res_out: f64,
+) -> (Point2<f64>, Point2<f64>) {
+    let g = input.grid.geometry();
+    let res_in = g.res_m_per_cell();
+    let Some(warp) = input.bent() else {
+        let out_from_grid = out_from_merged * input.merged_from_map * g.map_from_grid();
+        return cell_box(rect, res_in, &out_from_grid, res_out);
+    };
+    let (mut lo, mut hi) = (
+        Point2::new(f64::INFINITY, f64::INFINITY),
+        Point2::new(f64::NEG_INFINITY, f64::NEG_INFINITY),
+    );
+    let (c0, r0) = (f64::from(rect.col), f64::from(rect.row));
+    let (c1, r1) = (c0 + f64::from(rect.width), r0 + f64::from(rect.height));
+    let mut visit = |c: f64, r: f64| {
+        let p = g.map_from_grid() * Point2::new(c * res_in, r * res_in);
+        let q = out_from_merged * warp.apply(p) / res_out;
+        lo = lo.inf(&q);
+        hi = hi.sup(&q);
+    };
+    let steps = |len: u32| (len / BORDER_STEP_CELLS).max(1);
+    for k in 0..=steps(rect.width) {
+        let c = c0 + (c1 - c0) * f64::from(k) / f64::from(steps(rect.width));
+        visit(c, r0);
+        visit(c, r1);
+    }
+    for k in 0..=steps(rect.height) {
+        let r = r0 + (r1 - r0) * f64::from(k) / f64::from(steps(rect.height));
+        visit(c0, r);
+        visit(c1, r);
+    }
+    let slack = Vector2::new(1.0, 1.0);
+    (lo - slack, hi + slack)
+}
+
+/// Border sampling of a warped input's box, input cells.
+const BORDER_STEP_CELLS: u32 = 8;
+
 /// The known extent of `inputs` (each with its known cells, if any) in lattice cells, snapped
 /// to whole cells: `(c0, r0, c1, r1)`; `None` when nothing is known.
 fn extent<'a>(
@@ -226,10 +294,7 @@ fn extent<'a>(
         let Some(rect) = rect else {
             continue;
         };
-        let g = input.grid.geometry();
-        let lattice_from_grid =
-            merged_from_lattice.inverse() * input.merged_from_map * g.map_from_grid();
-        let (a, b) = cell_box(&rect, g.res_m_per_cell(), &lattice_from_grid, res);
+        let (a, b) = input_box(&input, &rect, &merged_from_lattice.inverse(), res);
         lo = lo.inf(&a);
         hi = hi.sup(&b);
     }

@@ -16,6 +16,7 @@
 
 use super::ComposeInput;
 use crate::grid::{CellRect, GridGeometry};
+use crate::warp::Warp;
 use nalgebra::{Point2, Vector2};
 
 /// Visits every cell of `out` whose centre falls on a cell of `input` inside `known` (a
@@ -27,6 +28,9 @@ pub(super) fn sample(
     out: &GridGeometry,
     mut visit: impl FnMut(usize, usize, i8),
 ) {
+    if let Some(warp) = input.bent() {
+        return sample_warped(input, warp, known, out, visit);
+    }
     let g = input.grid.geometry();
     let (res_in, res_out) = (g.res_m_per_cell(), out.res_m_per_cell());
     let in_grid_from_out_grid =
@@ -84,6 +88,44 @@ pub(super) fn sample(
                         visit(r, c, src[y as usize * src_w + x as usize]);
                     }
                 }
+            }
+        }
+    }
+}
+
+/// [`sample`] through a warp: each output cell centre taken back through the warp's inverse
+/// (from its row and column alone, as the rigid walk), over the box the known rectangle's
+/// image can reach.
+fn sample_warped(
+    input: &ComposeInput<'_>,
+    warp: &Warp,
+    known: CellRect,
+    out: &GridGeometry,
+    mut visit: impl FnMut(usize, usize, i8),
+) {
+    let g = input.grid.geometry();
+    let (res_in, res_out) = (g.res_m_per_cell(), out.res_m_per_cell());
+    let out_from_merged = out.map_from_grid().inverse();
+    let (lo, hi) = super::input_box(input, &known, &out_from_merged, res_out);
+    let (w_out, h_out) = (f64::from(out.width()), f64::from(out.height()));
+    let rows = clamp_range(lo.y.floor(), hi.y.ceil(), h_out);
+    let cols = clamp_range(lo.x.floor(), hi.x.ceil(), w_out);
+    let (k_c0, k_r0) = (f64::from(known.col), f64::from(known.row));
+    let (k_c1, k_r1) = (
+        k_c0 + f64::from(known.width),
+        k_r0 + f64::from(known.height),
+    );
+    let grid_from_map = g.map_from_grid().inverse();
+    let merged_from_out = out.map_from_grid();
+    let (src, src_w) = (input.grid.cells(), g.width() as usize);
+    for r in rows {
+        let y = (r as f64 + 0.5) * res_out;
+        for c in cols.clone() {
+            let q = merged_from_out * Point2::new((c as f64 + 0.5) * res_out, y);
+            let p = (grid_from_map * warp.invert(q)) / res_in;
+            // Inside, both are non-negative, so the casts are floors.
+            if p.x >= k_c0 && p.y >= k_r0 && p.x < k_c1 && p.y < k_r1 {
+                visit(r, c, src[p.y as usize * src_w + p.x as usize]);
             }
         }
     }

@@ -9,10 +9,7 @@ fn grid(w: u32, h: u32, res: f64, origin: Se2, cells: Vec<i8>) -> OccupancyGrid 
 }
 
 fn input(grid: &OccupancyGrid, merged_from_map: Se2) -> ComposeInput<'_> {
-    ComposeInput {
-        grid,
-        merged_from_map,
-    }
+    ComposeInput::rigid(grid, merged_from_map)
 }
 
 /// A room: free inside, a wall ring with a doorway, a pillar, unknown outside.
@@ -580,4 +577,65 @@ fn a_map_that_knew_nothing_is_patched_when_it_learns_something() {
         update_like_fresh(&mut compositor, &items, &format!("revision {revision}"));
     }
     assert_eq!(compositor.patched(), 1);
+}
+
+/// A warp over `grid`'s frame that bends it a little along x (nodes 2 m apart).
+fn gentle_warp(base: Se2, bend: f64) -> Warp {
+    let nodes = (0..3)
+        .flat_map(|r| {
+            (0..4).map(move |c| {
+                let k = f64::from(c);
+                base * se2(
+                    0.01 * k * k * bend,
+                    0.02 * k * bend + 0.005 * f64::from(r),
+                    0.01 * k * bend,
+                )
+            })
+        })
+        .collect();
+    Warp::new(Point2::new(0.0, 0.0), 2.0, (4, 3), nodes).unwrap()
+}
+
+#[test]
+fn composition_through_a_warp_follows_it_and_updates_like_fresh() {
+    let reference = room(60, 45, 0.05, se2(0.0, 0.0, 0.0));
+    let small = room(80, 50, 0.05, se2(0.0, 0.0, 0.0));
+    let mut grown = room(100, 60, 0.05, se2(0.0, 0.0, 0.0));
+    grown.set(50, 30, OCCUPIED);
+    let base = se2(1.0, 0.5, 0.2);
+    let (w1, w2) = (gentle_warp(base, 1.0), gentle_warp(base, 1.5));
+    // A wall cell lands where the warp carries it.
+    let out = compose(
+        &[ComposeInput {
+            grid: &grown,
+            merged_from_map: base,
+            warp: Some(&w2),
+        }],
+        &ComposeOptions::default(),
+    )
+    .unwrap();
+    let centre = grown.geometry().cell_centre_m(50, 30);
+    assert_eq!(out.value_at(w2.apply(centre)), Some(OCCUPIED));
+    assert_ne!(out.value_at(base * centre), Some(OCCUPIED));
+    // A compositor fed the same warps, new warps and new revisions gives a fresh composition.
+    let mut compositor = Compositor::new(ComposeOptions::default(), 8).unwrap();
+    let item = |id, revision, grid, merged_from_map, warp| ComposeItem {
+        id,
+        revision,
+        input: ComposeInput {
+            grid,
+            merged_from_map,
+            warp,
+        },
+    };
+    let r = item(0, 1, &reference, se2(0.0, 0.0, 0.0), None);
+    let steps: [Vec<ComposeItem<'_>>; 4] = [
+        vec![r, item(1, 1, &small, base, Some(&w1))],
+        vec![r, item(1, 1, &small, base, Some(&w1))],
+        vec![r, item(1, 1, &small, base, Some(&w2))],
+        vec![r, item(1, 2, &grown, base, Some(&w2))],
+    ];
+    for (k, items) in steps.iter().enumerate() {
+        update_like_fresh(&mut compositor, items, &format!("step {k}"));
+    }
 }
