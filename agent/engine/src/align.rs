@@ -235,6 +235,11 @@ impl PreparedMap {
         &self.grid
     }
 
+    /// Its fields at full resolution.
+    pub fn fine(&self) -> &Fields {
+        &self.fine
+    }
+
     /// Its ORB features, extracted now if nothing asked for them before; `None` when the
     /// extraction failed (logged).
     pub fn features(&self) -> Option<&FeatureSet> {
@@ -387,13 +392,23 @@ impl RelationCheck {
 }
 
 /// Cells of B into cells of A, from the metric `a_map_from_b_map`.
-fn cells_from_map(a: &OccupancyGrid, b: &OccupancyGrid, a_map_from_b_map: &Se2, res: f64) -> Se2 {
+pub(crate) fn cells_from_map(
+    a: &OccupancyGrid,
+    b: &OccupancyGrid,
+    a_map_from_b_map: &Se2,
+    res: f64,
+) -> Se2 {
     let m =
         a.geometry().map_from_grid().inverse() * a_map_from_b_map * b.geometry().map_from_grid();
     Isometry2::new(m.translation.vector / res, m.rotation.angle())
 }
 
-fn map_from_cells(a: &OccupancyGrid, b: &OccupancyGrid, a_from_b_cells: &Se2, res: f64) -> Se2 {
+pub(crate) fn map_from_cells(
+    a: &OccupancyGrid,
+    b: &OccupancyGrid,
+    a_from_b_cells: &Se2,
+    res: f64,
+) -> Se2 {
     let m = Isometry2::new(
         a_from_b_cells.translation.vector * res,
         a_from_b_cells.rotation.angle(),
@@ -413,7 +428,12 @@ const MIN_FACING: usize = 20;
 /// that can be A's walls seen from the same side. A partition mapped from both its rooms is
 /// two surfaces a wall's thickness apart, and on the blurred field each pulls the other's
 /// map by that thickness; refining on facing points only keeps the pull of the right ones.
-fn facing(a: &Fields, points: &[Point2<f64>], sides: &[Vector2<f64>], t: &Se2) -> Vec<Point2<f64>> {
+pub(crate) fn facing(
+    a: &Fields,
+    points: &[Point2<f64>],
+    sides: &[Vector2<f64>],
+    t: &Se2,
+) -> Vec<Point2<f64>> {
     let kept: Vec<Point2<f64>> = points
         .iter()
         .zip(sides)
@@ -454,7 +474,7 @@ fn smooth_score(field: &ScoreField, points: &[Point2<f64>], t: &Se2) -> f64 {
 }
 
 /// Local refinement: exhaustive over a small window, then sub-cell hill climbing.
-fn refine(
+pub(crate) fn refine(
     field: &ScoreField,
     points: &[Point2<f64>],
     start: &Se2,
@@ -1178,4 +1198,4 @@ impl Refiner<'_> {
 }
 
 #[cfg(test)]
-mod tests;
+pub(crate) mod tests;

@@ -17,7 +17,9 @@
 //! - [`posegraph`]: cycle checks and the robust SE(2) solve over all links (stage 7).
 //! - [`merge`]: every pair of a set of maps, probation, chains checked against direct
 //!   evidence, and the global solve (stages 7 and 8).
-//! - [`warp`]: maps that bend: a smooth warp over a lattice of pieces.
+//! - [`warp`], [`bend`]: maps that bend: a smooth warp over a lattice of pieces, and the
+//!   correction of each placed map's pieces against the maps it is linked to (stage 7 done
+//!   where the error is).
 //! - [`compose`]: log-odds fusion into one grid (rigid or through a warp), and the
 //!   incremental `Compositor` (stage 9).
 //!
@@ -39,6 +41,7 @@
 //! ```
 
 pub mod align;
+pub mod bend;
 pub mod compose;
 pub mod correlative;
 pub mod features;

@@ -14,7 +14,7 @@
 
 use crate::fields::{CellKind, Fields};
 use crate::geometry::{SymTensor2, floor_i64};
-use nalgebra::Isometry2;
+use nalgebra::{Isometry2, Point2};
 use std::borrow::Cow;
 
 /// Verification thresholds.
@@ -178,6 +178,7 @@ fn count(
     onto: &Fields,
     onto_from_walls: &Isometry2<f64>,
     to_common: f64,
+    within: &Within<'_>,
     options: &VerifyOptions,
 ) -> Tally {
     let mut out = Tally {
@@ -189,7 +190,11 @@ fn count(
     };
     let (sin, cos) = to_common.sin_cos();
     let walls = &from.walls;
-    let stride = walls.len().div_ceil(options.max_points.max(1)).max(1);
+    // A region is small: every wall of it counts.
+    let stride = match within {
+        Within::All => walls.len().div_ceil(options.max_points.max(1)).max(1),
+        _ => 1,
+    };
     let normals = wall_normals(from, options.normal_radius);
     for ((p, side), normal) in walls
         .iter()
@@ -198,6 +203,9 @@ fn count(
         .step_by(stride)
     {
         let q = onto_from_walls * p;
+        if !within.keeps(p, &q) {
+            continue;
+        }
         let (c, r) = (floor_i64(q.x), floor_i64(q.y));
         out.checked += 1;
         let kind = onto.kind(c, r);
@@ -228,19 +236,48 @@ fn count(
     out
 }
 
-fn known_overlap(from: &Fields, onto: &Fields, onto_from: &Isometry2<f64>) -> f64 {
-    if from.known_samples.is_empty() {
-        return 0.0;
+fn known_overlap(
+    from: &Fields,
+    onto: &Fields,
+    onto_from: &Isometry2<f64>,
+    within: &Within<'_>,
+) -> f64 {
+    let (mut hits, mut seen) = (0usize, 0usize);
+    for p in &from.known_samples {
+        let q = onto_from * *p;
+        if !within.keeps(p, &q) {
+            continue;
+        }
+        seen += 1;
+        if onto.kind(floor_i64(q.x), floor_i64(q.y)) != CellKind::Unknown {
+            hits += 1;
+        }
     }
-    let hits = from
-        .known_samples
-        .iter()
-        .filter(|p| {
-            let q = onto_from * *p;
-            onto.kind(floor_i64(q.x), floor_i64(q.y)) != CellKind::Unknown
-        })
-        .count();
-    hits as f64 / from.known_samples.len() as f64
+    if seen == 0 {
+        0.0
+    } else {
+        hits as f64 / seen as f64
+    }
+}
+
+/// Which points of one direction's count take part: all, or those in a region of B (a piece
+/// of a map that bends, see [`agreement_in`]), by where they lie in B's cells.
+enum Within<'a> {
+    All,
+    /// B's own points, by where they are.
+    SourceIn(&'a dyn Fn(&Point2<f64>) -> bool),
+    /// A's points, by where they land in B.
+    LandingIn(&'a dyn Fn(&Point2<f64>) -> bool),
+}
+
+impl Within<'_> {
+    fn keeps(&self, p: &Point2<f64>, q: &Point2<f64>) -> bool {
+        match self {
+            Self::All => true,
+            Self::SourceIn(f) => f(p),
+            Self::LandingIn(f) => f(q),
+        }
+    }
 }
 
 /// Measures a hypothesis `a_from_b` (cells of B into cells of A).
@@ -250,12 +287,42 @@ pub fn agreement(
     a_from_b: &Isometry2<f64>,
     options: &VerifyOptions,
 ) -> Agreement {
+    measure(a, b, a_from_b, (&Within::All, &Within::All), options)
+}
+
+/// [`agreement`] of the part of B whose cells `in_b` (a point in B's cells) keeps, and of the
+/// part of A that lands there: how one piece of a map that bends fits under its own transform.
+/// Every wall of the region is checked (no subsampling). The overlap shares are of the region's
+/// known cells.
+pub fn agreement_in(
+    a: &Fields,
+    b: &Fields,
+    a_from_b: &Isometry2<f64>,
+    in_b: &dyn Fn(&Point2<f64>) -> bool,
+    options: &VerifyOptions,
+) -> Agreement {
+    measure(
+        a,
+        b,
+        a_from_b,
+        (&Within::SourceIn(in_b), &Within::LandingIn(in_b)),
+        options,
+    )
+}
+
+fn measure(
+    a: &Fields,
+    b: &Fields,
+    a_from_b: &Isometry2<f64>,
+    (b_part, a_part): (&Within<'_>, &Within<'_>),
+    options: &VerifyOptions,
+) -> Agreement {
     let b_from_a = a_from_b.inverse();
-    let ab = count(b, a, a_from_b, a_from_b.rotation.angle(), options);
-    let ba = count(a, b, &b_from_a, 0.0, options);
+    let ab = count(b, a, a_from_b, a_from_b.rotation.angle(), b_part, options);
+    let ba = count(a, b, &b_from_a, 0.0, a_part, options);
     let tensor = ab.tensor.plus(&ba.tensor);
-    let known_overlap_source = known_overlap(b, a, a_from_b);
-    let known_overlap_target = known_overlap(a, b, &b_from_a);
+    let known_overlap_source = known_overlap(b, a, a_from_b, b_part);
+    let known_overlap_target = known_overlap(a, b, &b_from_a, a_part);
     Agreement {
         agree: ab.agree + ba.agree,
         conflict: ab.conflict + ba.conflict,

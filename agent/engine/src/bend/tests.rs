@@ -1,0 +1,240 @@
+use super::*;
+use crate::align::tests::floor;
+use crate::compose::{ComposeInput, ComposeOptions, compose};
+use crate::geometry::se2;
+use crate::grid::{GridGeometry, OCCUPIED, OccupancyGrid, UNKNOWN};
+use crate::ransac::fit_rigid;
+
+/// Carries a robot map's frame into the world along an arc: the map's x axis through
+/// `centre` curves by `kappa` radians per metre, as a drifting heading bends a corridor.
+/// Rigid at `centre`; `base` places the unbent map.
+fn arc(base: Se2, centre: Point2<f64>, kappa: f64) -> impl Fn(Point2<f64>) -> Point2<f64> {
+    move |p: Point2<f64>| {
+        let (s, t) = (p.x - centre.x, p.y - centre.y);
+        let phi = kappa * s;
+        let local = if kappa == 0.0 {
+            Vector2::new(s, t)
+        } else {
+            Vector2::new(
+                phi.sin() / kappa - t * phi.sin(),
+                (1.0 - phi.cos()) / kappa + t * phi.cos(),
+            )
+        };
+        base * (centre + local)
+    }
+}
+
+/// A robot's map of `world` whose map-frame point `p` shows the world at `world_from_map(p)`,
+/// known where that lands inside `world_rect` (metres: x0, y0, x1, y1).
+fn bent_cut(
+    world: &OccupancyGrid,
+    world_rect: (f64, f64, f64, f64),
+    geometry: GridGeometry,
+    world_from_map: &impl Fn(Point2<f64>) -> Point2<f64>,
+) -> OccupancyGrid {
+    let (x0, y0, x1, y1) = world_rect;
+    let mut cells = Vec::with_capacity(geometry.len());
+    for r in 0..geometry.height() {
+        for c in 0..geometry.width() {
+            let w = world_from_map(geometry.cell_centre_m(i64::from(c), i64::from(r)));
+            let inside = w.x >= x0 && w.x < x1 && w.y >= y0 && w.y < y1;
+            cells.push(if inside {
+                world.value_at(w).unwrap_or(UNKNOWN)
+            } else {
+                UNKNOWN
+            });
+        }
+    }
+    OccupancyGrid::new(geometry, cells).unwrap()
+}
+
+/// The map's known cells, every `stride`-th, as map-frame points.
+fn known_points(grid: &OccupancyGrid, stride: usize) -> Vec<Point2<f64>> {
+    let g = grid.geometry();
+    let w = g.width() as usize;
+    grid.cells()
+        .iter()
+        .enumerate()
+        .filter(|(_, v)| **v != UNKNOWN)
+        .step_by(stride)
+        .map(|(i, _)| g.cell_centre_m((i % w) as i64, (i / w) as i64))
+        .collect()
+}
+
+/// The map's wall cells, as map-frame points.
+fn wall_points(grid: &OccupancyGrid) -> Vec<Point2<f64>> {
+    let g = grid.geometry();
+    let w = g.width() as usize;
+    grid.cells()
+        .iter()
+        .enumerate()
+        .filter(|(_, v)| **v == OCCUPIED)
+        .map(|(i, _)| g.cell_centre_m((i % w) as i64, (i / w) as i64))
+        .collect()
+}
+
+/// The rigid transform closest to `truth` over `points` (least squares).
+fn rigid_fit(points: &[Point2<f64>], truth: &impl Fn(Point2<f64>) -> Point2<f64>) -> Se2 {
+    let target: Vec<Point2<f64>> = points.iter().map(|p| truth(*p)).collect();
+    let idx: Vec<usize> = (0..points.len()).collect();
+    fit_rigid(points, &target, &idx).unwrap()
+}
+
+/// RMS distance, in cells, between where `carry` and `truth` put `points`.
+fn rms_cells(
+    points: &[Point2<f64>],
+    carry: impl Fn(Point2<f64>) -> Point2<f64>,
+    truth: &impl Fn(Point2<f64>) -> Point2<f64>,
+    res: f64,
+) -> f64 {
+    let sum: f64 = points
+        .iter()
+        .map(|p| (carry(*p) - truth(*p)).norm_squared())
+        .sum();
+    (sum / points.len().max(1) as f64).sqrt() / res
+}
+
+struct Case {
+    world: PreparedMap,
+    map: PreparedMap,
+    truth: Box<dyn Fn(Point2<f64>) -> Point2<f64>>,
+    walls: Vec<Point2<f64>>,
+}
+
+/// A floor of 45 x 22 m as the reference (a building's published map), and a robot's map of
+/// a 39 x 12 m strip of it whose heading drifted by `kappa` (rad/m) along the strip, as a
+/// robot driving along its middle would map it (see [`arc`]).
+fn case(kappa: f64) -> Case {
+    let world = floor(900, 440, 11);
+    let base = se2(3.0, 2.0, 0.05);
+    let centre = Point2::new(19.0, 9.5);
+    let truth = arc(base, centre, kappa);
+    let g = GridGeometry::new(900, 500, 0.05, se2(-3.0, -3.0, 0.0)).unwrap();
+    let grid = bent_cut(&world, (2.0, 6.0, 41.0, 18.0), g, &truth);
+    let walls = wall_points(&grid);
+    let opts = AlignOptions::default();
+    Case {
+        world: PreparedMap::new(world, &opts).unwrap(),
+        map: PreparedMap::new(grid, &opts).unwrap(),
+        truth: Box::new(truth),
+        walls,
+    }
+}
+
+fn bend_case(case: &Case, rigid: &Se2) -> Bend {
+    let reference = Warp::rigid(Se2::identity());
+    let partner = Partner {
+        map: &case.world,
+        warp: &reference,
+    };
+    bend_map(
+        &case.map,
+        rigid,
+        &[partner],
+        &BendOptions::default(),
+        &AlignOptions::default(),
+        2,
+    )
+}
+
+#[test]
+fn a_synthetic_bend_is_recovered_within_a_cell() {
+    // 2 degrees per 10 m, the largest: the rigid fit is several cells off at the ends.
+    let c = case(2f64.to_radians() / 10.0);
+    let rigid = rigid_fit(&known_points(c.map.grid(), 37), &c.truth);
+    let before = rms_cells(&c.walls, |p| rigid * p, &c.truth, 0.05);
+    let bend = bend_case(&c, &rigid);
+    let after = rms_cells(&c.walls, |p| bend.warp.apply(p), &c.truth, 0.05);
+    assert!(
+        before > 3.0,
+        "the rigid fit should be off: {before:.2} cells"
+    );
+    assert_eq!(bend.left_rigid, None, "{bend:?}");
+    assert!(
+        after < 1.0,
+        "bent {after:.2} cells RMS (rigid {before:.2}): {bend:?}"
+    );
+    assert!(bend.bent.0 > bend.rigid.0, "{bend:?}");
+    assert!(bend.turn_rad > 1f64.to_radians(), "{bend:?}");
+}
+
+#[test]
+fn stiffness_keeps_a_rigid_map_rigid() {
+    let c = case(0.0);
+    let rigid = rigid_fit(&known_points(c.map.grid(), 37), &c.truth);
+    let bend = bend_case(&c, &rigid);
+    // Its pieces agree with the rigid placement: nothing to gain by bending.
+    assert_eq!(bend.left_rigid, Some(Rigid::NoBetter), "{bend:?}");
+    assert_eq!(bend.warp, Warp::rigid(rigid));
+    assert!(bend.links > 10, "{bend:?}");
+}
+
+#[test]
+fn a_wrong_rigid_placement_does_not_bend_into_agreement() {
+    // Two metres off: beyond any piece's window and any drift, so no piece may pull it there.
+    let c = case(1f64.to_radians() / 10.0);
+    let right = rigid_fit(&known_points(c.map.grid(), 37), &c.truth);
+    for wrong in [
+        Se2::translation(2.0, 0.0) * right,
+        Se2::translation(0.0, -1.5) * right,
+        // A symmetric floor turned half a turn is the case the rival check exists for.
+        Se2::rotation(std::f64::consts::PI) * right,
+    ] {
+        let bend = bend_case(&c, &wrong);
+        assert!(bend.left_rigid.is_some(), "{bend:?}");
+        assert_eq!(bend.warp, Warp::rigid(wrong));
+    }
+}
+
+#[test]
+fn composition_through_the_warp_lays_walls_on_walls() {
+    let c = case(2f64.to_radians() / 10.0);
+    let rigid = rigid_fit(&known_points(c.map.grid(), 37), &c.truth);
+    let bend = bend_case(&c, &rigid);
+    let world = c.world.grid();
+    let merged_with = |warp: Option<&Warp>| {
+        compose(
+            &[
+                ComposeInput::rigid(world, Se2::identity()),
+                ComposeInput {
+                    grid: c.map.grid(),
+                    merged_from_map: rigid,
+                    warp,
+                },
+            ],
+            &ComposeOptions::default(),
+        )
+        .unwrap()
+    };
+    // Walls of the merged map that are no wall of the world: doubled walls.
+    let stray = |merged: &OccupancyGrid| {
+        let g = merged.geometry();
+        let w = g.width() as usize;
+        merged
+            .cells()
+            .iter()
+            .enumerate()
+            .filter(|(_, v)| **v >= 65)
+            .map(|(i, _)| g.cell_centre_m((i % w) as i64, (i / w) as i64))
+            .filter(|p| {
+                let near_wall = (-1..=1).any(|dx| {
+                    (-1..=1).any(|dy| {
+                        let q = *p + Vector2::new(f64::from(dx), f64::from(dy)) * 0.05;
+                        world.value_at(q) == Some(OCCUPIED)
+                    })
+                });
+                !near_wall
+            })
+            .count()
+    };
+    let (rigid_stray, bent_stray) = (
+        stray(&merged_with(None)),
+        stray(&merged_with(Some(&bend.warp))),
+    );
+    assert!(
+        bent_stray * 10 < rigid_stray,
+        "stray walls rigid {rigid_stray}, bent {bent_stray}"
+    );
+    // A rigid warp composes exactly as no warp.
+    assert_eq!(merged_with(Some(&Warp::rigid(rigid))), merged_with(None));
+}
