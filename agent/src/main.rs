@@ -62,6 +62,12 @@ struct MergeArgs {
     /// like any other guess. Repeatable.
     #[arg(long = "known-pose", value_parser = parse_known_pose, allow_hyphen_values = true)]
     known_pose: Vec<(usize, [f64; 3])>,
+    /// Place every map as one rigid body: no bending of maps whose SLAM drifted.
+    #[arg(long)]
+    rigid: bool,
+    /// Write each bent map's pieces' poses into the report.
+    #[arg(long, conflicts_with = "rigid")]
+    pieces: bool,
     #[command(flatten)]
     placement: PlacementArgs,
 }
@@ -205,6 +211,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 output: args.output,
                 report: args.report,
                 options: engine::merge::MergeOptions::default(),
+                bend: (!args.rigid).then(engine::bend::BendOptions::default),
+                pieces: args.pieces,
             };
             let report = agent::merge_files::merge_files(&request)?;
             let placed = report.maps.iter().filter(|m| m.merged).count();

@@ -4,13 +4,19 @@
 //! `confidence` and `transform` `{x, y, theta}` taking that map's metric frame into the merged
 //! frame (map 0's), or `null`; and `elapsed_ms` for the merge itself, from grids in memory to
 //! transforms and merged grid, file reading and writing excluded.
+//!
+//! Maps bend (`engine::bend`) unless the request says rigid: `transform` stays each map's
+//! rigid placement (the eval format), and `bend` says how much the map was corrected where
+//! it has walls, with the pieces' poses when asked for.
 
 use crate::fsutil::atomic_write;
 use crate::mapfile::{self, LoadOptions, MapFileError, SaveOptions};
 use engine::Se2;
 use engine::align::PreparedMap;
+use engine::bend::{self, Bend, BendOptions};
 use engine::geometry::xytheta;
 use engine::merge::{self, MergeError, MergeOptions, Placement};
+use engine::warp::Warp;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -30,6 +36,10 @@ pub struct MergeRequest {
     pub report: Option<PathBuf>,
     /// Engine parameters.
     pub options: MergeOptions,
+    /// Bend the placed maps (`None`: every map rigid).
+    pub bend: Option<BendOptions>,
+    /// Write each bent map's pieces' poses into the report.
+    pub pieces: bool,
 }
 
 /// A merge of files failed.
@@ -92,6 +102,72 @@ pub struct MapJson {
     pub confidence: f64,
     /// `merged_from_map`, or null.
     pub transform: Option<TransformJson>,
+    /// How the map was bent, when bending ran and the map was placed (not for map 0).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub bend: Option<BendJson>,
+}
+
+/// What bending did to one map.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct BendJson {
+    /// Whether the map was bent (else it stayed rigid, and `left_rigid` says why).
+    pub bent: bool,
+    /// `no_links`, `beyond_drift` or `no_better`; null when bent.
+    pub left_rigid: Option<&'static str>,
+    /// Nodes of its lattice of pieces.
+    pub pieces: usize,
+    /// Piece links used.
+    pub links: usize,
+    /// Largest shift from `transform` where the map has walls, metres.
+    pub shift_m: f64,
+    /// Largest turn from `transform` there, degrees.
+    pub turn_deg: f64,
+    /// Each piece's pose, when asked for: `at` (the node, in the map's frame) and the
+    /// piece's own `merged_from_map`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub nodes: Option<Vec<PieceJson>>,
+}
+
+/// One piece of a bent map.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct PieceJson {
+    /// The node's point in the map's frame, metres.
+    pub at: [f64; 2],
+    /// The piece's `merged_from_map`.
+    pub transform: TransformJson,
+}
+
+impl BendJson {
+    fn of(bend: &Bend, pieces: bool) -> Self {
+        let w = &bend.warp;
+        let (cols, rows) = w.shape();
+        let nodes = pieces.then(|| {
+            (0..rows)
+                .flat_map(|r| (0..cols).map(move |c| (c, r)))
+                .zip(w.nodes())
+                .map(|((c, r), t)| {
+                    let p = w.node_point(c, r);
+                    PieceJson {
+                        at: [p.x, p.y],
+                        transform: TransformJson::from(t),
+                    }
+                })
+                .collect()
+        });
+        Self {
+            bent: bend.left_rigid.is_none(),
+            left_rigid: bend.left_rigid.map(|r| match r {
+                bend::Rigid::NoLinks => "no_links",
+                bend::Rigid::BeyondDrift => "beyond_drift",
+                bend::Rigid::NoBetter => "no_better",
+            }),
+            pieces: bend.nodes,
+            links: bend.links,
+            shift_m: bend.shift_m,
+            turn_deg: bend.turn_rad.to_degrees(),
+            nodes,
+        }
+    }
 }
 
 /// The report.
@@ -105,18 +181,29 @@ pub struct ReportJson {
     pub maps: Vec<MapJson>,
 }
 
-fn report_of(inputs: &[PathBuf], placements: &[Placement], elapsed_ms: f64) -> ReportJson {
+fn report_of(
+    inputs: &[PathBuf],
+    placements: &[Placement],
+    bends: &[Option<Bend>],
+    pieces: bool,
+    elapsed_ms: f64,
+) -> ReportJson {
     ReportJson {
         reference: 0,
         elapsed_ms,
         maps: inputs
             .iter()
             .zip(placements)
-            .map(|(path, p)| MapJson {
+            .enumerate()
+            .map(|(i, (path, p))| MapJson {
                 input: path.display().to_string(),
                 merged: p.map0_from_map.is_some(),
                 confidence: p.confidence,
                 transform: p.map0_from_map.as_ref().map(TransformJson::from),
+                bend: bends
+                    .get(i)
+                    .and_then(Option::as_ref)
+                    .map(|b| BendJson::of(b, pieces)),
             })
             .collect(),
     }
@@ -158,8 +245,19 @@ pub fn merge_files(request: &MergeRequest) -> Result<ReportJson, MergeFilesError
         },
         &request.options,
     )?;
+    let bends = match &request.bend {
+        Some(b) => bend::bend_estimate(
+            &prepared_refs,
+            &estimate,
+            b,
+            &request.options.align,
+            request.options.threads,
+        ),
+        None => Vec::new(),
+    };
     let estimated_at = started.elapsed();
-    let merged = merge::compose_placed(&refs, &estimate.placements, &[], &request.options)?;
+    let warps: Vec<Option<&Warp>> = bends.iter().map(|b| b.as_ref().map(|b| &b.warp)).collect();
+    let merged = merge::compose_placed(&refs, &estimate.placements, &warps, &request.options)?;
     let elapsed = started.elapsed();
     let elapsed_ms = elapsed.as_secs_f64() * 1e3;
     // One line a pair: for `-v`; a user sees the placements below.
@@ -206,7 +304,25 @@ pub fn merge_files(request: &MergeRequest) -> Result<ReportJson, MergeFilesError
             None => tracing::info!(map = i, "not merged: no verified link to map 0"),
         }
     }
-    let report = report_of(&request.inputs, &estimate.placements, elapsed_ms);
+    for (i, b) in bends.iter().enumerate() {
+        if let Some(b) = b.as_ref().filter(|b| b.left_rigid.is_none()) {
+            tracing::info!(
+                map = i,
+                pieces = b.nodes,
+                links = b.links,
+                shift_m = format_args!("{:.3}", b.shift_m),
+                turn_deg = format_args!("{:.2}", b.turn_rad.to_degrees()),
+                "bent"
+            );
+        }
+    }
+    let report = report_of(
+        &request.inputs,
+        &estimate.placements,
+        &bends,
+        request.pieces,
+        elapsed_ms,
+    );
     if let Some(out) = &request.output {
         let saved = mapfile::save_map(&merged, out, &SaveOptions::default())?;
         tracing::info!(yaml = %saved.yaml.display(), "merged map written");

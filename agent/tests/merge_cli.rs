@@ -267,3 +267,152 @@ fn each_pair_is_logged_only_with_verbose() {
     let verbose = run(&["-v"]);
     assert!(verbose.contains("pair aligned"), "{verbose}");
 }
+
+/// How a robot whose heading drifted `kappa` radians a metre along x maps freiburg-079: its
+/// map frame is the building's turned and shifted by `base`, and what it shows at a point is
+/// the building there, bent along x about the building's centre.
+struct BentBuilding {
+    base: engine::Se2,
+    centre: nalgebra::Point2<f64>,
+    kappa: f64,
+}
+
+impl BentBuilding {
+    fn world_from_map(&self, p: nalgebra::Point2<f64>) -> nalgebra::Point2<f64> {
+        let q = self.base * p;
+        let (s, t) = (q.x - self.centre.x, q.y - self.centre.y);
+        let phi = self.kappa * s;
+        nalgebra::Point2::new(
+            self.centre.x + phi.sin() / self.kappa - t * phi.sin(),
+            self.centre.y + (1.0 - phi.cos()) / self.kappa + t * phi.cos(),
+        )
+    }
+}
+
+/// Writes the bent map into `dir`; the building's map file, the bent map's, and the bend.
+fn bent_building(dir: &Path, kappa: f64) -> (PathBuf, PathBuf, BentBuilding) {
+    use engine::geometry::se2;
+    use engine::grid::{OccupancyGrid, UNKNOWN};
+    let world_yaml =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../fixtures/maps/freiburg_079_corrected.yaml");
+    let world = agent::mapfile::load_map(&world_yaml, &Default::default())
+        .unwrap()
+        .grid;
+    let g = *world.geometry();
+    let centre = g.cell_centre_m(i64::from(g.width() / 2), i64::from(g.height() / 2));
+    let bend = BentBuilding {
+        base: se2(1.5, -0.8, 0.3),
+        centre,
+        kappa,
+    };
+    let side = g.width().max(g.height()) + 200;
+    let half = 0.5 * f64::from(side) * g.res_m_per_cell();
+    let origin = bend.base.inverse() * se2(centre.x - half, centre.y - half, 0.0);
+    let geometry = engine::GridGeometry::new(side, side, g.res_m_per_cell(), origin).unwrap();
+    let cells = (0..geometry.height())
+        .flat_map(|r| (0..geometry.width()).map(move |c| (c, r)))
+        .map(|(c, r)| {
+            let p = geometry.cell_centre_m(i64::from(c), i64::from(r));
+            world.value_at(bend.world_from_map(p)).unwrap_or(UNKNOWN)
+        })
+        .collect();
+    let map = OccupancyGrid::new(geometry, cells).unwrap();
+    let saved = agent::mapfile::save_map(
+        &map,
+        &dir.join("bent.yaml"),
+        &agent::mapfile::SaveOptions {
+            mode: agent::mapfile::MapMode::Raw,
+        },
+    )
+    .unwrap();
+    (world_yaml, saved.yaml, bend)
+}
+
+/// The warp a report's `bend.nodes` describe.
+fn warp_of(nodes: &[serde_json::Value]) -> engine::warp::Warp {
+    let at = |n: &serde_json::Value| (n["at"][0].as_f64().unwrap(), n["at"][1].as_f64().unwrap());
+    let (x0, y0) = at(&nodes[0]);
+    let cols = nodes.iter().take_while(|n| at(n).1 == y0).count();
+    let spacing = at(&nodes[1]).0 - x0;
+    let transforms = nodes
+        .iter()
+        .map(|n| {
+            let t = &n["transform"];
+            engine::geometry::se2(
+                t["x"].as_f64().unwrap(),
+                t["y"].as_f64().unwrap(),
+                t["theta"].as_f64().unwrap(),
+            )
+        })
+        .collect();
+    engine::warp::Warp::new(
+        nalgebra::Point2::new(x0, y0),
+        spacing,
+        (cols, nodes.len() / cols),
+        transforms,
+    )
+    .unwrap()
+}
+
+#[test]
+fn a_map_that_bends_is_bent_onto_the_building_and_rigid_on_request() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (world, bent, truth) = bent_building(tmp.path(), 1f64.to_radians() / 10.0);
+    let run = |extra: &[&str], name: &str| {
+        let report = tmp.path().join(format!("{name}.json"));
+        let status = Command::new(env!("CARGO_BIN_EXE_swarm-agent"))
+            .arg("merge")
+            .args(extra)
+            .arg("--report")
+            .arg(&report)
+            .arg(&world)
+            .arg(&bent)
+            .status()
+            .unwrap();
+        assert!(status.success());
+        let r: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(report).unwrap()).unwrap();
+        r["maps"][1].clone()
+    };
+    let (bent_map, rigid_map) = (run(&["--pieces"], "bent"), run(&["--rigid"], "rigid"));
+    assert!(bent_map["bend"]["bent"].as_bool().unwrap(), "{bent_map}");
+    assert!(
+        bent_map["bend"]["turn_deg"].as_f64().unwrap() > 0.3,
+        "{bent_map}"
+    );
+    assert!(rigid_map["merged"].as_bool().unwrap());
+    assert!(rigid_map.get("bend").is_none(), "{rigid_map}");
+    // Where the building's walls in the bent map land, against where they belong.
+    let t = &rigid_map["transform"];
+    let rigid = engine::geometry::se2(
+        t["x"].as_f64().unwrap(),
+        t["y"].as_f64().unwrap(),
+        t["theta"].as_f64().unwrap(),
+    );
+    let warp = warp_of(bent_map["bend"]["nodes"].as_array().unwrap());
+    let map = agent::mapfile::load_map(&bent, &Default::default())
+        .unwrap()
+        .grid;
+    let g = map.geometry();
+    let w = g.width() as usize;
+    let walls: Vec<nalgebra::Point2<f64>> = map
+        .cells()
+        .iter()
+        .enumerate()
+        .filter(|(_, v)| **v == 100)
+        .step_by(5)
+        .map(|(i, _)| g.cell_centre_m((i % w) as i64, (i / w) as i64))
+        .collect();
+    let rms_cells = |carry: &dyn Fn(nalgebra::Point2<f64>) -> nalgebra::Point2<f64>| {
+        let sum: f64 = walls
+            .iter()
+            .map(|p| (carry(*p) - truth.world_from_map(*p)).norm_squared())
+            .sum();
+        (sum / walls.len() as f64).sqrt() / 0.05
+    };
+    let (bent_rms, rigid_rms) = (rms_cells(&|p| warp.apply(p)), rms_cells(&|p| rigid * p));
+    assert!(
+        bent_rms < 1.0 && bent_rms * 2.0 < rigid_rms,
+        "walls RMS: bent {bent_rms:.2} cells, rigid {rigid_rms:.2} cells"
+    );
+}
