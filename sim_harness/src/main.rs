@@ -403,6 +403,22 @@ fn simulate(
         report.pairs_overlapping.0,
         report.pairs_overlapping.1
     )?;
+    let worst_overlap = report
+        .agents
+        .iter()
+        .flat_map(|a| &a.peers)
+        .filter_map(|p| Some((p.overlap_error_m?, p.overlap_error_deg?)))
+        .fold((0.0f64, 0.0f64), |w, e| (w.0.max(e.0), w.1.max(e.1)));
+    writeln!(
+        stdout,
+        "where maps overlap: false merges {}, overlapping pairs merged {}/{}, \
+         worst final error {:.3} m / {:.2} deg",
+        report.false_merges_overlap,
+        report.pairs_overlapping_by_overlap.0,
+        report.pairs_overlapping_by_overlap.1,
+        worst_overlap.0,
+        worst_overlap.1
+    )?;
     for a in &report.agents {
         let worst = a
             .peers
@@ -411,13 +427,18 @@ fn simulate(
             .fold((0.0f64, 0.0f64), |w, e| (w.0.max(e.0), w.1.max(e.1)));
         writeln!(
             stdout,
-            "  {}: coverage {:.1}%, accuracy {:.1}%, worst peer error {:.3} m / {:.2} deg, {:.0} B/s",
+            "  {}: coverage {:.1}%, accuracy {:.1}%, worst peer error {:.3} m / {:.2} deg, {:.0} B/s, \
+             walls sharp {:.1}% doubled {:.1}% (own map {:.1}% / {:.1}%)",
             a.id,
             100.0 * a.coverage_final,
             100.0 * a.map_accuracy,
             worst.0,
             worst.1,
-            a.bytes_sent_per_s
+            a.bytes_sent_per_s,
+            100.0 * a.local_wall_accuracy,
+            100.0 * a.doubled_wall_share,
+            100.0 * a.own_local_wall_accuracy,
+            100.0 * a.own_doubled_wall_share
         )?;
     }
     writeln!(stdout, "report, maps and charts in {}", out.display())?;

@@ -176,6 +176,333 @@ pub fn transform_error(estimate: &Se2, truth: &Se2) -> (f64, f64) {
     (dt, dth)
 }
 
+/// Where a robot's own map really lies in the world. Its mapper drew what it saw from where
+/// it believed it was, so near the pose it held at one moment the map is the world seen through
+/// `world_from_robot · map_from_robot⁻¹` of that moment; a map without drift has one such
+/// transform everywhere, its start pose. Built from the robot's path (the mapper's pose and the
+/// true one, sampled as it drove), each point of the map read through the pose held nearest it.
+#[derive(Clone, Debug)]
+pub struct Drift {
+    /// Per pose: its position in the map frame and in the world, and its `world_from_map`.
+    poses: Vec<(Point2<f64>, Point2<f64>, Se2)>,
+    by_map: Buckets,
+    by_world: Buckets,
+}
+
+/// Poses by square of [`DRIFT_BUCKET_M`], for the nearest one to a point.
+#[derive(Clone, Debug, Default)]
+struct Buckets(std::collections::HashMap<(i64, i64), Vec<usize>>);
+
+/// Side of a bucket of poses, metres.
+const DRIFT_BUCKET_M: f64 = 2.0;
+
+impl Buckets {
+    fn key(p: Point2<f64>) -> (i64, i64) {
+        let k = |v: f64| (v / DRIFT_BUCKET_M).floor() as i64;
+        (k(p.x), k(p.y))
+    }
+
+    /// The index of the point of `points` nearest `p` (there is at least one).
+    fn nearest(&self, p: Point2<f64>, points: impl Fn(usize) -> Point2<f64>) -> usize {
+        let (kx, ky) = Self::key(p);
+        let mut best: Option<(f64, usize)> = None;
+        // Rings of buckets outwards; once something is found, one more ring settles it.
+        for ring in 0i64..=MAX_RINGS {
+            for dx in -ring..=ring {
+                for dy in -ring..=ring {
+                    if dx.abs() != ring && dy.abs() != ring {
+                        continue;
+                    }
+                    for &i in self.0.get(&(kx + dx, ky + dy)).into_iter().flatten() {
+                        let d = (points(i) - p).norm_squared();
+                        if best.is_none_or(|(b, _)| d < b) {
+                            best = Some((d, i));
+                        }
+                    }
+                }
+            }
+            if let Some((d, i)) = best {
+                if d.sqrt() <= ring as f64 * DRIFT_BUCKET_M {
+                    return i;
+                }
+            }
+        }
+        best.map_or(0, |(_, i)| i)
+    }
+}
+
+/// Rings of buckets searched at most (a point 200 m from every pose takes the best so far).
+const MAX_RINGS: i64 = 100;
+
+impl Drift {
+    /// From the robot's start (its map frame) and its path as `(map_from_robot,
+    /// world_from_robot)` pairs; with no path, the map is rigid at its start.
+    pub fn new(world_from_start: &Se2, path: &[(Se2, Se2)]) -> Self {
+        let mut poses: Vec<(Point2<f64>, Point2<f64>, Se2)> = path
+            .iter()
+            .map(|(m, w)| {
+                (
+                    Point2::from(m.translation.vector),
+                    Point2::from(w.translation.vector),
+                    w * m.inverse(),
+                )
+            })
+            .collect();
+        if poses.is_empty() {
+            poses.push((
+                Point2::origin(),
+                Point2::from(world_from_start.translation.vector),
+                *world_from_start,
+            ));
+        }
+        let (mut by_map, mut by_world) = (Buckets::default(), Buckets::default());
+        for (i, (m, w, _)) in poses.iter().enumerate() {
+            by_map.0.entry(Buckets::key(*m)).or_default().push(i);
+            by_world.0.entry(Buckets::key(*w)).or_default().push(i);
+        }
+        Self {
+            poses,
+            by_map,
+            by_world,
+        }
+    }
+
+    /// `world_from_map` where the map shows point `p` (map frame).
+    pub fn world_from_map_at(&self, p: Point2<f64>) -> Se2 {
+        self.poses[self.by_map.nearest(p, |i| self.poses[i].0)].2
+    }
+
+    /// `map_from_world` where the world has point `x`.
+    pub fn map_from_world_at(&self, x: Point2<f64>) -> Se2 {
+        self.poses[self.by_world.nearest(x, |i| self.poses[i].1)]
+            .2
+            .inverse()
+    }
+}
+
+/// Error of an estimated `a_map_from_b_map` where the two maps overlap, each read through its
+/// drift: over known cells of `b` (about `samples` of them, evenly spread) whose content lies
+/// where `a` knows cells, or that the estimate lays on cells `a` knows, the mean distance between where the estimate puts each and where
+/// `a` shows the same place (metres), and the mean turn between the estimate and the local
+/// true relation (degrees). `None` when they overlap on fewer than ten of the cells read.
+/// A cell's true place is read through the robot's pose nearest it ([`Drift`]), a proxy for
+/// the poses that mapped it: good to the drift between nearby poses. With drift, this is the error
+/// that matters: a placement right where the maps overlap can be metres off at a peer's start.
+pub fn overlap_error(
+    a_from_b: &Se2,
+    a: &OccupancyGrid,
+    drift_a: &Drift,
+    b: &OccupancyGrid,
+    drift_b: &Drift,
+    samples: usize,
+) -> Option<(f64, f64)> {
+    let gb = b.geometry();
+    let ga = a.geometry();
+    let (w, h) = (gb.width() as usize, gb.height() as usize);
+    // About four probes a sample: known cells are a share of the grid.
+    let stride = ((w * h) as f64 / (4 * samples.max(1)) as f64)
+        .sqrt()
+        .floor()
+        .max(1.0) as usize;
+    let (mut n, mut sum_m, mut sum_deg) = (0usize, 0.0, 0.0);
+    for row in (stride / 2..h).step_by(stride) {
+        for col in (stride / 2..w).step_by(stride) {
+            if b.cells()[row * w + col] == UNKNOWN {
+                continue;
+            }
+            let p = gb.cell_centre_m(col as i64, row as i64);
+            let world_from_b = drift_b.world_from_map_at(p);
+            let x = world_from_b * p;
+            let a_from_world = drift_a.map_from_world_at(x);
+            let q = a_from_world * x;
+            let knows = |at: Point2<f64>| {
+                ga.cell_of(at)
+                    .and_then(|(c, r)| ga.index(c, r))
+                    .is_some_and(|i| a.cells()[i] != UNKNOWN)
+            };
+            // Where the maps overlap in truth, or where the estimate says they do: a map placed
+            // onto cells it truly shares nothing with is wrong there.
+            if !(knows(q) || knows(a_from_b * p)) {
+                continue;
+            }
+            let truth = a_from_world * world_from_b;
+            n += 1;
+            sum_m += (a_from_b * p - q).norm();
+            sum_deg += wrap_angle(a_from_b.rotation.angle() - truth.rotation.angle())
+                .abs()
+                .to_degrees();
+        }
+    }
+    (n >= MIN_OVERLAP_SAMPLES).then(|| (sum_m / n as f64, sum_deg / n as f64))
+}
+
+/// Fewest overlapping cells read for an overlap error: a handful of cells that a sliver of
+/// overlap gives says more of the drift model than of the placement.
+const MIN_OVERLAP_SAMPLES: usize = 10;
+
+/// Distance from every world cell to the nearest wall, in cells (up to [`WALL_REACH`]; farther
+/// reads as beyond), for scoring walls of maps against the world's.
+#[derive(Clone, Debug)]
+pub struct WallDistance {
+    geometry: engine::grid::GridGeometry,
+    cells: Vec<u8>,
+}
+
+/// Farthest wall distance kept, cells.
+pub const WALL_REACH: u8 = 12;
+
+impl WallDistance {
+    /// Breadth-first from the world's walls (8-connected steps; a step counts one cell).
+    pub fn new(world: &World) -> Self {
+        let grid = world.grid();
+        let geometry = *grid.geometry();
+        let (w, h) = (geometry.width() as usize, geometry.height() as usize);
+        let mut cells = vec![u8::MAX; w * h];
+        let mut queue = std::collections::VecDeque::new();
+        for (i, &v) in grid.cells().iter().enumerate() {
+            if v == WALL {
+                cells[i] = 0;
+                queue.push_back(i);
+            }
+        }
+        while let Some(i) = queue.pop_front() {
+            let d = cells[i];
+            if d >= WALL_REACH {
+                continue;
+            }
+            let (c, r) = ((i % w) as i64, (i / w) as i64);
+            for (dc, dr) in [
+                (-1, -1),
+                (0, -1),
+                (1, -1),
+                (-1, 0),
+                (1, 0),
+                (-1, 1),
+                (0, 1),
+                (1, 1),
+            ] {
+                let (nc, nr) = (c + dc, r + dr);
+                if nc < 0 || nr < 0 || nc >= w as i64 || nr >= h as i64 {
+                    continue;
+                }
+                let j = nr as usize * w + nc as usize;
+                if cells[j] == u8::MAX {
+                    cells[j] = d + 1;
+                    queue.push_back(j);
+                }
+            }
+        }
+        Self { geometry, cells }
+    }
+
+    /// Cells from world point `p` to the nearest wall (`u8::MAX` beyond reach or outside).
+    fn at(&self, p: Point2<f64>) -> u8 {
+        self.geometry
+            .cell_of(p)
+            .and_then(|(c, r)| self.geometry.index(c, r))
+            .map_or(u8::MAX, |i| self.cells[i])
+    }
+}
+
+/// How sharp a map's walls are against the world, window by window.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct LocalWalls {
+    /// Wall cells scored.
+    pub walls: usize,
+    /// Of those, within one cell of a wall of the world after their window's best fit.
+    pub on_wall: usize,
+    /// Of those, off every wall but two to six cells from one: a wall mapped twice, side by
+    /// side with where it is.
+    pub doubled: usize,
+}
+
+impl LocalWalls {
+    /// Share of walls on a wall of the world (1 when there are none).
+    pub fn accuracy(&self) -> f64 {
+        ratio(self.on_wall, self.walls)
+    }
+
+    /// Share of walls that double a wall of the world (0 when there are none).
+    pub fn doubled_share(&self) -> f64 {
+        if self.walls == 0 {
+            0.0
+        } else {
+            self.doubled as f64 / self.walls as f64
+        }
+    }
+}
+
+/// Side of the windows of [`local_walls`], metres.
+pub const WALL_WINDOW_M: f64 = 10.0;
+
+/// The local wall accuracy of `grid` (a map in a frame that `drift` places in the world; its
+/// own robot's map frame, whose drift it shares): its walls in windows of [`WALL_WINDOW_M`],
+/// each window fitted rigidly to the world on its own (the best of shifts within 5 cells and
+/// turns within 2 degrees of where `drift` puts the window's centre, by walls on walls), then
+/// scored. Drift bends a map as a whole; what a window shows is whether its walls are sharp
+/// (on a wall) or doubled (a band beside one), whatever the bend around it.
+pub fn local_walls(grid: &OccupancyGrid, drift: &Drift, distance: &WallDistance) -> LocalWalls {
+    let g = grid.geometry();
+    let (w, h) = (g.width() as usize, g.height() as usize);
+    let side = ((WALL_WINDOW_M / g.res_m_per_cell()).round() as usize).max(1);
+    let res_world = distance.geometry.res_m_per_cell();
+    let mut out = LocalWalls::default();
+    for r0 in (0..h).step_by(side) {
+        for c0 in (0..w).step_by(side) {
+            let walls: Vec<Point2<f64>> = (r0..(r0 + side).min(h))
+                .flat_map(|r| (c0..(c0 + side).min(w)).map(move |c| (c, r)))
+                .filter(|&(c, r)| grid.cells()[r * w + c] >= OCCUPIED_FROM)
+                .map(|(c, r)| g.cell_centre_m(c as i64, r as i64))
+                .collect();
+            if walls.is_empty() {
+                continue;
+            }
+            let centre = Point2::from(
+                walls.iter().map(|p| p.coords).sum::<Vector2<f64>>() / walls.len() as f64,
+            );
+            let start = drift.world_from_map_at(centre);
+            // The fit scores a subsample; the count uses every wall.
+            let probe: Vec<Point2<f64>> = walls
+                .iter()
+                .step_by(walls.len().div_ceil(150).max(1))
+                .copied()
+                .collect();
+            let on = |t: &Se2, p: &Point2<f64>| distance.at(t * p) <= 1;
+            let mut best = (0usize, start);
+            for k in -4i32..=4 {
+                let turn = f64::from(k) * 0.5f64.to_radians();
+                let at = start * centre;
+                let turned = Se2::translation(at.x, at.y)
+                    * Se2::rotation(turn)
+                    * Se2::translation(-at.x, -at.y)
+                    * start;
+                for dy in -5i32..=5 {
+                    for dx in -5i32..=5 {
+                        let t =
+                            Se2::translation(f64::from(dx) * res_world, f64::from(dy) * res_world)
+                                * turned;
+                        let score = probe.iter().filter(|p| on(&t, p)).count();
+                        if score > best.0 {
+                            best = (score, t);
+                        }
+                    }
+                }
+            }
+            let t = best.1;
+            for p in &walls {
+                let d = distance.at(t * p);
+                out.walls += 1;
+                if d <= 1 {
+                    out.on_wall += 1;
+                } else if (2..=6).contains(&d) {
+                    out.doubled += 1;
+                }
+            }
+        }
+    }
+    out
+}
+
 /// How one agent's view of one peer evolved.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct PairTrack {
@@ -187,6 +514,13 @@ pub struct PairTrack {
     pub last_error: Option<(f64, f64)>,
     /// Every sample: time, and the error if placed.
     pub samples: Vec<(f64, Option<(f64, f64)>)>,
+    /// Simulated time of the first sample at which the placement was wrong where the maps
+    /// overlap ([`overlap_error`] beyond the false-merge tolerance).
+    pub first_false_overlap_s: Option<f64>,
+    /// The last sampled overlap error (metres, degrees), if placed then and overlapping.
+    pub last_overlap_error: Option<(f64, f64)>,
+    /// The largest overlap error sampled (metres, and degrees at that sample).
+    pub worst_overlap_error: Option<(f64, f64)>,
 }
 
 /// When a placement counts as correct, and when as a false merge.
@@ -234,6 +568,31 @@ impl PairTrack {
     /// Whether the pair ever held a false merge.
     pub fn ever_false(&self) -> bool {
         self.first_false_s.is_some()
+    }
+
+    /// Records the placement's overlap error at `t_s` (`None` when not placed, or placed
+    /// where the maps do not overlap).
+    pub fn sample_overlap(
+        &mut self,
+        t_s: f64,
+        placed: bool,
+        error: Option<(f64, f64)>,
+        tol: &Tolerance,
+    ) {
+        self.last_overlap_error = error.filter(|_| placed);
+        if let Some((m, deg)) = self.last_overlap_error {
+            if (m > tol.false_m || deg > tol.false_deg) && self.first_false_overlap_s.is_none() {
+                self.first_false_overlap_s = Some(t_s);
+            }
+            if self.worst_overlap_error.is_none_or(|(w, _)| m > w) {
+                self.worst_overlap_error = Some((m, deg));
+            }
+        }
+    }
+
+    /// Whether the pair ever held a false merge by the overlap measure.
+    pub fn ever_false_overlap(&self) -> bool {
+        self.first_false_overlap_s.is_some()
     }
 }
 
@@ -383,6 +742,85 @@ mod tests {
         let acc = accuracy(&world, &g, &Se2::identity(), 1);
         assert_eq!(acc.checked - acc.agreeing, 10);
         assert!(acc.occupied_agreement() < 1.0);
+    }
+
+    /// A map of `w` x `h` metres at 0.1 m, known in columns from `x0` to `x1` metres.
+    fn strip(w: f64, h: f64, x0: f64, x1: f64) -> OccupancyGrid {
+        let geo =
+            GridGeometry::new((w * 10.0) as u32, (h * 10.0) as u32, 0.1, Se2::identity()).unwrap();
+        let mut g = OccupancyGrid::filled(geo, UNKNOWN);
+        for c in (x0 * 10.0) as u32..(x1 * 10.0) as u32 {
+            for r in 0..geo.height() {
+                g.set(c, r, FREE);
+            }
+        }
+        g
+    }
+
+    #[test]
+    fn overlap_error_is_measured_where_the_maps_overlap_through_their_drift() {
+        let a = strip(12.0, 2.0, 8.0, 12.0);
+        let b = strip(12.0, 2.0, 0.0, 10.0);
+        let rigid = Drift::new(&Se2::identity(), &[]);
+        // Rigid maps: the true relation has no error, a shifted one its shift.
+        let (m, deg) = overlap_error(&Se2::identity(), &a, &rigid, &b, &rigid, 300).unwrap();
+        assert!(m < 1e-9 && deg < 1e-9, "{m} {deg}");
+        let (m, _) = overlap_error(&se2(1.0, 0.0, 0.0), &a, &rigid, &b, &rigid, 300).unwrap();
+        assert!((m - 1.0).abs() < 1e-9, "{m}");
+        // B's mapper drifted sideways 5 cm a metre: near x = 9 its map is 0.45 m off the
+        // world, so the start's relation is wrong where the maps overlap and the local one right.
+        let path: Vec<(Se2, Se2)> = (0..=20)
+            .map(|k| {
+                let x = f64::from(k) * 0.5;
+                (se2(x, 1.0, 0.0), se2(x, 1.0 + 0.05 * x, 0.0))
+            })
+            .collect();
+        let drifted = Drift::new(&Se2::identity(), &path);
+        let (start, _) = overlap_error(&Se2::identity(), &a, &rigid, &b, &drifted, 300).unwrap();
+        let (local, _) =
+            overlap_error(&se2(0.0, 0.45, 0.0), &a, &rigid, &b, &drifted, 300).unwrap();
+        assert!(start > 0.35 && local < 0.1, "start {start}, local {local}");
+        // Maps that share nothing have no overlap error.
+        let far = strip(12.0, 2.0, 0.0, 3.0);
+        assert_eq!(
+            overlap_error(&Se2::identity(), &a, &rigid, &far, &rigid, 300),
+            None
+        );
+    }
+
+    #[test]
+    fn a_pair_track_counts_false_merges_by_the_overlap_measure() {
+        let tol = Tolerance::default();
+        let mut track = PairTrack::default();
+        track.sample_overlap(1.0, true, Some((0.3, 1.0)), &tol);
+        assert!(!track.ever_false_overlap());
+        track.sample_overlap(2.0, false, Some((3.0, 1.0)), &tol);
+        assert!(!track.ever_false_overlap(), "not placed: nothing held");
+        track.sample_overlap(3.0, true, Some((0.2, 6.0)), &tol);
+        assert_eq!(track.first_false_overlap_s, Some(3.0));
+        assert_eq!(track.worst_overlap_error, Some((0.3, 1.0)));
+        assert_eq!(track.last_overlap_error, Some((0.2, 6.0)));
+    }
+
+    #[test]
+    fn local_walls_are_sharp_where_a_window_fits_and_doubled_beside_a_wall() {
+        let world = room();
+        let distance = WallDistance::new(&world);
+        let rigid = Drift::new(&Se2::identity(), &[]);
+        let exact = local_walls(world.grid(), &rigid, &distance);
+        assert_eq!((exact.accuracy(), exact.doubled_share()), (1.0, 0.0));
+        // A map 0.3 m off where its drift says it is: the window's own fit finds it.
+        let off = Drift::new(&se2(0.3, 0.0, 0.0), &[]);
+        assert_eq!(local_walls(world.grid(), &off, &distance).accuracy(), 1.0);
+        // The bottom wall mapped a second time 0.4 m in: a doubled wall.
+        let mut twice = world.grid().clone();
+        for c in 1..39 {
+            twice.set(c, 4, WALL);
+        }
+        let scored = local_walls(&twice, &rigid, &distance);
+        // All but the ends, which touch the side walls.
+        assert_eq!(scored.doubled, 36);
+        assert!(scored.accuracy() < 0.8, "{scored:?}");
     }
 
     #[test]

@@ -63,6 +63,15 @@ pub struct Report {
     /// The same for the pairs whose robots' own maps overlap, each in its true place, by at
     /// least [`OVERLAP_M2`] and [`OVERLAP_SHARE`] of the smaller: pairs that should merge.
     pub pairs_overlapping: (usize, usize),
+    /// Pairs that at some sample placed the peer wrongly where the two robots' maps overlap,
+    /// each read through its drift (`metrics::overlap_error` beyond `tolerance.false_m` or
+    /// `tolerance.false_deg`): a wrong match, not a map that bends.
+    #[serde(default)]
+    pub false_merges_overlap: usize,
+    /// Of the pairs that should merge (as `pairs_overlapping`), those placed within
+    /// `tolerance.correct_m` and `correct_deg` at the end by the overlap measure.
+    #[serde(default)]
+    pub pairs_overlapping_by_overlap: (usize, usize),
     /// First sampled times at which coverage thresholds were reached, seconds.
     pub time_to_coverage_s: TimesJson,
     /// How placements were judged.
@@ -157,6 +166,19 @@ pub struct AgentJson {
     pub map_accuracy: f64,
     /// Share of its merged map's occupied cells that lie on a wall.
     pub occupied_accuracy: f64,
+    /// Share of its merged map's walls within a cell of a wall of the world, each 10 m window
+    /// fitted to the world on its own (`metrics::local_walls`): sharp walls, whatever the bend.
+    #[serde(default)]
+    pub local_wall_accuracy: f64,
+    /// Share of its merged map's walls that double a wall of the world (2-6 cells beside it).
+    #[serde(default)]
+    pub doubled_wall_share: f64,
+    /// The same two for its robot's own map.
+    #[serde(default)]
+    pub own_local_wall_accuracy: f64,
+    /// See `own_local_wall_accuracy`.
+    #[serde(default)]
+    pub own_doubled_wall_share: f64,
     /// Bytes it published per simulated second.
     pub bytes_sent_per_s: f64,
     /// Compositions of its merged map per simulated second (it recomposes only on change).
@@ -198,6 +220,19 @@ pub struct PeerJson {
     pub overlap_m2: f64,
     /// That as a share of the smaller map's known area.
     pub overlap_share: f64,
+    /// Mean error of the final placement where the two maps overlap, each read through its
+    /// drift, metres (`metrics::overlap_error`).
+    #[serde(default)]
+    pub overlap_error_m: Option<f64>,
+    /// The same, degrees.
+    #[serde(default)]
+    pub overlap_error_deg: Option<f64>,
+    /// The largest overlap error sampled while placed, metres.
+    #[serde(default)]
+    pub worst_overlap_error_m: Option<f64>,
+    /// Whether a placement wrong by the overlap measure was ever held.
+    #[serde(default)]
+    pub false_merge_overlap: bool,
 }
 
 /// Two robots' maps overlap enough to be merged when they both know at least this area...
@@ -214,6 +249,7 @@ pub fn report(world: &World, world_name: &str, scenario: &Scenario, outcome: &Ou
     let tol = &outcome.tolerance;
     let mut pairs_merged = (0, 0);
     let mut pairs_overlapping = (0, 0);
+    let mut pairs_overlapping_by_overlap = (0, 0);
     // What each pair of robots' own maps both know, by robot index (either order).
     let overlaps: BTreeMap<(usize, usize), (f64, f64)> = (0..outcome.agents.len())
         .flat_map(|i| (i + 1..outcome.agents.len()).map(move |j| (i, j)))
@@ -230,11 +266,21 @@ pub fn report(world: &World, world_name: &str, scenario: &Scenario, outcome: &Ou
             .copied()
             .unwrap_or((0.0, 0.0))
     };
+    let walls = metrics::WallDistance::new(world);
     let agents: Vec<AgentJson> = outcome
         .agents
         .iter()
         .enumerate()
         .map(|(k, a)| {
+            let drift = metrics::Drift::new(&a.world_from_map, &a.path);
+            let local_walls = |g: Option<&engine::OccupancyGrid>| {
+                g.map(|g| metrics::local_walls(g, &drift, &walls))
+                    .unwrap_or_default()
+            };
+            let (merged_walls, own_walls) = (
+                local_walls(a.merged.as_deref()),
+                local_walls(a.local.as_deref()),
+            );
             let acc = a
                 .merged
                 .as_deref()
@@ -252,9 +298,15 @@ pub fn report(world: &World, world_name: &str, scenario: &Scenario, outcome: &Ou
                     pairs_merged.1 += 1;
                     pairs_merged.0 += usize::from(right);
                     let (overlap_m2, overlap_share) = overlap_of(k, j);
+                    let by_overlap = p.last_overlap_error;
                     if overlap_m2 >= OVERLAP_M2 && overlap_share >= OVERLAP_SHARE {
                         pairs_overlapping.1 += 1;
                         pairs_overlapping.0 += usize::from(right);
+                        pairs_overlapping_by_overlap.1 += 1;
+                        pairs_overlapping_by_overlap.0 += usize::from(
+                            by_overlap
+                                .is_some_and(|(m, d)| m <= tol.correct_m && d <= tol.correct_deg),
+                        );
                     }
                     PeerJson {
                         id: outcome.agents[j].robot.to_string(),
@@ -271,6 +323,10 @@ pub fn report(world: &World, world_name: &str, scenario: &Scenario, outcome: &Ou
                             .reduce(f64::max),
                         overlap_m2,
                         overlap_share,
+                        overlap_error_m: by_overlap.map(|e| e.0),
+                        overlap_error_deg: by_overlap.map(|e| e.1),
+                        worst_overlap_error_m: p.worst_overlap_error.map(|e| e.0),
+                        false_merge_overlap: p.ever_false_overlap(),
                     }
                 })
                 .collect();
@@ -280,6 +336,10 @@ pub fn report(world: &World, world_name: &str, scenario: &Scenario, outcome: &Ou
                 local_coverage_final: last.map_or(0.0, |s| s.local_coverage[k]),
                 map_accuracy: acc.agreement(),
                 occupied_accuracy: acc.occupied_agreement(),
+                local_wall_accuracy: merged_walls.accuracy(),
+                doubled_wall_share: merged_walls.doubled_share(),
+                own_local_wall_accuracy: own_walls.accuracy(),
+                own_doubled_wall_share: own_walls.doubled_share(),
                 bytes_sent_per_s: a.bytes_sent as f64 / sim_s,
                 compose_hz: a.stats.compositions as f64 / sim_s,
                 estimates: a.stats.estimates,
@@ -325,6 +385,8 @@ pub fn report(world: &World, world_name: &str, scenario: &Scenario, outcome: &Ou
         false_merges: outcome.false_merges(),
         pairs_merged,
         pairs_overlapping,
+        false_merges_overlap: outcome.false_merges_overlap(),
+        pairs_overlapping_by_overlap,
         time_to_coverage_s: TimesJson {
             team_90: outcome.team_time_to(0.90),
             team_95: outcome.team_time_to(0.95),

@@ -78,6 +78,10 @@ struct SimRobot {
     next_map_s: f64,
     rng: ChaCha8Rng,
     trajectory: Vec<Point2<f64>>,
+    /// `(map_from_robot, world_from_robot)`, the mapper's pose and the true one, kept at
+    /// samples a quarter metre or 5 degrees apart: where its own map really lies
+    /// (`metrics::Drift`).
+    path: Vec<(Se2, Se2)>,
     distance_m: f64,
     blocked_steps: u64,
     replay: Option<ReplayTrack>,
@@ -144,6 +148,9 @@ impl PendingEstimate {
     }
 }
 
+/// Cells of a peer's map read for a placement's overlap error at each sample.
+const OVERLAP_SAMPLES: usize = 300;
+
 /// One metrics sample.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Sample {
@@ -182,6 +189,8 @@ pub struct AgentOutcome {
     pub bytes_sent: u64,
     /// The robot's true trajectory (world frame, one point per sample).
     pub trajectory: Vec<Point2<f64>>,
+    /// Its mapper's pose and the true one along the way (`metrics::Drift`).
+    pub path: Vec<(Se2, Se2)>,
     /// Distance driven.
     pub distance_m: f64,
     /// Where its mapper thinks the robot is against where it is, at the end (metres, deg).
@@ -288,6 +297,15 @@ impl Outcome {
         self.agents
             .iter()
             .map(|a| a.pairs.iter().filter(|p| p.ever_false()).count())
+            .sum()
+    }
+
+    /// The same by the overlap measure (`metrics::overlap_error`): pairs that at some sample
+    /// placed the peer wrongly where the two maps overlap.
+    pub fn false_merges_overlap(&self) -> usize {
+        self.agents
+            .iter()
+            .map(|a| a.pairs.iter().filter(|p| p.ever_false_overlap()).count())
             .sum()
     }
 }
@@ -487,6 +505,7 @@ impl<'w, M: Mesh> Sim<'w, M> {
                     scenario.seed.wrapping_mul(1000).wrapping_add(i as u64 + 1),
                 ),
                 trajectory: vec![start.translation.vector.into()],
+                path: Vec::new(),
                 distance_m: 0.0,
                 blocked_steps: 0,
                 replay: scenario.replay.as_ref().and_then(|r| {
@@ -836,6 +855,21 @@ impl<'w, M: Mesh> Sim<'w, M> {
             .map(|a| a.node.local_grid().cloned())
             .collect();
         let starts: Vec<Se2> = self.robots.iter().map(|r| r.world_from_start).collect();
+        for robot in &mut self.robots {
+            let now = (robot.mapper.map_from_robot(), robot.truth);
+            let moved = robot.path.last().is_none_or(|(m, _)| {
+                let d = m.inverse() * now.0;
+                d.translation.vector.norm() >= 0.25 || d.rotation.angle().abs() >= 5f64.to_radians()
+            });
+            if moved {
+                robot.path.push(now);
+            }
+        }
+        let drifts: Vec<metrics::Drift> = self
+            .robots
+            .iter()
+            .map(|r| metrics::Drift::new(&r.world_from_start, &r.path))
+            .collect();
         // Coverage reads every world cell per map: the costly part, each agent's own.
         type Maps = (Option<Arc<OccupancyGrid>>, Option<Arc<OccupancyGrid>>, Se2);
         let maps: Vec<Maps> = self
@@ -871,6 +905,13 @@ impl<'w, M: Mesh> Sim<'w, M> {
                 let estimate = placement(&agent.node, j);
                 let was_false = track.ever_false();
                 track.sample(t_s, estimate.as_ref(), &truth, &self.tolerance);
+                // The same placement judged where the maps overlap, each through its drift.
+                let overlap = estimate.and_then(|e| {
+                    let own = locals[k].as_deref()?;
+                    let peer = peer_grid(&agent.node, j)?;
+                    metrics::overlap_error(&e, own, &drifts[k], &peer, &drifts[j], OVERLAP_SAMPLES)
+                });
+                track.sample_overlap(t_s, estimate.is_some(), overlap, &self.tolerance);
                 if track.ever_false() && !was_false {
                     // The maps as the estimate that placed the peer saw them, so that a rerun
                     // judges what the agent judged.
@@ -988,6 +1029,7 @@ impl<'w, M: Mesh> Sim<'w, M> {
                 stats: node.stats(),
                 bytes_sent: agent.bytes_sent,
                 trajectory: robot.trajectory,
+                path: robot.path,
                 distance_m: robot.distance_m,
                 pose_error,
                 explored: robot.explorer.done(),
