@@ -210,8 +210,10 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     .collect(),
                 output: args.output,
                 report: args.report,
-                options: engine::merge::MergeOptions::default(),
-                bend: (!args.rigid).then(engine::bend::BendOptions::default),
+                options: engine::merge::MergeOptions {
+                    bend: (!args.rigid).then(engine::bend::BendOptions::default),
+                    ..engine::merge::MergeOptions::default()
+                },
                 pieces: args.pieces,
             };
             let report = agent::merge_files::merge_files(&request)?;

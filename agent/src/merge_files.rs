@@ -5,7 +5,7 @@
 //! frame (map 0's), or `null`; and `elapsed_ms` for the merge itself, from grids in memory to
 //! transforms and merged grid, file reading and writing excluded.
 //!
-//! Maps bend (`engine::bend`) unless the request says rigid: `transform` stays each map's
+//! Maps bend (`engine::bend`) unless the options say rigid: `transform` stays each map's
 //! rigid placement (the eval format), and `bend` says how much the map was corrected where
 //! it has walls, with the pieces' poses when asked for.
 
@@ -13,10 +13,9 @@ use crate::fsutil::atomic_write;
 use crate::mapfile::{self, LoadOptions, MapFileError, SaveOptions};
 use engine::Se2;
 use engine::align::PreparedMap;
-use engine::bend::{self, Bend, BendOptions};
+use engine::bend::{self, Bend};
 use engine::geometry::xytheta;
 use engine::merge::{self, MergeError, MergeOptions, Placement};
-use engine::warp::Warp;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -36,8 +35,6 @@ pub struct MergeRequest {
     pub report: Option<PathBuf>,
     /// Engine parameters.
     pub options: MergeOptions,
-    /// Bend the placed maps (`None`: every map rigid).
-    pub bend: Option<BendOptions>,
     /// Write each bent map's pieces' poses into the report.
     pub pieces: bool,
 }
@@ -245,19 +242,8 @@ pub fn merge_files(request: &MergeRequest) -> Result<ReportJson, MergeFilesError
         },
         &request.options,
     )?;
-    let bends = match &request.bend {
-        Some(b) => bend::bend_estimate(
-            &prepared_refs,
-            &estimate,
-            b,
-            &request.options.align,
-            request.options.threads,
-        ),
-        None => Vec::new(),
-    };
     let estimated_at = started.elapsed();
-    let warps: Vec<Option<&Warp>> = bends.iter().map(|b| b.as_ref().map(|b| &b.warp)).collect();
-    let merged = merge::compose_placed(&refs, &estimate.placements, &warps, &request.options)?;
+    let merged = merge::compose_placed(&refs, &estimate, &request.options)?;
     let elapsed = started.elapsed();
     let elapsed_ms = elapsed.as_secs_f64() * 1e3;
     // One line a pair: for `-v`; a user sees the placements below.
@@ -304,7 +290,7 @@ pub fn merge_files(request: &MergeRequest) -> Result<ReportJson, MergeFilesError
             None => tracing::info!(map = i, "not merged: no verified link to map 0"),
         }
     }
-    for (i, b) in bends.iter().enumerate() {
+    for (i, b) in estimate.bends.iter().enumerate() {
         if let Some(b) = b.as_ref().filter(|b| b.left_rigid.is_none()) {
             tracing::info!(
                 map = i,
@@ -319,7 +305,7 @@ pub fn merge_files(request: &MergeRequest) -> Result<ReportJson, MergeFilesError
     let report = report_of(
         &request.inputs,
         &estimate.placements,
-        &bends,
+        &estimate.bends,
         request.pieces,
         elapsed_ms,
     );

@@ -9,6 +9,7 @@
 use crate::align::{
     self, AlignError, AlignOptions, PairAlignment, PairPrior, PreparedMap, RelationCheck, Rivals,
 };
+use crate::bend::{self, Bend, BendOptions};
 use crate::compose::{self, ComposeError, ComposeInput, ComposeOptions};
 use crate::geometry::Se2;
 use crate::grid::{GridGeometry, OccupancyGrid};
@@ -38,6 +39,9 @@ pub struct MergeOptions {
     pub link_sigma_theta_rad: f64,
     /// Pairs aligned at once (threads).
     pub threads: usize,
+    /// Bending of placed maps after the global correction (see [`crate::bend`]); `None`, the
+    /// default, places every map as one rigid body.
+    pub bend: Option<BendOptions>,
 }
 
 impl Default for MergeOptions {
@@ -51,6 +55,7 @@ impl Default for MergeOptions {
             link_sigma_cells: 1.0,
             link_sigma_theta_rad: 0.01,
             threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            bend: None,
         }
     }
 }
@@ -116,6 +121,20 @@ pub struct Estimate {
     pub pairs: Vec<PairReport>,
     /// The pose graph's answer, with rejected links.
     pub solution: Solution,
+    /// What bending did to each map (`None` for map 0 and maps not placed); empty when
+    /// [`MergeOptions::bend`] is `None`.
+    pub bends: Vec<Option<Bend>>,
+}
+
+impl Estimate {
+    /// Map `i`'s warp into map 0's frame when it was bent (not left rigid).
+    pub fn warp(&self, i: usize) -> Option<&Warp> {
+        self.bends
+            .get(i)?
+            .as_ref()
+            .filter(|b| b.left_rigid.is_none())
+            .map(|b| &b.warp)
+    }
 }
 
 /// The finest resolution among the grids.
@@ -542,11 +561,17 @@ pub fn estimate(
             }
         })
         .collect();
-    Ok(Estimate {
+    let mut estimate = Estimate {
         placements,
         pairs,
         solution,
-    })
+        bends: Vec::new(),
+    };
+    if let Some(bend) = &options.bend {
+        estimate.bends =
+            bend::bend_estimate(maps, &estimate, bend, &options.align, options.threads);
+    }
+    Ok(estimate)
 }
 
 /// Which maps the links `(i, j)` join to map 0.
@@ -765,23 +790,22 @@ fn in_parallel<J: Sync, R: Send>(
         .collect()
 }
 
-/// Composes the placed maps into one grid in map 0's frame, each through its warp where
-/// `warps` gives one (see [`crate::bend`]; an empty slice composes every map rigidly).
+/// Composes the placed maps of `estimate` into one grid in map 0's frame, each bent map
+/// through its warp.
 pub fn compose_placed(
     grids: &[&OccupancyGrid],
-    placements: &[Placement],
-    warps: &[Option<&Warp>],
+    estimate: &Estimate,
     options: &MergeOptions,
 ) -> Result<OccupancyGrid, MergeError> {
     let inputs: Vec<ComposeInput<'_>> = grids
         .iter()
-        .zip(placements)
+        .zip(&estimate.placements)
         .enumerate()
         .filter_map(|(i, (g, p))| {
             p.map0_from_map.map(|t| ComposeInput {
                 grid: g,
                 merged_from_map: t,
-                warp: warps.get(i).copied().flatten(),
+                warp: estimate.warp(i),
             })
         })
         .collect();
