@@ -8,6 +8,7 @@
 use crate::mesh::zenoh::ZenohSettings;
 use crate::node::{NodeConfig, Timing};
 use clap::Args;
+use engine::bend::BendOptions;
 use engine::merge::MergeOptions;
 use protocol::{RobotId, SwarmId};
 use serde::{Deserialize, Serialize};
@@ -60,6 +61,12 @@ links_interval_ms = 5000
 # Grid deltas between two keyframes.
 keyframe_interval = 50
 
+[merge]
+# Bend peers' maps that drifted (pieces of about 8 m corrected within what drift explains)
+# instead of placing each as one rigid body. Off by default: on replays of real logs it cost
+# up to three times the CPU and did not yet make merged walls sharper.
+bend = false
+
 [output]
 # Folder for merged.pgm, merged.yaml and status.json, written atomically. Unset: no files.
 # dir = "/var/lib/swarm-agent/out"
@@ -86,6 +93,8 @@ pub struct Config {
     pub zenoh: ZenohConfig,
     /// Rates.
     pub rates: RatesConfig,
+    /// The merge engine.
+    pub merge: MergeConfig,
     /// Output files.
     pub output: OutputConfig,
     /// HTTP view.
@@ -136,6 +145,14 @@ pub struct RatesConfig {
     pub keyframe_interval: u32,
 }
 
+/// `[merge]`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MergeConfig {
+    /// Bend peers' maps (`engine::bend`).
+    pub bend: bool,
+}
+
 /// `[output]`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -162,6 +179,7 @@ impl Default for Config {
             map: MapConfig::default(),
             zenoh: ZenohConfig::default(),
             rates: RatesConfig::default(),
+            merge: MergeConfig::default(),
             output: OutputConfig::default(),
             http: HttpConfig::default(),
         }
@@ -297,6 +315,9 @@ pub struct RunArgs {
     /// Grid deltas between two keyframes [default: 50]
     #[arg(long, env = "SWARM_KEYFRAME_INTERVAL")]
     pub keyframe_interval: Option<u32>,
+    /// Bend peers' maps that drifted instead of placing each rigidly [default: false]
+    #[arg(long, env = "SWARM_BEND")]
+    pub bend: Option<bool>,
     /// Folder for merged.pgm, merged.yaml and status.json.
     #[arg(long, visible_alias = "out", env = "SWARM_OUTPUT")]
     pub output: Option<PathBuf>,
@@ -390,6 +411,7 @@ impl Config {
         );
         set(&mut self.rates.links_interval_ms, &args.links_interval_ms);
         set(&mut self.rates.keyframe_interval, &args.keyframe_interval);
+        set(&mut self.merge.bend, &args.bend);
         if args.output.is_some() {
             self.output.dir.clone_from(&args.output);
         }
@@ -446,7 +468,10 @@ impl Config {
                 epoch,
                 timing,
                 keyframe_interval: self.rates.keyframe_interval,
-                merge: MergeOptions::default(),
+                merge: MergeOptions {
+                    bend: self.merge.bend.then(BendOptions::default),
+                    ..MergeOptions::default()
+                },
             },
             zenoh: ZenohSettings {
                 listen: self.zenoh.listen.clone(),

@@ -231,7 +231,7 @@ th, td { border: 1px solid #bbb; padding: 2px 8px; text-align: left; }
 <div id="msg"></div>
 <canvas id="map" width="1" height="1"></canvas>
 <table>
-<thead><tr><th>peer</th><th>alive</th><th>merged</th><th>confidence</th><th>last seen</th></tr></thead>
+<thead><tr><th>peer</th><th>alive</th><th>merged</th><th>confidence</th><th>bend</th><th>last seen</th></tr></thead>
 <tbody id="peers"></tbody>
 </table>
 <script>
@@ -256,6 +256,18 @@ function drawRobot(info, pose, label, colour) {
   ctx.font = Math.round(3 * r) + "px sans-serif";
   ctx.fillText(label, px + 1.5 * r, py - 1.5 * r);
 }
+// Each peer in its own colour, the same on the map and in the table; grey when not alive.
+const PALETTE = ["#06c", "#e69f00", "#009e73", "#cc79a7", "#56b4e9", "#d55e00", "#7a5", "#95c"];
+const colourOf = (p, k) => p.alive ? PALETTE[k % PALETTE.length] : "#888";
+function drawGoal(info, goal, colour) {
+  const [px, py] = toPixel(info, goal[0], goal[1]);
+  const r = Math.max(4, canvas.width / 150);
+  ctx.strokeStyle = colour;
+  ctx.lineWidth = Math.max(1, r / 3);
+  ctx.beginPath(); ctx.arc(px, py, 1.5 * r, 0, 2 * Math.PI); ctx.stroke();
+  ctx.beginPath(); ctx.moveTo(px - r, py - r); ctx.lineTo(px + r, py + r);
+  ctx.moveTo(px - r, py + r); ctx.lineTo(px + r, py - r); ctx.stroke();
+}
 function draw() {
   if (!map) return;
   if (canvas.width !== map.naturalWidth || canvas.height !== map.naturalHeight) {
@@ -265,19 +277,25 @@ function draw() {
   const info = latest && latest.map;
   // The image and the status are fetched apart; draw robots only when they agree on the map.
   if (!info || info.width !== canvas.width || info.height !== canvas.height) return;
-  for (const p of latest.peers) if (p.pose) drawRobot(info, p.pose, p.id, p.alive ? "#06c" : "#888");
+  latest.peers.forEach((p, k) => {
+    if (p.goal) drawGoal(info, p.goal, colourOf(p, k));
+    if (p.pose) drawRobot(info, p.pose, p.id, colourOf(p, k));
+  });
   if (latest.pose) drawRobot(info, latest.pose, latest.robot_id, "#d00");
 }
 function table(peers) {
   const body = document.getElementById("peers");
   body.replaceChildren();
-  for (const p of peers) {
+  peers.forEach((p, k) => {
     const row = body.insertRow();
     const seen = p.last_seen_s_ago == null ? "never" : p.last_seen_s_ago.toFixed(1) + " s ago";
-    for (const text of [p.id, p.alive ? "yes" : "no", p.merged ? "yes" : "no", p.confidence.toFixed(2), seen]) {
+    // How far its map was bent into mine where it has walls.
+    const bend = p.bend_m == null ? "" : p.bend_m.toFixed(2) + " m / " + p.bend_deg.toFixed(1) + "\u00b0";
+    for (const text of [p.id, p.alive ? "yes" : "no", p.merged ? "yes" : "no", p.confidence.toFixed(2), bend, seen]) {
       row.insertCell().textContent = text;
     }
-  }
+    row.cells[0].style.color = colourOf(p, k);
+  });
 }
 const loadMap = () => new Promise(resolve => {
   const img = new Image();

@@ -52,8 +52,16 @@ pub struct PeerJson {
     pub grid_revision: Option<u64>,
     /// Its current map is placed in mine.
     pub merged: bool,
-    /// `my_map_from_peer_map`, if merged.
+    /// `my_map_from_peer_map`, if merged: for a map that bends, its best rigid fit where it
+    /// overlaps the maps it is linked to.
     pub transform: Option<XyTheta>,
+    /// How much its map was bent into mine: the largest shift from `transform` where it has
+    /// walls, metres (0 when placed rigidly; null when not merged).
+    #[serde(default)]
+    pub bend_m: Option<f64>,
+    /// The largest turn from `transform` there, degrees.
+    #[serde(default)]
+    pub bend_deg: Option<f64>,
     /// Its robot's pose in my map frame, if merged and known.
     pub pose: Option<XyTheta>,
     /// Standard deviation of `pose`: position (metres).
@@ -149,7 +157,9 @@ impl From<&PeerStatus> for PeerJson {
             pose: p.pose.as_ref().map(XyTheta::from),
             pose_sigma_m: p.pose_sigma.map(|s| s.0),
             pose_sigma_rad: p.pose_sigma.map(|s| s.1),
-            confidence: p.placed.map_or(0.0, |q| q.confidence),
+            bend_m: p.placed.as_ref().map(|q| q.bend.0),
+            bend_deg: p.placed.as_ref().map(|q| q.bend.1.to_degrees()),
+            confidence: p.placed.as_ref().map_or(0.0, |q| q.confidence),
             older_maps: p.older_maps,
             goal: p.goal.map(|g| [g.x, g.y]),
         }

@@ -87,6 +87,8 @@ fn status(robot_id: &str, grid: Option<&OccupancyGrid>) -> StatusJson {
                 y: -0.25,
                 theta: 0.1,
             }),
+            bend_m: Some(0.12),
+            bend_deg: Some(0.8),
             pose: Some(XyTheta {
                 x: 0.5,
                 y: 0.3,

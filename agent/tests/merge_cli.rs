@@ -416,3 +416,75 @@ fn a_map_that_bends_is_bent_onto_the_building_and_rigid_on_request() {
         "walls RMS: bent {bent_rms:.2} cells, rigid {rigid_rms:.2} cells"
     );
 }
+
+#[test]
+fn a_live_estimate_bends_a_peer_map_only_when_asked() {
+    use agent::node::merger::{EstimateJob, MergeInput, PairKnowledge};
+    use agent::node::peers::MapKey;
+    use std::collections::BTreeMap;
+    use std::sync::Arc;
+    let tmp = tempfile::tempdir().unwrap();
+    let (world, bent, _) = bent_building(tmp.path(), 1f64.to_radians() / 10.0);
+    let load = |p: &Path| {
+        Arc::new(
+            agent::mapfile::load_map(p, &Default::default())
+                .unwrap()
+                .grid,
+        )
+    };
+    let key = |robot: &str| MapKey {
+        robot: protocol::keys::RobotId::new(robot).unwrap(),
+        epoch: 1,
+    };
+    let input = |robot: &str, grid: Arc<engine::OccupancyGrid>| MergeInput {
+        key: key(robot),
+        known_cells: grid.known_cells(),
+        grid,
+        revision: 1,
+        features: None,
+    };
+    let job = |bend: Option<engine::bend::BendOptions>, proven: Vec<engine::merge::ProvenLink>| {
+        EstimateJob::new(
+            vec![input("me", load(&world)), input("peer", load(&bent))],
+            &BTreeMap::new(),
+            |_| None,
+            Vec::new(),
+            PairKnowledge {
+                proven,
+                ..PairKnowledge::default()
+            },
+            engine::merge::MergeOptions {
+                bend,
+                ..Default::default()
+            },
+        )
+        .run()
+    };
+    // A new pair is on probation first; the second estimate, knowing it, places the peer.
+    let first = job(None, Vec::new());
+    let found = first.verified[0].alignment.a_map_from_b_map.unwrap();
+    let proven = || {
+        vec![engine::merge::ProvenLink {
+            hint: engine::merge::PairHint {
+                i: 0,
+                j: 1,
+                i_from_j: found,
+            },
+            min_agree: 0,
+        }]
+    };
+    let run = |bend| {
+        let outcome = job(bend, proven());
+        outcome.placed.unwrap().get(&key("peer")).cloned().unwrap()
+    };
+    let rigid = run(None);
+    assert!(rigid.warp.is_none());
+    assert_eq!(rigid.bend, (0.0, 0.0));
+    let bent = run(Some(engine::bend::BendOptions::default()));
+    let warp = bent.warp.as_ref().expect("the peer's map is bent");
+    assert!(bent.bend.1 > 0.3f64.to_radians(), "{:?}", bent.bend);
+    // The peer's points are carried through the warp, not the rigid placement.
+    let p = nalgebra::Point2::new(10.0, 2.0);
+    assert_eq!(bent.carry(p), warp.apply(p));
+    assert_eq!(bent.my_from_map, rigid.my_from_map);
+}

@@ -87,6 +87,9 @@ enum Command {
         /// Map from the log's raw odometry with scan matching, not from its corrected poses.
         #[arg(long)]
         raw_odometry: bool,
+        /// The agents bend peers' maps that drifted (`swarm-agent run --bend`).
+        #[arg(long)]
+        bend: bool,
         /// Where the report, maps and charts go.
         #[arg(long, default_value = "sim-out/replay")]
         out: PathBuf,
@@ -147,6 +150,9 @@ struct RunArgs {
     /// Trust odometry: no scan matching.
     #[arg(long)]
     no_scan_matching: bool,
+    /// The agents bend peers' maps that drifted (`swarm-agent run --bend`).
+    #[arg(long)]
+    bend: bool,
     /// Simulated seconds a merge estimate takes (it runs beside the robots, as on a robot's
     /// spare core); 0 runs it inline, at once.
     #[arg(long, default_value_t = 0.5)]
@@ -276,6 +282,7 @@ fn run(cli: Cli) -> Result<()> {
             robots,
             seconds,
             raw_odometry,
+            bend,
             out,
         } => {
             let scans = sim_harness::carmen::read_log(&log)?;
@@ -287,6 +294,7 @@ fn run(cli: Cli) -> Result<()> {
             let scenario = Scenario {
                 replay: Some(replay),
                 scan_matching: raw_odometry,
+                bend,
                 ..Scenario::new(robots, seconds, 0)
             };
             scenario.validate().map_err(anyhow::Error::msg)?;
@@ -368,6 +376,7 @@ fn scenario_of(args: &RunArgs) -> Result<Scenario> {
         mesh,
         partition,
         scan_matching: !args.no_scan_matching,
+        bend: args.bend,
         estimate_latency_s: args.estimate_latency,
         ..Scenario::new(args.robots, args.seconds, args.seed)
     };

@@ -280,8 +280,9 @@ impl Drift {
     }
 }
 
-/// Error of an estimated `a_map_from_b_map` where the two maps overlap, each read through its
-/// drift: over known cells of `b` (about `samples` of them, evenly spread) whose content lies
+/// Error of an estimated placement of map `b` in map `a` (`a_from_b(p)`: the rigid transform
+/// that carries `b` near its point `p`, one transform for a rigid placement, a warp's local
+/// one for a map that bends) where the two maps overlap, each read through its drift: over known cells of `b` (about `samples` of them, evenly spread) whose content lies
 /// where `a` knows cells, or that the estimate lays on cells `a` knows, the mean distance between where the estimate puts each and where
 /// `a` shows the same place (metres), and the mean turn between the estimate and the local
 /// true relation (degrees). `None` when they overlap on fewer than ten of the cells read.
@@ -289,7 +290,7 @@ impl Drift {
 /// the poses that mapped it: good to the drift between nearby poses. With drift, this is the error
 /// that matters: a placement right where the maps overlap can be metres off at a peer's start.
 pub fn overlap_error(
-    a_from_b: &Se2,
+    a_from_b: &dyn Fn(Point2<f64>) -> Se2,
     a: &OccupancyGrid,
     drift_a: &Drift,
     b: &OccupancyGrid,
@@ -311,6 +312,7 @@ pub fn overlap_error(
                 continue;
             }
             let p = gb.cell_centre_m(col as i64, row as i64);
+            let estimate = a_from_b(p);
             let world_from_b = drift_b.world_from_map_at(p);
             let x = world_from_b * p;
             let a_from_world = drift_a.map_from_world_at(x);
@@ -322,13 +324,13 @@ pub fn overlap_error(
             };
             // Where the maps overlap in truth, or where the estimate says they do: a map placed
             // onto cells it truly shares nothing with is wrong there.
-            if !(knows(q) || knows(a_from_b * p)) {
+            if !(knows(q) || knows(estimate * p)) {
                 continue;
             }
             let truth = a_from_world * world_from_b;
             n += 1;
-            sum_m += (a_from_b * p - q).norm();
-            sum_deg += wrap_angle(a_from_b.rotation.angle() - truth.rotation.angle())
+            sum_m += (estimate * p - q).norm();
+            sum_deg += wrap_angle(estimate.rotation.angle() - truth.rotation.angle())
                 .abs()
                 .to_degrees();
         }
@@ -763,9 +765,9 @@ mod tests {
         let b = strip(12.0, 2.0, 0.0, 10.0);
         let rigid = Drift::new(&Se2::identity(), &[]);
         // Rigid maps: the true relation has no error, a shifted one its shift.
-        let (m, deg) = overlap_error(&Se2::identity(), &a, &rigid, &b, &rigid, 300).unwrap();
+        let (m, deg) = overlap_error(&|_| Se2::identity(), &a, &rigid, &b, &rigid, 300).unwrap();
         assert!(m < 1e-9 && deg < 1e-9, "{m} {deg}");
-        let (m, _) = overlap_error(&se2(1.0, 0.0, 0.0), &a, &rigid, &b, &rigid, 300).unwrap();
+        let (m, _) = overlap_error(&|_| se2(1.0, 0.0, 0.0), &a, &rigid, &b, &rigid, 300).unwrap();
         assert!((m - 1.0).abs() < 1e-9, "{m}");
         // B's mapper drifted sideways 5 cm a metre: near x = 9 its map is 0.45 m off the
         // world, so the start's relation is wrong where the maps overlap and the local one right.
@@ -776,14 +778,15 @@ mod tests {
             })
             .collect();
         let drifted = Drift::new(&Se2::identity(), &path);
-        let (start, _) = overlap_error(&Se2::identity(), &a, &rigid, &b, &drifted, 300).unwrap();
+        let (start, _) =
+            overlap_error(&|_| Se2::identity(), &a, &rigid, &b, &drifted, 300).unwrap();
         let (local, _) =
-            overlap_error(&se2(0.0, 0.45, 0.0), &a, &rigid, &b, &drifted, 300).unwrap();
+            overlap_error(&|_| se2(0.0, 0.45, 0.0), &a, &rigid, &b, &drifted, 300).unwrap();
         assert!(start > 0.35 && local < 0.1, "start {start}, local {local}");
         // Maps that share nothing have no overlap error.
         let far = strip(12.0, 2.0, 0.0, 3.0);
         assert_eq!(
-            overlap_error(&Se2::identity(), &a, &rigid, &far, &rigid, 300),
+            overlap_error(&|_| Se2::identity(), &a, &rigid, &far, &rigid, 300),
             None
         );
     }

@@ -112,6 +112,9 @@ pub struct ScenarioJson {
     pub start: String,
     /// Scan matching on.
     pub scan_matching: bool,
+    /// The agents bent peers' maps.
+    #[serde(default)]
+    pub bend: bool,
 }
 
 /// The world.
@@ -367,6 +370,7 @@ pub fn report(world: &World, world_name: &str, scenario: &Scenario, outcome: &Ou
                 StartMode::Scattered => "scattered".into(),
             },
             scan_matching: scenario.scan_matching,
+            bend: scenario.bend,
         },
         world: WorldJson {
             width_m: f64::from(geo.width()) * geo.res_m_per_cell(),
@@ -417,8 +421,8 @@ pub fn report(world: &World, world_name: &str, scenario: &Scenario, outcome: &Ou
     }
 }
 
-/// Writes the report and every picture and chart into `dir` (created if needed); returns the
-/// report.
+/// Writes the report, every agent's merged map and its robot's own map (`own_<id>`, raw mode),
+/// and every picture and chart into `dir` (created if needed); returns the report.
 pub fn write_outputs(
     dir: &Path,
     world: &World,
@@ -441,6 +445,14 @@ pub fn write_outputs(
         picture::map_with_robots(grid, &a.believed_positions)
             .save(&png)
             .map_err(|e| write_err(&png, e))?;
+        // The robot's own map, losslessly, for `swarm-agent merge` of the robots' maps.
+        if let Some(own) = a.local.as_deref() {
+            let yaml = dir.join(format!("own_{}.yaml", a.robot));
+            let raw = SaveOptions {
+                mode: agent::mapfile::MapMode::Raw,
+            };
+            save_map(own, &yaml, &raw).map_err(|e| write_err(&yaml, e))?;
+        }
     }
     let trajectories: Vec<_> = outcome
         .agents

@@ -135,6 +135,8 @@ pub struct Scenario {
     pub odometry: OdometryNoise,
     /// Match each scan against the robot's own map to bound odometry drift.
     pub scan_matching: bool,
+    /// The agents bend peers' maps (`engine::bend`) instead of placing each rigidly.
+    pub bend: bool,
     /// The agents' rates (the merge loop's 20 Hz among them).
     pub timing: Timing,
     /// Control and simulation step rate.
@@ -172,6 +174,7 @@ impl Scenario {
             drive: DiffDrive::default(),
             odometry: OdometryNoise::typical(),
             scan_matching: true,
+            bend: false,
             timing: Timing::default(),
             control_hz: 20.0,
             map_interval_s: 1.0,

@@ -524,6 +524,7 @@ impl<'w, M: Mesh> Sim<'w, M> {
                 keyframe_interval: 50,
                 merge: MergeOptions {
                     threads: 1,
+                    bend: scenario.bend.then(engine::bend::BendOptions::default),
                     ..MergeOptions::default()
                 },
             };
@@ -905,12 +906,22 @@ impl<'w, M: Mesh> Sim<'w, M> {
                 let estimate = placement(&agent.node, j);
                 let was_false = track.ever_false();
                 track.sample(t_s, estimate.as_ref(), &truth, &self.tolerance);
-                // The same placement judged where the maps overlap, each through its drift.
-                let overlap = estimate.and_then(|e| {
-                    let own = locals[k].as_deref()?;
-                    let peer = peer_grid(&agent.node, j)?;
-                    metrics::overlap_error(&e, own, &drifts[k], &peer, &drifts[j], OVERLAP_SAMPLES)
-                });
+                // The same placement judged where the maps overlap, each through its drift, the
+                // peer's map carried as the agent carries it (bent or rigid).
+                let overlap = current_map(&agent.node, j)
+                    .and_then(|key| agent.node.placement(&key).cloned())
+                    .and_then(|placed| {
+                        let own = locals[k].as_deref()?;
+                        let peer = peer_grid(&agent.node, j)?;
+                        metrics::overlap_error(
+                            &|p| placed.local(p),
+                            own,
+                            &drifts[k],
+                            &peer,
+                            &drifts[j],
+                            OVERLAP_SAMPLES,
+                        )
+                    });
                 track.sample_overlap(t_s, estimate.is_some(), overlap, &self.tolerance);
                 if track.ever_false() && !was_false {
                     // The maps as the estimate that placed the peer saw them, so that a rerun

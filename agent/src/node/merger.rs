@@ -9,7 +9,8 @@ use engine::grid::OccupancyGrid;
 use engine::merge::{
     self, Estimate, MergeError, MergeOptions, PairHint, PairReport, PairRivals, Priors, ProvenLink,
 };
-use nalgebra::Vector3;
+use engine::warp::Warp;
+use nalgebra::{Point2, Vector3};
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -151,10 +152,16 @@ pub struct VerifiedPair {
 }
 
 /// Where one map was placed.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Placed {
-    /// `my_map_from_map`.
+    /// `my_map_from_map`: the map's rigid placement (for a map that bends, its best rigid fit
+    /// where it overlaps the maps it is linked to).
     pub my_from_map: Se2,
+    /// A map that bends: the warp that carries it into my map, in place of `my_from_map`.
+    pub warp: Option<Arc<Warp>>,
+    /// How far the warp departs from `my_from_map` where the map has walls: metres, and
+    /// radians (zero when rigid).
+    pub bend: (f64, f64),
     /// Confidence of its best link, 0..=1.
     pub confidence: f64,
     /// Standard deviations of (x, y, theta) from the global correction.
@@ -195,6 +202,20 @@ pub struct EstimateOutcome {
     pub settled_pairs: usize,
     /// Wall time it took.
     pub elapsed: Duration,
+}
+
+impl Placed {
+    /// Where a point of the map lies in mine.
+    pub fn carry(&self, p: Point2<f64>) -> Point2<f64> {
+        self.warp
+            .as_ref()
+            .map_or(self.my_from_map * p, |w| w.apply(p))
+    }
+
+    /// The rigid transform that carries the map near its point `p` into mine.
+    pub fn local(&self, p: Point2<f64>) -> Se2 {
+        self.warp.as_ref().map_or(self.my_from_map, |w| w.local(p))
+    }
 }
 
 impl EstimateJob {
@@ -502,10 +523,17 @@ fn placements(
                 .iter()
                 .filter(|r| (r.i == k || r.j == k) && r.usable())
                 .max_by(|a, b| a.alignment.confidence.total_cmp(&b.alignment.confidence));
+            let bent = estimate
+                .bends
+                .get(k)
+                .and_then(Option::as_ref)
+                .filter(|b| b.left_rigid.is_none());
             Some((
                 key,
                 Placed {
                     my_from_map: p.map0_from_map?,
+                    warp: bent.map(|b| Arc::new(b.warp.clone())),
+                    bend: bent.map_or((0.0, 0.0), |b| (b.shift_m, b.turn_rad)),
                     confidence: p.confidence,
                     sigma: p.sigma,
                     acceptance: best.map_or(0.0, |r| r.alignment.agreement.acceptance()),

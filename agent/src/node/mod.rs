@@ -24,6 +24,7 @@ use engine::features::FeatureSet;
 use engine::geometry::{Se2, xytheta};
 use engine::grid::OccupancyGrid;
 use engine::merge::MergeOptions;
+use engine::warp::Warp;
 use merger::{Placed, PreparationPool, Prepared};
 use nalgebra::Point2;
 use peers::{GridOutcome, MapKey, PeerGoal, PeerPose, PeerTable};
@@ -730,8 +731,14 @@ impl Node {
         self.merge.compose_dirty = false;
         self.merge.composed_at = Some(now.mono);
         let clock = std::time::Instant::now();
-        let mut inputs: Vec<(MapKey, u64, Arc<OccupancyGrid>, Se2)> =
-            vec![(self.me.clone(), self.local.revision, own, Se2::identity())];
+        type Input = (MapKey, u64, Arc<OccupancyGrid>, Se2, Option<Arc<Warp>>);
+        let mut inputs: Vec<Input> = vec![(
+            self.me.clone(),
+            self.local.revision,
+            own,
+            Se2::identity(),
+            None,
+        )];
         for (k, p) in &self.merge.placed {
             if *k == self.me {
                 continue;
@@ -740,7 +747,13 @@ impl Node {
                 continue;
             };
             if let (Some(grid), Some(revision)) = (map.grid(), map.revision()) {
-                inputs.push((k.clone(), revision, Arc::clone(grid), p.my_from_map));
+                inputs.push((
+                    k.clone(),
+                    revision,
+                    Arc::clone(grid),
+                    p.my_from_map,
+                    p.warp.clone(),
+                ));
             }
         }
         // Each map keeps one id for the compositor for as long as this node runs.
@@ -754,10 +767,14 @@ impl Node {
         let items: Vec<ComposeItem<'_>> = inputs
             .iter()
             .zip(&ids)
-            .map(|((_, revision, grid, t), &id)| ComposeItem {
+            .map(|((_, revision, grid, t, warp), &id)| ComposeItem {
                 id,
                 revision: *revision,
-                input: ComposeInput::rigid(grid, *t),
+                input: ComposeInput {
+                    grid,
+                    merged_from_map: *t,
+                    warp: warp.as_deref(),
+                },
             })
             .collect();
         let compositor = match &mut self.merge.compositor {
@@ -811,7 +828,7 @@ impl Node {
                 let placed = current
                     .as_ref()
                     .and_then(|k| self.merge.placed.get(k))
-                    .copied();
+                    .cloned();
                 let older_maps = self
                     .merge
                     .placed
@@ -824,7 +841,8 @@ impl Node {
                         epoch: pose.epoch,
                     };
                     let p = self.merge.placed.get(&key)?;
-                    Some((p.my_from_map * pose.map_from_robot, pose_sigma(p, pose)))
+                    let here = Point2::from(pose.map_from_robot.translation.vector);
+                    Some((p.local(here) * pose.map_from_robot, pose_sigma(p, pose)))
                 });
                 let goal = peer.goal.as_ref().and_then(|goal| {
                     let fresh =
@@ -834,7 +852,7 @@ impl Node {
                         epoch: goal.epoch,
                     };
                     let p = self.merge.placed.get(&key)?;
-                    Some(p.my_from_map * goal.target.filter(|_| fresh)?)
+                    Some(p.carry(goal.target.filter(|_| fresh)?))
                 });
                 PeerStatus {
                     robot: robot.clone(),
@@ -1058,6 +1076,8 @@ mod tests {
         };
         let placed = Placed {
             my_from_map: Se2::identity(),
+            warp: None,
+            bend: (0.0, 0.0),
             confidence: 0.9,
             sigma: None,
             acceptance: 0.9,
