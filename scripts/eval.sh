@@ -8,6 +8,9 @@
 #     --suite   suite folder (default target/eval-suite, gitignored)
 #     --regen   delete and regenerate the suite even if it is up to date
 #     --generate-only   make sure the venv and the suite exist, run nothing
+#     --scale K        K times as many cases per line of the spec (default 1)
+#     --seed-offset N  add N to every seed of the spec: other cases of the same kinds
+#                      (e.g. --suite target/eval-x3 --scale 3 --seed-offset 100)
 #
 # environment:
 #   SHARED_EVAL  folder with make_cases.py, baselines.py, score.py, gridio.py
@@ -50,12 +53,16 @@ maps_dir=${SHARED_MAPS:-$shared/../data/maps}
 suite=target/eval-suite
 regen=0
 gen_only=0
+scale=1
+seed_offset=0
 methods=()
 while [ $# -gt 0 ]; do
   case $1 in
     --suite) suite=$2; shift 2 ;;
     --regen) regen=1; shift ;;
     --generate-only) gen_only=1; shift ;;
+    --scale) scale=$2; shift 2 ;;
+    --seed-offset) seed_offset=$2; shift 2 ;;
     -h|--help) sed -n '2,/^set -uo/p' "$0" | sed '$d; s/^# \{0,1\}//'; exit 0 ;;
     mexplore|mexplore-ros2|seed|project) methods+=("$1"); shift ;;
     *) echo "eval.sh: unknown argument '$1' (see --help)" >&2; exit 2 ;;
@@ -93,6 +100,11 @@ swarm belgioioso_corrected   4 4 0.2  3
 neg   freiburg_079_corrected 4 2 0.08 4 --negative
 neg   fhw_corrected          4 2 0.08 4 --negative
 neg   belgioioso_corrected   4 2 0.08 4 --negative'
+
+# Scaled and offset as asked (the defaults leave it as written).
+spec=$(while read -r cat map n k share seed extra; do
+  echo "$cat $map $((n * scale)) $k $share $((seed + seed_offset)) $extra" | sed 's/ *$//'
+done <<<"$spec")
 
 stamp="$suite/.spec"
 if [ $regen = 1 ] || [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$spec" ]; then

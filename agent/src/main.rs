@@ -62,7 +62,7 @@ struct MergeArgs {
     /// like any other guess. Repeatable.
     #[arg(long = "known-pose", value_parser = parse_known_pose, allow_hyphen_values = true)]
     known_pose: Vec<(usize, [f64; 3])>,
-    /// Place every map as one rigid body: no bending of maps whose SLAM drifted.
+    /// Place and judge every map as one rigid body: no bending of maps whose SLAM drifted.
     #[arg(long)]
     rigid: bool,
     /// Write each bent map's pieces' poses into the report.
@@ -175,6 +175,21 @@ fn init_logging(verbose: u8) {
         .init();
 }
 
+/// The engine's options for `swarm-agent merge`: maps bend, and a pair is judged bent too,
+/// unless `rigid`.
+fn merge_options(rigid: bool) -> engine::merge::MergeOptions {
+    let bend = (!rigid).then(engine::bend::BendOptions::default);
+    let defaults = engine::merge::MergeOptions::default();
+    engine::merge::MergeOptions {
+        bend,
+        align: engine::align::AlignOptions {
+            elastic: bend,
+            ..defaults.align
+        },
+        ..defaults
+    }
+}
+
 fn parse_known_pose(s: &str) -> Result<(usize, [f64; 3]), String> {
     let (i, pose) = s
         .split_once('=')
@@ -210,10 +225,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     .collect(),
                 output: args.output,
                 report: args.report,
-                options: engine::merge::MergeOptions {
-                    bend: (!args.rigid).then(engine::bend::BendOptions::default),
-                    ..engine::merge::MergeOptions::default()
-                },
+                options: merge_options(args.rigid),
                 pieces: args.pieces,
             };
             let report = agent::merge_files::merge_files(&request)?;

@@ -418,6 +418,53 @@ fn a_map_that_bends_is_bent_onto_the_building_and_rigid_on_request() {
 }
 
 #[test]
+fn a_map_bent_beyond_the_rigid_verdict_is_merged_bent() {
+    // 1.5 degrees per 10 m: the rigid verdict refuses the pair, the bent one places it.
+    let tmp = tempfile::tempdir().unwrap();
+    let (world, bent, truth) = bent_building(tmp.path(), 1.5f64.to_radians() / 10.0);
+    let run = |extra: &[&str]| {
+        let report = tmp.path().join("r.json");
+        let status = Command::new(env!("CARGO_BIN_EXE_swarm-agent"))
+            .arg("merge")
+            .args(extra)
+            .arg("--report")
+            .arg(&report)
+            .arg(&world)
+            .arg(&bent)
+            .status()
+            .unwrap();
+        assert!(status.success());
+        let r: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(report).unwrap()).unwrap();
+        r["maps"][1].clone()
+    };
+    assert!(!run(&["--rigid"])["merged"].as_bool().unwrap());
+    let m = run(&["--pieces"]);
+    assert!(m["merged"].as_bool().unwrap(), "{m}");
+    let warp = warp_of(m["bend"]["nodes"].as_array().unwrap());
+    let map = agent::mapfile::load_map(&bent, &Default::default())
+        .unwrap()
+        .grid;
+    let g = map.geometry();
+    let w = g.width() as usize;
+    let (n, sum) = map
+        .cells()
+        .iter()
+        .enumerate()
+        .filter(|(_, v)| **v == 100)
+        .step_by(5)
+        .map(|(i, _)| g.cell_centre_m((i % w) as i64, (i / w) as i64))
+        .fold((0usize, 0.0), |(n, s), p| {
+            (
+                n + 1,
+                s + (warp.apply(p) - truth.world_from_map(p)).norm_squared(),
+            )
+        });
+    let rms = (sum / n as f64).sqrt() / 0.05;
+    assert!(rms < 1.0, "walls {rms:.2} cells RMS from the truth");
+}
+
+#[test]
 fn a_live_estimate_bends_a_peer_map_only_when_asked() {
     use agent::node::merger::{EstimateJob, MergeInput, PairKnowledge};
     use agent::node::peers::MapKey;

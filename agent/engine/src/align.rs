@@ -8,6 +8,7 @@
 //! beats the best hypothesis that is not a small perturbation of it: in buildings whose corridors
 //! look alike, rejecting is right and guessing is wrong.
 
+use crate::bend::{BendOptions, Partner};
 use crate::correlative::{self, Hit, Layer, ScoreField, SearchOptions};
 use crate::features::{self, FeatureError, FeatureOptions, FeatureSet};
 use crate::fields::{FieldOptions, Fields};
@@ -18,6 +19,7 @@ use crate::orientation::{self, OrientationHistogram, OrientationOptions};
 use crate::parallel;
 use crate::ransac::{self, RansacOptions};
 use crate::verify::{self, Agreement, VerifyOptions};
+use crate::warp::Warp;
 use nalgebra::{Isometry2, Point2, Vector2};
 use std::sync::OnceLock;
 
@@ -115,6 +117,14 @@ pub struct AlignOptions {
     pub keep_rival_ratio: f64,
     /// ...and at most this many of them.
     pub keep_rivals: usize,
+    /// Maps that bend: a candidate that fails only on acceptance (its shape checks pass and
+    /// it agrees at least `elastic_min_acceptance`) is bent piece by piece onto the other map
+    /// with these options (`crate::bend`), and is plausible if, bent within drift, it passes
+    /// the acceptance thresholds. `None` (the default): the rigid verdict alone. The rival
+    /// check is unchanged, on rigid ranks, so a symmetric floor stays ambiguous.
+    pub elastic: Option<BendOptions>,
+    /// See `elastic`.
+    pub elastic_min_acceptance: f64,
 }
 
 impl Default for AlignOptions {
@@ -156,6 +166,8 @@ impl Default for AlignOptions {
             contradiction_weight: 5.0,
             keep_rival_ratio: 0.4,
             keep_rivals: 4,
+            elastic: None,
+            elastic_min_acceptance: 0.5,
         }
     }
 }
@@ -421,6 +433,9 @@ fn subsample<T: Copy>(points: &[T], max: usize) -> Vec<T> {
     points.iter().step_by(stride).copied().collect()
 }
 
+/// Candidates a verdict tries to bend at most (see [`AlignOptions::elastic`]).
+const ELASTIC_TRIES: usize = 3;
+
 /// Fewest facing points a refinement runs on; with fewer, all points are used.
 const MIN_FACING: usize = 20;
 
@@ -666,13 +681,64 @@ impl<'a> Refiner<'a> {
     }
 }
 
+impl Refiner<'_> {
+    /// Candidate `t` (cells of B into cells of A) with B bent onto A within drift (see
+    /// [`AlignOptions::elastic`]): whether it then passes the acceptance thresholds, and its
+    /// rank bent; `None` without elastic options, or for a candidate too far from plausible
+    /// to try (its shape checks fail, or it agrees below `elastic_min_acceptance`).
+    fn bent(&self, t: &Se2, agr: &Agreement) -> Option<(bool, f64)> {
+        let (a, b, options) = (self.a, self.b, self.options);
+        let bend = options.elastic.as_ref()?;
+        let res = a.grid.geometry().res_m_per_cell();
+        if agr.acceptance() < options.elastic_min_acceptance
+            || shape_verdict(agr, res, options).is_err()
+        {
+            return None;
+        }
+        let reference = Warp::rigid(Se2::identity());
+        let partner = Partner {
+            map: a,
+            warp: &reference,
+        };
+        let a_from_b = map_from_cells(&a.grid, &b.grid, t, res);
+        let bent = crate::bend::bend_map(b, &a_from_b, &[partner], bend, options, 1);
+        let (agree, conflict) = bent.bent;
+        let holds = bent.left_rigid.is_none() && agrees_enough(agree, conflict, options);
+        let rank = agree as f64 - options.verify.conflict_weight * conflict as f64;
+        tracing::debug!(
+            rigid = ?bent.rigid,
+            bent = ?bent.bent,
+            left_rigid = ?bent.left_rigid,
+            holds,
+            "candidate judged bent"
+        );
+        Some((holds, rank))
+    }
+}
+
 /// The checks a placement must pass on its own, whatever its rivals.
 fn absolute_verdict(agr: &Agreement, res: f64, options: &AlignOptions) -> Result<(), Rejection> {
-    if agr.acceptance() < options.min_acceptance
-        || agr.acceptance_bound(options.acceptance_z) < options.min_acceptance_bound
-    {
+    if !agrees_enough(agr.agree, agr.conflict, options) {
         Err(Rejection::LowAcceptance)
-    } else if (agr.agree as f64) * res < options.min_agree_m
+    } else {
+        shape_verdict(agr, res, options)
+    }
+}
+
+/// Whether `agree` agreeing and `conflict` conflicting walls pass the acceptance thresholds.
+fn agrees_enough(agree: usize, conflict: usize, options: &AlignOptions) -> bool {
+    let tally = Agreement {
+        agree,
+        conflict,
+        ..Agreement::default()
+    };
+    tally.acceptance() >= options.min_acceptance
+        && tally.acceptance_bound(options.acceptance_z) >= options.min_acceptance_bound
+}
+
+/// The checks of [`absolute_verdict`] beyond acceptance: enough overlap, wall across.
+fn shape_verdict(agr: &Agreement, res: f64, options: &AlignOptions) -> Result<(), Rejection> {
+    if (agr.agree as f64) * res < options.min_agree_m
         || agr.overlap_share() < options.min_overlap_share
         || agr.overlap_cells * res * res < options.min_overlap_m2
     {
@@ -1003,10 +1069,28 @@ impl Refiner<'_> {
         // The winner is the best candidate that is a plausible placement on its own; a wrong
         // placement that lines up a few walls where the maps barely touch can outrank the true
         // one but fails the overlap check. If none is plausible, the best overall says why not.
-        let winner = verified
+        // Bending is tried on at most a few candidates, the best first: it costs a refinement
+        // of every piece.
+        let mut bent_tries = 0;
+        let mut plausible = |t: &Se2, agr: &Agreement| {
+            if absolute_verdict(agr, res, options).is_ok() {
+                return Some(false);
+            }
+            if options.elastic.is_none()
+                || bent_tries >= ELASTIC_TRIES
+                || agr.acceptance() < options.elastic_min_acceptance
+            {
+                return None;
+            }
+            bent_tries += 1;
+            self.bent(t, agr).filter(|(holds, _)| *holds).map(|_| true)
+        };
+        // `elastic`: the winner holds only once bent.
+        let (winner, mut elastic) = verified
             .iter()
-            .position(|(_, agr, _)| absolute_verdict(agr, res, options).is_ok())
-            .unwrap_or(0);
+            .enumerate()
+            .find_map(|(k, (t, agr, _))| plausible(t, agr).map(|bent| (k, bent)))
+            .unwrap_or((0, false));
         let (mut best, mut agr, best_rank) = verified[winner];
         // Polish the winner against every wall it has (up to the verification budget):
         // sub-cell accuracy over the whole map, where a small overlap leaves the rotation
@@ -1023,6 +1107,15 @@ impl Refiner<'_> {
             best = polished;
             agr = polished_agr;
         }
+        // A polished winner that now holds rigid needs no bending; one that held bent is
+        // judged bent again where it now is.
+        // The winner's rank bent, to weigh its rivals bent too.
+        let mut bent_rank = None;
+        if elastic && absolute_verdict(&agr, res, options).is_err() {
+            bent_rank = self.bent(&best, &agr).filter(|(h, _)| *h).map(|(_, r)| r);
+        }
+        elastic = bent_rank.is_some();
+        let holds = absolute_verdict(&agr, res, options).is_ok() || elastic;
         let pivot = Point2::from(
             b.fine.walls.iter().map(|p| p.coords).sum::<Vector2<f64>>()
                 / b.fine.walls.len().max(1) as f64,
@@ -1043,7 +1136,7 @@ impl Refiner<'_> {
         let anisotropic = agr.cross_agree < options.slide_below_ratio * agr.agree as f64;
         // A search slides its winner; a re-verification with known rivals checks the slides
         // that search kept among them, until the maps grow enough for a new search.
-        if searched && absolute_verdict(&agr, res, options).is_ok() && options.slide_step_m > 0.0 {
+        if searched && holds && options.slide_step_m > 0.0 {
             let (sin, cos) = agr.weak_axis.sin_cos();
             let reach = if anisotropic {
                 options.slide_max_m
@@ -1056,27 +1149,57 @@ impl Refiner<'_> {
         }
         // Rivals are other real placements (enough overlap to be true), whatever their
         // agreement.
-        let runner_up = verified
+        let rivals: Vec<(usize, f64)> = verified
             .iter()
             .enumerate()
             .filter(|(k, (t, agr, _))| {
                 *k != winner && agr.overlap_share() >= options.min_overlap_share && distinct(t)
             })
-            .map(|(_, (_, _, r))| *r)
-            .fold(f64::NEG_INFINITY, f64::max)
-            .max(0.0);
+            .map(|(k, (_, _, r))| (k, *r))
+            .collect();
+        let (runner_up, best_rank) = match bent_rank {
+            None => (
+                rivals
+                    .iter()
+                    .map(|(_, r)| *r)
+                    .fold(f64::NEG_INFINITY, f64::max),
+                best_rank,
+            ),
+            // A winner that holds only bent meets its strongest rivals bent as well: a
+            // symmetric floor's twin placement bends into agreement as the true one does.
+            Some(winner_bent) => {
+                let mut by_rank = rivals.clone();
+                by_rank.sort_by(|x, y| y.1.total_cmp(&x.1));
+                let strongest = by_rank
+                    .iter()
+                    .enumerate()
+                    .map(|(n, &(k, r))| {
+                        let (t, agr, _) = &verified[k];
+                        (n < ELASTIC_TRIES)
+                            .then(|| self.bent(t, agr))
+                            .flatten()
+                            .map_or(r, |(_, b)| b.max(r))
+                    })
+                    .fold(f64::NEG_INFINITY, f64::max);
+                (strongest, winner_bent)
+            }
+        };
+        let runner_up = runner_up.max(0.0);
         let runner_up_ratio = if best_rank > 0.0 {
             (runner_up / best_rank).min(1.0)
         } else {
             1.0
         };
-        let verdict = absolute_verdict(&agr, res, options).and(
-            if runner_up_ratio > options.max_runner_up_ratio {
-                Err(Rejection::Ambiguous)
-            } else {
-                Ok(())
-            },
-        );
+        let own = if elastic {
+            Ok(())
+        } else {
+            absolute_verdict(&agr, res, options)
+        };
+        let verdict = own.and(if runner_up_ratio > options.max_runner_up_ratio {
+            Err(Rejection::Ambiguous)
+        } else {
+            Ok(())
+        });
         let confidence = (agr.acceptance() * (1.0 - runner_up_ratio)).clamp(0.0, 1.0);
         // The rivals worth keeping, slides included, strongest first.
         let mut kept: Vec<(Se2, f64)> = verified

@@ -238,3 +238,75 @@ fn composition_through_the_warp_lays_walls_on_walls() {
     // A rigid warp composes exactly as no warp.
     assert_eq!(merged_with(Some(&Warp::rigid(rigid))), merged_with(None));
 }
+
+fn elastic() -> AlignOptions {
+    AlignOptions {
+        elastic: Some(BendOptions::default()),
+        ..AlignOptions::default()
+    }
+}
+
+#[test]
+fn a_map_bent_beyond_the_rigid_verdict_is_accepted_once_bent() {
+    let c = case(2f64.to_radians() / 10.0);
+    let rigid = crate::align::align_pair(&c.world, &c.map, None, &AlignOptions::default()).unwrap();
+    assert!(
+        !rigid.accepted(),
+        "the rigid verdict refuses it: {:?}",
+        rigid.verdict
+    );
+    let found = crate::align::align_pair(&c.world, &c.map, None, &elastic()).unwrap();
+    assert!(
+        found.accepted(),
+        "{:?} {:?}",
+        found.verdict,
+        found.agreement
+    );
+    let placed = found.a_map_from_b_map.unwrap();
+    let fit = rigid_fit(&known_points(c.map.grid(), 37), &c.truth);
+    let off = rms_cells(&c.walls, |p| placed * p, &|p| fit * p, 0.05);
+    // A bent map has no exact rigid placement: the best rigid fit is 5 cells RMS from the
+    // truth here, and the verdict's refinement weighs the walls otherwise.
+    assert!(off < 6.0, "{off:.2} cells from the best rigid fit");
+    let bend = bend_case(&c, &placed);
+    let after = rms_cells(&c.walls, |p| bend.warp.apply(p), &c.truth, 0.05);
+    assert!(after < 1.0, "bent {after:.2} cells RMS");
+}
+
+#[test]
+fn a_symmetric_floor_stays_ambiguous_however_its_pieces_bend() {
+    // A floor and the same floor turned half a turn beside it: every placement of a map of it
+    // has a twin turned by 180 degrees that fits as well.
+    let half = floor(450, 440, 5);
+    let g = GridGeometry::new(900, 440, 0.05, Se2::identity()).unwrap();
+    let cells = (0..440u32)
+        .flat_map(|r| (0..900u32).map(move |c| (c, r)))
+        .map(|(c, r)| {
+            if c < 450 {
+                half.get(c, r).unwrap()
+            } else {
+                half.get(899 - c, 439 - r).unwrap()
+            }
+        })
+        .collect();
+    let world = OccupancyGrid::new(g, cells).unwrap();
+    let truth = arc(
+        se2(3.0, 2.0, 0.05),
+        Point2::new(19.0, 9.5),
+        1f64.to_radians() / 10.0,
+    );
+    let geometry = GridGeometry::new(900, 500, 0.05, se2(-3.0, -3.0, 0.0)).unwrap();
+    let grid = bent_cut(&world, (2.0, 3.0, 43.0, 19.0), geometry, &truth);
+    let opts = elastic();
+    let (world, map) = (
+        PreparedMap::new(world, &opts).unwrap(),
+        PreparedMap::new(grid, &opts).unwrap(),
+    );
+    let found = crate::align::align_pair(&world, &map, None, &opts).unwrap();
+    assert!(
+        !found.accepted() || found.runner_up_ratio > 0.8,
+        "a half turn of a symmetric floor must stay ambiguous: {:?} {:?}",
+        found.verdict,
+        found.a_map_from_b_map
+    );
+}
