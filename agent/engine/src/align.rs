@@ -120,8 +120,9 @@ pub struct AlignOptions {
     /// Maps that bend: a candidate that fails only on acceptance (its shape checks pass and
     /// it agrees at least `elastic_min_acceptance`) is bent piece by piece onto the other map
     /// with these options (`crate::bend`), and is plausible if, bent within drift, it passes
-    /// the acceptance thresholds. `None` (the default): the rigid verdict alone. The rival
-    /// check is unchanged, on rigid ranks, so a symmetric floor stays ambiguous.
+    /// the acceptance thresholds. Its strongest rivals are then bent too before the margin is
+    /// taken, so a symmetric floor stays ambiguous. `None` (the default): the rigid verdict
+    /// alone.
     pub elastic: Option<BendOptions>,
     /// See `elastic`.
     pub elastic_min_acceptance: f64,
@@ -1157,38 +1158,45 @@ impl Refiner<'_> {
             })
             .map(|(k, (_, _, r))| (k, *r))
             .collect();
-        let (runner_up, best_rank) = match bent_rank {
-            None => (
-                rivals
-                    .iter()
-                    .map(|(_, r)| *r)
-                    .fold(f64::NEG_INFINITY, f64::max),
-                best_rank,
-            ),
-            // A winner that holds only bent meets its strongest rivals bent as well: a
-            // symmetric floor's twin placement bends into agreement as the true one does.
+        // A share of the winner's rank, as the margin is taken.
+        let share = |rank: f64, of: f64| {
+            if of > 0.0 {
+                (rank.max(0.0) / of).min(1.0)
+            } else if rank > 0.0 {
+                1.0
+            } else {
+                0.0
+            }
+        };
+        let runner_up_ratio = match bent_rank {
+            None => {
+                let runner_up = rivals.iter().map(|(_, r)| *r).fold(0.0, f64::max);
+                if best_rank > 0.0 {
+                    (runner_up / best_rank).min(1.0)
+                } else {
+                    1.0
+                }
+            }
+            // A winner that holds only bent meets its strongest rivals bent as well (a
+            // symmetric floor's twin placement bends into agreement as the true one does),
+            // each against the winner bent; a rival that cannot be bent is measured rigid
+            // against the winner rigid (bent ranks count every wall of every piece, rigid ones
+            // a subsample: the two do not compare).
             Some(winner_bent) => {
                 let mut by_rank = rivals.clone();
                 by_rank.sort_by(|x, y| y.1.total_cmp(&x.1));
-                let strongest = by_rank
+                by_rank
                     .iter()
                     .enumerate()
                     .map(|(n, &(k, r))| {
                         let (t, agr, _) = &verified[k];
-                        (n < ELASTIC_TRIES)
-                            .then(|| self.bent(t, agr))
-                            .flatten()
-                            .map_or(r, |(_, b)| b.max(r))
+                        match (n < ELASTIC_TRIES).then(|| self.bent(t, agr)).flatten() {
+                            Some((_, bent)) => share(bent, winner_bent),
+                            None => share(r, best_rank),
+                        }
                     })
-                    .fold(f64::NEG_INFINITY, f64::max);
-                (strongest, winner_bent)
+                    .fold(0.0, f64::max)
             }
-        };
-        let runner_up = runner_up.max(0.0);
-        let runner_up_ratio = if best_rank > 0.0 {
-            (runner_up / best_rank).min(1.0)
-        } else {
-            1.0
         };
         let own = if elastic {
             Ok(())
