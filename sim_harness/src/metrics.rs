@@ -185,54 +185,109 @@ pub fn transform_error(estimate: &Se2, truth: &Se2) -> (f64, f64) {
 pub struct Drift {
     /// Per pose: its position in the map frame and in the world, and its `world_from_map`.
     poses: Vec<(Point2<f64>, Point2<f64>, Se2)>,
-    by_map: Buckets,
-    by_world: Buckets,
+    by_map: Nearest,
+    by_world: Nearest,
 }
 
-/// Poses by square of [`DRIFT_BUCKET_M`], for the nearest one to a point.
-#[derive(Clone, Debug, Default)]
-struct Buckets(std::collections::HashMap<(i64, i64), Vec<usize>>);
+/// For every square of [`NEAREST_CELL_M`] over some points' extent (plus
+/// [`NEAREST_MARGIN_M`]), the point nearest its centre, by two raster sweeps from each point's
+/// own square (an approximate Voronoi diagram: good to about a square); outside, the nearest
+/// square's. A lookup is one index, whatever the number of points.
+#[derive(Clone, Debug)]
+struct Nearest {
+    origin: Point2<f64>,
+    cols: usize,
+    rows: usize,
+    index: Vec<u32>,
+}
 
-/// Side of a bucket of poses, metres.
-const DRIFT_BUCKET_M: f64 = 2.0;
+/// Side of a square of [`Nearest`], metres.
+const NEAREST_CELL_M: f64 = 1.0;
+/// How far beyond the points [`Nearest`] reaches, metres (about a lidar's range).
+const NEAREST_MARGIN_M: f64 = 12.0;
 
-impl Buckets {
-    fn key(p: Point2<f64>) -> (i64, i64) {
-        let k = |v: f64| (v / DRIFT_BUCKET_M).floor() as i64;
-        (k(p.x), k(p.y))
-    }
-
-    /// The index of the point of `points` nearest `p` (there is at least one).
-    fn nearest(&self, p: Point2<f64>, points: impl Fn(usize) -> Point2<f64>) -> usize {
-        let (kx, ky) = Self::key(p);
-        let mut best: Option<(f64, usize)> = None;
-        // Rings of buckets outwards; once something is found, one more ring settles it.
-        for ring in 0i64..=MAX_RINGS {
-            for dx in -ring..=ring {
-                for dy in -ring..=ring {
-                    if dx.abs() != ring && dy.abs() != ring {
-                        continue;
-                    }
-                    for &i in self.0.get(&(kx + dx, ky + dy)).into_iter().flatten() {
-                        let d = (points(i) - p).norm_squared();
-                        if best.is_none_or(|(b, _)| d < b) {
-                            best = Some((d, i));
-                        }
-                    }
-                }
+impl Nearest {
+    /// Over `points` (at least one).
+    fn new(points: &[Point2<f64>]) -> Self {
+        let (mut lo, mut hi) = (points[0], points[0]);
+        for p in points {
+            lo = lo.inf(p);
+            hi = hi.sup(p);
+        }
+        let margin = Vector2::new(NEAREST_MARGIN_M, NEAREST_MARGIN_M);
+        let origin = lo - margin;
+        let size = hi - lo + margin * 2.0;
+        let cols = (size.x / NEAREST_CELL_M).ceil() as usize + 1;
+        let rows = (size.y / NEAREST_CELL_M).ceil() as usize + 1;
+        let centre = |c: usize, r: usize| {
+            origin + Vector2::new(c as f64 + 0.5, r as f64 + 0.5) * NEAREST_CELL_M
+        };
+        let mut index = vec![u32::MAX; cols * rows];
+        let mut best = vec![f64::INFINITY; cols * rows];
+        let mut grid = Self {
+            origin,
+            cols,
+            rows,
+            index: Vec::new(),
+        };
+        for (i, p) in points.iter().enumerate() {
+            let k = grid.cell(*p);
+            let (c, r) = (k % cols, k / cols);
+            let d = (centre(c, r) - p).norm_squared();
+            if d < best[k] {
+                best[k] = d;
+                index[k] = i as u32;
             }
-            if let Some((d, i)) = best {
-                if d.sqrt() <= ring as f64 * DRIFT_BUCKET_M {
-                    return i;
+        }
+        // Forward and backward sweeps, each taking a neighbour's point when it is nearer.
+        let mut relax = |c: usize, r: usize, nc: i64, nr: i64, index: &mut Vec<u32>| {
+            if nc < 0 || nr < 0 || nc >= cols as i64 || nr >= rows as i64 {
+                return;
+            }
+            let j = index[nr as usize * cols + nc as usize];
+            if j == u32::MAX {
+                return;
+            }
+            let k = r * cols + c;
+            let d = (centre(c, r) - points[j as usize]).norm_squared();
+            if d < best[k] {
+                best[k] = d;
+                index[k] = j;
+            }
+        };
+        for r in 0..rows {
+            for c in 0..cols {
+                let (ci, ri) = (c as i64, r as i64);
+                for (dc, dr) in [(-1, 0), (0, -1), (-1, -1), (1, -1)] {
+                    relax(c, r, ci + dc, ri + dr, &mut index);
                 }
             }
         }
-        best.map_or(0, |(_, i)| i)
+        for r in (0..rows).rev() {
+            for c in (0..cols).rev() {
+                let (ci, ri) = (c as i64, r as i64);
+                for (dc, dr) in [(1, 0), (0, 1), (1, 1), (-1, 1)] {
+                    relax(c, r, ci + dc, ri + dr, &mut index);
+                }
+            }
+        }
+        grid.index = index;
+        grid
+    }
+
+    /// The square holding `p`, clamped to the extent.
+    fn cell(&self, p: Point2<f64>) -> usize {
+        let d = (p - self.origin) / NEAREST_CELL_M;
+        let c = d.x.floor().max(0.0).min((self.cols - 1) as f64) as usize;
+        let r = d.y.floor().max(0.0).min((self.rows - 1) as f64) as usize;
+        r * self.cols + c
+    }
+
+    /// The point nearest `p` (as the sweeps found it).
+    fn nearest(&self, p: Point2<f64>) -> usize {
+        self.index[self.cell(p)] as usize
     }
 }
-
-/// Rings of buckets searched at most (a point 200 m from every pose takes the best so far).
-const MAX_RINGS: i64 = 100;
 
 impl Drift {
     /// From the robot's start (its map frame) and its path as `(map_from_robot,
@@ -255,11 +310,9 @@ impl Drift {
                 *world_from_start,
             ));
         }
-        let (mut by_map, mut by_world) = (Buckets::default(), Buckets::default());
-        for (i, (m, w, _)) in poses.iter().enumerate() {
-            by_map.0.entry(Buckets::key(*m)).or_default().push(i);
-            by_world.0.entry(Buckets::key(*w)).or_default().push(i);
-        }
+        let in_map: Vec<Point2<f64>> = poses.iter().map(|p| p.0).collect();
+        let in_world: Vec<Point2<f64>> = poses.iter().map(|p| p.1).collect();
+        let (by_map, by_world) = (Nearest::new(&in_map), Nearest::new(&in_world));
         Self {
             poses,
             by_map,
@@ -269,26 +322,26 @@ impl Drift {
 
     /// `world_from_map` where the map shows point `p` (map frame).
     pub fn world_from_map_at(&self, p: Point2<f64>) -> Se2 {
-        self.poses[self.by_map.nearest(p, |i| self.poses[i].0)].2
+        self.poses[self.by_map.nearest(p)].2
     }
 
     /// `map_from_world` where the world has point `x`.
     pub fn map_from_world_at(&self, x: Point2<f64>) -> Se2 {
-        self.poses[self.by_world.nearest(x, |i| self.poses[i].1)]
-            .2
-            .inverse()
+        self.poses[self.by_world.nearest(x)].2.inverse()
     }
 }
 
 /// Error of an estimated placement of map `b` in map `a` (`a_from_b(p)`: the rigid transform
 /// that carries `b` near its point `p`, one transform for a rigid placement, a warp's local
-/// one for a map that bends) where the two maps overlap, each read through its drift: over known cells of `b` (about `samples` of them, evenly spread) whose content lies
-/// where `a` knows cells, or that the estimate lays on cells `a` knows, the mean distance between where the estimate puts each and where
-/// `a` shows the same place (metres), and the mean turn between the estimate and the local
-/// true relation (degrees). `None` when they overlap on fewer than ten of the cells read.
-/// A cell's true place is read through the robot's pose nearest it ([`Drift`]), a proxy for
-/// the poses that mapped it: good to the drift between nearby poses. With drift, this is the error
-/// that matters: a placement right where the maps overlap can be metres off at a peer's start.
+/// one for a map that bends) where the two maps overlap, each read through its drift: over
+/// known cells of `b` (about `samples` of them, evenly spread) whose content lies where `a`
+/// knows cells, or that the estimate lays on cells `a` knows, the mean distance between where
+/// the estimate puts each and where `a` shows the same place (metres), and the mean turn
+/// between the estimate and the local true relation (degrees). `None` when they overlap on
+/// fewer than ten of the cells read. A cell's true place is read through the robot's pose
+/// nearest it ([`Drift`]), a proxy for the poses that mapped it: good to the drift between
+/// nearby poses. With drift, this is the error that matters: a placement right where the maps
+/// overlap can be metres off at a peer's start.
 pub fn overlap_error(
     a_from_b: &dyn Fn(Point2<f64>) -> Se2,
     a: &OccupancyGrid,
@@ -824,6 +877,28 @@ mod tests {
         // All but the ends, which touch the side walls.
         assert_eq!(scored.doubled, 36);
         assert!(scored.accuracy() < 0.8, "{scored:?}");
+    }
+
+    #[test]
+    fn the_nearest_point_is_found_to_within_a_square() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let points: Vec<Point2<f64>> = (0..200)
+            .map(|_| Point2::new(rng.random_range(-20.0..30.0), rng.random_range(-5.0..15.0)))
+            .collect();
+        let grid = Nearest::new(&points);
+        for _ in 0..500 {
+            let q = Point2::new(rng.random_range(-30.0..40.0), rng.random_range(-15.0..25.0));
+            let truth = points
+                .iter()
+                .map(|p| (p - q).norm())
+                .fold(f64::INFINITY, f64::min);
+            let found = (points[grid.nearest(q)] - q).norm();
+            assert!(
+                found <= truth + 1.5 * NEAREST_CELL_M,
+                "{q}: {found} against {truth}"
+            );
+        }
     }
 
     #[test]
