@@ -400,62 +400,38 @@ const MIN_OVERLAP_SAMPLES: usize = 10;
 #[derive(Clone, Debug)]
 pub struct WallDistance {
     geometry: engine::grid::GridGeometry,
-    cells: Vec<u8>,
+    cells: Vec<u32>,
 }
 
 /// Farthest wall distance kept, cells.
-pub const WALL_REACH: u8 = 12;
+pub const WALL_REACH: u32 = 12;
 
 impl WallDistance {
     /// Breadth-first from the world's walls (8-connected steps; a step counts one cell).
     pub fn new(world: &World) -> Self {
         let grid = world.grid();
         let geometry = *grid.geometry();
-        let (w, h) = (geometry.width() as usize, geometry.height() as usize);
-        let mut cells = vec![u8::MAX; w * h];
-        let mut queue = std::collections::VecDeque::new();
-        for (i, &v) in grid.cells().iter().enumerate() {
-            if v == WALL {
-                cells[i] = 0;
-                queue.push_back(i);
-            }
-        }
-        while let Some(i) = queue.pop_front() {
-            let d = cells[i];
-            if d >= WALL_REACH {
-                continue;
-            }
-            let (c, r) = ((i % w) as i64, (i / w) as i64);
-            for (dc, dr) in [
-                (-1, -1),
-                (0, -1),
-                (1, -1),
-                (-1, 0),
-                (1, 0),
-                (-1, 1),
-                (0, 1),
-                (1, 1),
-            ] {
-                let (nc, nr) = (c + dc, r + dr);
-                if nc < 0 || nr < 0 || nc >= w as i64 || nr >= h as i64 {
-                    continue;
-                }
-                let j = nr as usize * w + nc as usize;
-                if cells[j] == u8::MAX {
-                    cells[j] = d + 1;
-                    queue.push_back(j);
-                }
-            }
-        }
+        let walls = grid
+            .cells()
+            .iter()
+            .enumerate()
+            .filter(|(_, v)| **v == WALL)
+            .map(|(i, _)| (i, 0));
+        let cells = crate::world::chebyshev_steps(
+            geometry.width() as usize,
+            geometry.height() as usize,
+            walls,
+            WALL_REACH,
+        );
         Self { geometry, cells }
     }
 
-    /// Cells from world point `p` to the nearest wall (`u8::MAX` beyond reach or outside).
-    fn at(&self, p: Point2<f64>) -> u8 {
+    /// Cells from world point `p` to the nearest wall (`u32::MAX` beyond reach or outside).
+    fn at(&self, p: Point2<f64>) -> u32 {
         self.geometry
             .cell_of(p)
             .and_then(|(c, r)| self.geometry.index(c, r))
-            .map_or(u8::MAX, |i| self.cells[i])
+            .map_or(u32::MAX, |i| self.cells[i])
     }
 }
 

@@ -231,20 +231,38 @@ pub fn flood_fill_free(grid: &OccupancyGrid, start: (u32, u32)) -> Vec<bool> {
 /// (0 on non-free cells), by a multi-source breadth-first search.
 fn clearance_cells(grid: &OccupancyGrid) -> Vec<u32> {
     let (w, h) = (grid.width() as usize, grid.height() as usize);
-    let cells = grid.cells();
-    let mut dist = vec![u32::MAX; cells.len()];
-    let mut queue = VecDeque::new();
-    for (i, &v) in cells.iter().enumerate() {
+    let seeds = grid.cells().iter().enumerate().filter_map(|(i, &v)| {
         let (c, r) = (i % w, i / w);
         if v != FREE {
-            dist[i] = 0;
-            queue.push_back(i);
+            Some((i, 0))
         } else if c == 0 || r == 0 || c + 1 == w || r + 1 == h {
-            dist[i] = 1;
-            queue.push_back(i);
+            Some((i, 1))
+        } else {
+            None
         }
+    });
+    chebyshev_steps(w, h, seeds, u32::MAX)
+}
+
+/// 8-connected steps from the nearest of `seeds` (cell index and its own distance) for every
+/// cell of a `w` x `h` grid, by a multi-source breadth-first search that stops spreading at
+/// `reach` steps; `u32::MAX` where no seed reaches.
+pub(crate) fn chebyshev_steps(
+    w: usize,
+    h: usize,
+    seeds: impl IntoIterator<Item = (usize, u32)>,
+    reach: u32,
+) -> Vec<u32> {
+    let mut dist = vec![u32::MAX; w * h];
+    let mut queue = VecDeque::new();
+    for (i, d) in seeds {
+        dist[i] = d;
+        queue.push_back(i);
     }
     while let Some(i) = queue.pop_front() {
+        if dist[i] >= reach {
+            continue;
+        }
         let (c, r) = ((i % w) as i64, (i / w) as i64);
         for (dc, dr) in [
             (-1, -1),
