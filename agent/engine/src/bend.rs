@@ -281,15 +281,26 @@ struct PieceFit {
     link: Option<PieceLink>,
 }
 
-/// A piece's wall points (cells) and the sides they were seen from.
-type Walls = (Vec<Point2<f64>>, Vec<Vector2<f64>>);
-
-/// What one (partner, piece) job needs.
-struct Job<'a> {
-    partner: Partner<'a>,
-    piece: usize,
+/// One piece of the map with walls enough to be fitted: what every pass of every partner
+/// reads of it, measured once.
+struct Piece {
+    /// Its lattice node.
+    node: usize,
+    /// Its wall points (cells) and the sides they were seen from.
     points: Vec<Point2<f64>>,
     sides: Vec<Vector2<f64>>,
+    /// The walls' centroid, map frame.
+    centroid: Point2<f64>,
+    /// The farthest wall from the centroid, cells (at least 1).
+    reach_cells: f64,
+    /// The walls' mean squared distance from the centroid, m².
+    spread_m2: f64,
+}
+
+/// One piece against one partner.
+struct Job<'a> {
+    partner: Partner<'a>,
+    piece: &'a Piece,
 }
 
 /// Bends `map`, placed rigidly at `merged_from_map`, against `partners` (see the module docs).
@@ -320,26 +331,46 @@ pub fn bend_map(
     let map_of_cell = |p: &Point2<f64>| g.map_from_grid() * (p * res);
     // Walls by piece.
     let fine = map.fine();
-    let mut by_piece: Vec<Walls> = vec![(Vec::new(), Vec::new()); lattice.len()];
+    let mut points_of: Vec<Vec<Point2<f64>>> = vec![Vec::new(); lattice.len()];
+    let mut sides_of: Vec<Vec<Vector2<f64>>> = vec![Vec::new(); lattice.len()];
     for (p, s) in fine.walls.iter().zip(&fine.free_sides) {
         let k = lattice.nearest(map_of_cell(p));
-        by_piece[k].0.push(*p);
-        by_piece[k].1.push(*s);
+        points_of[k].push(*p);
+        sides_of[k].push(*s);
     }
     let min_points = (options.min_piece_agree_m / res * 0.5).ceil() as usize;
+    let pieces: Vec<Piece> = points_of
+        .into_iter()
+        .zip(sides_of)
+        .enumerate()
+        .filter(|(_, (points, _))| points.len() >= min_points)
+        .map(|(node, (points, sides))| {
+            let n = points.len() as f64;
+            let centroid = Point2::from(
+                points
+                    .iter()
+                    .map(|p| map_of_cell(p).coords)
+                    .sum::<Vector2<f64>>()
+                    / n,
+            );
+            let offsets = || points.iter().map(|p| map_of_cell(p) - centroid);
+            Piece {
+                node,
+                reach_cells: offsets().map(|d| d.norm() / res).fold(1.0, f64::max),
+                spread_m2: offsets().map(|d| d.norm_squared()).sum::<f64>() / n,
+                centroid,
+                points,
+                sides,
+            }
+        })
+        .collect();
     let jobs: Vec<Job<'_>> = partners
         .iter()
         .flat_map(|partner| {
-            by_piece
-                .iter()
-                .enumerate()
-                .filter(|(_, (points, _))| points.len() >= min_points)
-                .map(|(piece, (points, sides))| Job {
-                    partner: *partner,
-                    piece,
-                    points: points.clone(),
-                    sides: sides.clone(),
-                })
+            pieces.iter().map(|piece| Job {
+                partner: *partner,
+                piece,
+            })
         })
         .collect();
     // Passes: each fits the pieces from where the last one's warp puts them, so a piece the
@@ -376,18 +407,12 @@ pub fn bend_map(
             break;
         }
         // Solve; while a neighbour pair bends beyond drift, drop the link that strains most.
-        let solution = loop {
+        let solved = loop {
             let Some(x) = solve(&lattice, merged_from_map, &links, options) else {
-                return rigid_bend(
-                    lattice.len(),
-                    links.len(),
-                    refused,
-                    tally_rigid,
-                    Rigid::BeyondDrift,
-                );
+                break None;
             };
             if within_drift(&lattice, merged_from_map, &x, &links, options, res) {
-                break x;
+                break Some(x);
             }
             let worst = links
                 .iter()
@@ -400,16 +425,17 @@ pub fn bend_map(
                     links.remove(k);
                     refused += 1;
                 }
-                _ => {
-                    return rigid_bend(
-                        lattice.len(),
-                        links.len(),
-                        refused,
-                        tally_rigid,
-                        Rigid::BeyondDrift,
-                    );
-                }
+                _ => break None,
             }
+        };
+        let Some(solution) = solved else {
+            return rigid_bend(
+                lattice.len(),
+                links.len(),
+                refused,
+                tally_rigid,
+                Rigid::BeyondDrift,
+            );
         };
         used = links.len();
         let next = lattice.warp(merged_from_map, &solution);
@@ -427,15 +453,13 @@ pub fn bend_map(
     let bent_tally = jobs
         .iter()
         .map(|job| {
-            let centroid = centroid_m(&job.points, &map_of_cell);
-            let local = warp.local(centroid);
+            let local = warp.local(job.piece.centroid);
             let agr = piece_agreement(
                 map,
                 &job.partner,
                 &local,
                 &lattice,
                 job.piece,
-                centroid,
                 align_options,
             );
             (agr.agree, agr.conflict)
@@ -456,8 +480,8 @@ pub fn bend_map(
     // How far the warp moved the map where it has walls (the lattice's corners beyond them
     // only extrapolate).
     let (mut shift_m, mut turn_rad) = (0.0f64, 0.0f64);
-    for (points, _) in by_piece.iter().filter(|(p, _)| p.len() >= min_points) {
-        let at = centroid_m(points, &map_of_cell);
+    for piece in &pieces {
+        let at = piece.centroid;
         let local = warp.local(at);
         shift_m = shift_m.max((local * at - merged_from_map * at).norm());
         turn_rad = turn_rad
@@ -476,47 +500,31 @@ pub fn bend_map(
     }
 }
 
-/// The mean of `points` (cells) in the map frame.
-fn centroid_m(
-    points: &[Point2<f64>],
-    map_of_cell: &impl Fn(&Point2<f64>) -> Point2<f64>,
-) -> Point2<f64> {
-    let n = points.len().max(1) as f64;
-    Point2::from(
-        points
-            .iter()
-            .map(|p| map_of_cell(p).coords)
-            .sum::<Vector2<f64>>()
-            / n,
-    )
-}
-
 /// Where the partner is near merged point `q`: its local `merged_from_partner`.
 fn partner_local(partner: &Partner<'_>, q: Point2<f64>) -> Se2 {
     partner.warp.local(partner.warp.invert(q))
 }
 
-/// The agreement of piece `piece` of `map` with `partner` when the piece (near map point
-/// `centroid`) is carried by `merged_from_map`.
+/// The agreement of `piece` of `map` with `partner` when the piece is carried by
+/// `merged_from_map`.
 fn piece_agreement(
     map: &PreparedMap,
     partner: &Partner<'_>,
     merged_from_map: &Se2,
     lattice: &Lattice,
-    piece: usize,
-    centroid: Point2<f64>,
+    piece: &Piece,
     options: &AlignOptions,
 ) -> Agreement {
     let g = map.grid().geometry();
     let res = g.res_m_per_cell();
-    let l = partner_local(partner, merged_from_map * centroid);
+    let l = partner_local(partner, merged_from_map * piece.centroid);
     let t = align::cells_from_map(
         partner.map.grid(),
         map.grid(),
         &(l.inverse() * merged_from_map),
         res,
     );
-    let in_piece = |p: &Point2<f64>| lattice.nearest(g.map_from_grid() * (p * res)) == piece;
+    let in_piece = |p: &Point2<f64>| lattice.nearest(g.map_from_grid() * (p * res)) == piece.node;
     verify::agreement_in(
         partner.map.fine(),
         map.fine(),
@@ -543,50 +551,29 @@ fn fit_piece(
     if (partner.map.grid().geometry().res_m_per_cell() - res).abs() > 1e-12 {
         return None;
     }
-    let map_of_cell = |p: &Point2<f64>| g.map_from_grid() * (p * res);
-    let centroid = centroid_m(&job.points, &map_of_cell);
+    let piece = job.piece;
+    let centroid = piece.centroid;
     let from = warp.local(centroid);
     let local = partner_local(partner, from * centroid);
     let partner_from_map = local.inverse() * from;
     let start = align::cells_from_map(partner.map.grid(), map.grid(), &partner_from_map, res);
     let a = partner.map.fine();
-    let at_start = piece_agreement(
-        map,
-        partner,
-        &from,
-        lattice,
-        job.piece,
-        centroid,
-        align_options,
-    );
+    let at_start = piece_agreement(map, partner, &from, lattice, piece, align_options);
     // Nothing of the partner here: no fit, and nothing to count.
     if at_start.overlap_source == 0 {
         return None;
     }
     // Angle steps of about a cell at the piece's reach.
-    let reach = job
-        .points
-        .iter()
-        .map(|p| (map_of_cell(p) - centroid).norm() / res)
-        .fold(1.0f64, f64::max);
-    let step = (1.0 / reach).clamp(1e-4, 0.05);
+    let step = (1.0 / piece.reach_cells).clamp(1e-4, 0.05);
     let window = (options.window_m / res).round().max(1.0) as i32;
     let steps = (options.window_rad / step).round().clamp(1.0, 24.0) as i32;
-    let points = align::facing(a, &job.points, &job.sides, &start);
+    let points = align::facing(a, &piece.points, &piece.sides, &start);
     let near = align::refine(&a.score, &points, &start, window, steps, step);
-    let points = align::facing(a, &job.points, &job.sides, &near);
+    let points = align::facing(a, &piece.points, &piece.sides, &near);
     let t = align::refine(&a.score, &points, &near, 1, 1, step * 0.5);
     let fitted = align::map_from_cells(partner.map.grid(), map.grid(), &t, res);
     let merged_fit = local * fitted;
-    let agr = piece_agreement(
-        map,
-        partner,
-        &merged_fit,
-        lattice,
-        job.piece,
-        centroid,
-        align_options,
-    );
+    let agr = piece_agreement(map, partner, &merged_fit, lattice, piece, align_options);
     // The climb after the window may wander on: a fit beyond the window is no local fact.
     let moved = (merged_fit * centroid - from * centroid).norm();
     let turned = wrap_angle(merged_fit.rotation.angle() - from.rotation.angle()).abs();
@@ -613,14 +600,8 @@ fn fit_piece(
         let soften = |info: f64| 1.0 / (1.0 / info.max(1e-12) + floor_xy);
         let info_xy =
             n * n.transpose() * soften(strong * per) + w * w.transpose() * soften(cross * per);
-        let spread = job
-            .points
-            .iter()
-            .map(|p| (map_of_cell(p) - centroid).norm_squared())
-            .sum::<f64>()
-            / job.points.len().max(1) as f64;
         let info_theta = 1.0
-            / (1.0 / (agr.agree as f64 * spread * per).max(1e-12)
+            / (1.0 / (agr.agree as f64 * piece.spread_m2 * per).max(1e-12)
                 + options.floor_sigma_theta_rad.powi(2));
         PieceLink {
             at: centroid,
