@@ -354,27 +354,58 @@ fn warp_of(nodes: &[serde_json::Value]) -> engine::warp::Warp {
     .unwrap()
 }
 
+/// `swarm-agent merge EXTRA --report DIR/r.json WORLD BENT`: the bent map's entry.
+fn merge_bent(dir: &Path, extra: &[&str], world: &Path, bent: &Path) -> serde_json::Value {
+    let report = dir.join("r.json");
+    let status = Command::new(env!("CARGO_BIN_EXE_swarm-agent"))
+        .arg("merge")
+        .args(extra)
+        .arg("--report")
+        .arg(&report)
+        .arg(world)
+        .arg(bent)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(report).unwrap()).unwrap();
+    r["maps"][1].clone()
+}
+
+/// RMS distance, in cells, between where `carry` puts every fifth wall of the bent map and
+/// where it belongs.
+fn wall_rms_cells(
+    bent: &Path,
+    truth: &BentBuilding,
+    carry: impl Fn(nalgebra::Point2<f64>) -> nalgebra::Point2<f64>,
+) -> f64 {
+    let map = agent::mapfile::load_map(bent, &Default::default())
+        .unwrap()
+        .grid;
+    let g = map.geometry();
+    let w = g.width() as usize;
+    let (n, sum) = map
+        .cells()
+        .iter()
+        .enumerate()
+        .filter(|(_, v)| **v == 100)
+        .step_by(5)
+        .map(|(i, _)| g.cell_centre_m((i % w) as i64, (i / w) as i64))
+        .fold((0usize, 0.0), |(n, s), p| {
+            (
+                n + 1,
+                s + (carry(p) - truth.world_from_map(p)).norm_squared(),
+            )
+        });
+    (sum / n as f64).sqrt() / g.res_m_per_cell()
+}
+
 #[test]
 fn a_map_that_bends_is_bent_onto_the_building_and_rigid_on_request() {
     let tmp = tempfile::tempdir().unwrap();
     let (world, bent, truth) = bent_building(tmp.path(), 1f64.to_radians() / 10.0);
-    let run = |extra: &[&str], name: &str| {
-        let report = tmp.path().join(format!("{name}.json"));
-        let status = Command::new(env!("CARGO_BIN_EXE_swarm-agent"))
-            .arg("merge")
-            .args(extra)
-            .arg("--report")
-            .arg(&report)
-            .arg(&world)
-            .arg(&bent)
-            .status()
-            .unwrap();
-        assert!(status.success());
-        let r: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(report).unwrap()).unwrap();
-        r["maps"][1].clone()
-    };
-    let (bent_map, rigid_map) = (run(&["--pieces"], "bent"), run(&["--rigid"], "rigid"));
+    let run = |extra: &[&str]| merge_bent(tmp.path(), extra, &world, &bent);
+    let (bent_map, rigid_map) = (run(&["--pieces"]), run(&["--rigid"]));
     assert!(bent_map["bend"]["bent"].as_bool().unwrap(), "{bent_map}");
     assert!(
         bent_map["bend"]["turn_deg"].as_f64().unwrap() > 0.3,
@@ -390,27 +421,8 @@ fn a_map_that_bends_is_bent_onto_the_building_and_rigid_on_request() {
         t["theta"].as_f64().unwrap(),
     );
     let warp = warp_of(bent_map["bend"]["nodes"].as_array().unwrap());
-    let map = agent::mapfile::load_map(&bent, &Default::default())
-        .unwrap()
-        .grid;
-    let g = map.geometry();
-    let w = g.width() as usize;
-    let walls: Vec<nalgebra::Point2<f64>> = map
-        .cells()
-        .iter()
-        .enumerate()
-        .filter(|(_, v)| **v == 100)
-        .step_by(5)
-        .map(|(i, _)| g.cell_centre_m((i % w) as i64, (i / w) as i64))
-        .collect();
-    let rms_cells = |carry: &dyn Fn(nalgebra::Point2<f64>) -> nalgebra::Point2<f64>| {
-        let sum: f64 = walls
-            .iter()
-            .map(|p| (carry(*p) - truth.world_from_map(*p)).norm_squared())
-            .sum();
-        (sum / walls.len() as f64).sqrt() / 0.05
-    };
-    let (bent_rms, rigid_rms) = (rms_cells(&|p| warp.apply(p)), rms_cells(&|p| rigid * p));
+    let bent_rms = wall_rms_cells(&bent, &truth, |p| warp.apply(p));
+    let rigid_rms = wall_rms_cells(&bent, &truth, |p| rigid * p);
     assert!(
         bent_rms < 1.0 && bent_rms * 2.0 < rigid_rms,
         "walls RMS: bent {bent_rms:.2} cells, rigid {rigid_rms:.2} cells"
@@ -422,45 +434,12 @@ fn a_map_bent_beyond_the_rigid_verdict_is_merged_bent() {
     // 1.5 degrees per 10 m: the rigid verdict refuses the pair, the bent one places it.
     let tmp = tempfile::tempdir().unwrap();
     let (world, bent, truth) = bent_building(tmp.path(), 1.5f64.to_radians() / 10.0);
-    let run = |extra: &[&str]| {
-        let report = tmp.path().join("r.json");
-        let status = Command::new(env!("CARGO_BIN_EXE_swarm-agent"))
-            .arg("merge")
-            .args(extra)
-            .arg("--report")
-            .arg(&report)
-            .arg(&world)
-            .arg(&bent)
-            .status()
-            .unwrap();
-        assert!(status.success());
-        let r: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(report).unwrap()).unwrap();
-        r["maps"][1].clone()
-    };
+    let run = |extra: &[&str]| merge_bent(tmp.path(), extra, &world, &bent);
     assert!(!run(&["--rigid"])["merged"].as_bool().unwrap());
     let m = run(&["--pieces"]);
     assert!(m["merged"].as_bool().unwrap(), "{m}");
     let warp = warp_of(m["bend"]["nodes"].as_array().unwrap());
-    let map = agent::mapfile::load_map(&bent, &Default::default())
-        .unwrap()
-        .grid;
-    let g = map.geometry();
-    let w = g.width() as usize;
-    let (n, sum) = map
-        .cells()
-        .iter()
-        .enumerate()
-        .filter(|(_, v)| **v == 100)
-        .step_by(5)
-        .map(|(i, _)| g.cell_centre_m((i % w) as i64, (i / w) as i64))
-        .fold((0usize, 0.0), |(n, s), p| {
-            (
-                n + 1,
-                s + (warp.apply(p) - truth.world_from_map(p)).norm_squared(),
-            )
-        });
-    let rms = (sum / n as f64).sqrt() / 0.05;
+    let rms = wall_rms_cells(&bent, &truth, |p| warp.apply(p));
     assert!(rms < 1.0, "walls {rms:.2} cells RMS from the truth");
 }
 
