@@ -105,6 +105,16 @@ fn rect(col: u32, row: u32, width: u32, height: u32) -> CellRect {
     }
 }
 
+/// Two overlapping pieces of floor `seed` prepared with the defaults, A in the floor's frame
+/// and B's frame at `wb` (B's grid too, for checking placements).
+fn overlapping_pieces(seed: u64, wb: &Se2) -> (PreparedMap, PreparedMap, OccupancyGrid) {
+    let world = floor(600, 420, seed);
+    let a = piece(&world, rect(0, 0, 400, 320), &se2(0.0, 0.0, 0.0), 1);
+    let b = piece(&world, rect(150, 80, 420, 320), wb, 2);
+    let (pa, pb) = prepare(a, b.clone(), &AlignOptions::default());
+    (pa, pb, b)
+}
+
 fn check_placed(a_from_b: &Se2, truth: &Se2, grid_b: &OccupancyGrid) {
     // Error measured where B's walls are, in cells, as the scorer does.
     let g = grid_b.geometry();
@@ -153,12 +163,9 @@ fn rejects_pieces_that_do_not_overlap() {
 
 #[test]
 fn a_good_prior_is_kept_and_a_wrong_one_is_not_trusted() {
-    let world = floor(600, 420, 8);
     let opts = AlignOptions::default();
     let wb = se2(-2.0, 4.0, 0.9);
-    let a = piece(&world, rect(0, 0, 400, 320), &se2(0.0, 0.0, 0.0), 1);
-    let b = piece(&world, rect(150, 80, 420, 320), &wb, 2);
-    let (pa, pb) = prepare(a, b.clone(), &opts);
+    let (pa, pb, b) = overlapping_pieces(8, &wb);
     let wrong = se2(5.0, -3.0, 0.2);
     let r = align_pair(&pa, &pb, Some(&PairPrior::Guess(wrong)), &opts).unwrap();
     assert!(r.accepted(), "{r:?}");
@@ -180,12 +187,9 @@ fn a_good_prior_is_kept_and_a_wrong_one_is_not_trusted() {
 
 #[test]
 fn a_previous_estimate_is_reverified_without_searching() {
-    let world = floor(600, 420, 21);
     let opts = AlignOptions::default();
     let wb = se2(1.5, -0.5, -2.0);
-    let a = piece(&world, rect(0, 0, 400, 320), &se2(0.0, 0.0, 0.0), 1);
-    let b = piece(&world, rect(150, 80, 420, 320), &wb, 2);
-    let (pa, pb) = prepare(a, b.clone(), &opts);
+    let (pa, pb, b) = overlapping_pieces(21, &wb);
     // Last round's estimate, a little off: refined back onto the walls from it alone.
     let nudged = se2(0.08, -0.05, 0.01) * wb;
     // With the pair's rivals known (here: none worth checking), no search.
@@ -655,12 +659,9 @@ fn a_known_rival_is_checked_again_without_a_search() {
 
 #[test]
 fn a_relation_with_many_conflicts_is_contradicted_however_little_overlaps() {
-    let world = floor(600, 420, 8);
     let opts = AlignOptions::default();
     let wb = se2(-2.0, 4.0, 0.9);
-    let a = piece(&world, rect(0, 0, 400, 320), &se2(0.0, 0.0, 0.0), 1);
-    let b = piece(&world, rect(150, 80, 420, 320), &wb, 2);
-    let (pa, pb) = prepare(a, b, &opts);
+    let (pa, pb, _) = overlapping_pieces(8, &wb);
     assert_eq!(
         check_relation(&pa, &pb, &wb, &opts).unwrap().0,
         RelationCheck::Agrees
@@ -686,12 +687,9 @@ fn a_relation_with_many_conflicts_is_contradicted_however_little_overlaps() {
 
 #[test]
 fn a_pair_not_searched_now_is_checked_but_not_accepted_without_rivals() {
-    let world = floor(600, 420, 8);
     let opts = AlignOptions::default();
     let wb = se2(-2.0, 4.0, 0.9);
-    let a = piece(&world, rect(0, 0, 400, 320), &se2(0.0, 0.0, 0.0), 1);
-    let b = piece(&world, rect(150, 80, 420, 320), &wb, 2);
-    let (pa, pb) = prepare(a, b, &opts);
+    let (pa, pb, _) = overlapping_pieces(8, &wb);
     // The true relation holds, but nothing was there to judge it against.
     let prior = PairPrior::Implied(wb);
     let unjudged = align_pair_knowing(&pa, &pb, Some(&prior), Rivals::NotNow, &opts).unwrap();
