@@ -174,23 +174,6 @@ impl Warp {
         }
         p
     }
-
-    /// How far the warp departs from the rigid `merged_from_map` at its nodes: the largest
-    /// distance between where a node's point lands and where the rigid transform puts it
-    /// (metres), and the largest turn (radians).
-    pub fn departure_from(&self, merged_from_map: &Se2) -> (f64, f64) {
-        let (mut shift, mut turn) = (0.0f64, 0.0f64);
-        for r in 0..self.rows {
-            for c in 0..self.cols {
-                let t = &self.nodes[r * self.cols + c];
-                let p = self.node_point(c, r);
-                shift = shift.max((t * p - merged_from_map * p).norm());
-                turn = turn
-                    .max(wrap_angle(t.rotation.angle() - merged_from_map.rotation.angle()).abs());
-            }
-        }
-        (shift, turn)
-    }
 }
 
 /// The four nodes of a `cols × rows` lattice (node (c, r) at `origin + spacing · (c, r)`, row
@@ -259,7 +242,6 @@ mod tests {
             assert!((w.apply(p) - t * p).norm() < 1e-12);
             assert!((w.invert(t * p) - p).norm() < 1e-9);
         }
-        assert_eq!(w.departure_from(&t), (0.0, 0.0));
     }
 
     #[test]
@@ -278,8 +260,10 @@ mod tests {
             let b = w.apply(Point2::new(seam + 1e-7, y));
             assert!((a - b).norm() < 1e-6, "{a} {b}");
         }
-        let (shift, turn) = w.departure_from(&w.nodes()[0]);
-        assert!(shift > 0.05 && turn > 0.03, "{shift} {turn}");
+        // The fixture does bend: its far corner turns 0.036 rad from its first node.
+        assert!(!w.is_rigid());
+        let turn = wrap_angle(w.local(w.node_point(3, 2)).rotation.angle() - 0.5);
+        assert!(turn > 0.03, "{turn}");
     }
 
     #[test]
