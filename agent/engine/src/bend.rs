@@ -166,20 +166,7 @@ impl Lattice {
         let g = map.grid().geometry();
         let known = map.grid().known_bounds()?;
         let res = g.res_m_per_cell();
-        let (mut lo, mut hi) = (
-            Point2::new(f64::INFINITY, f64::INFINITY),
-            Point2::new(f64::NEG_INFINITY, f64::NEG_INFINITY),
-        );
-        for (c, r) in [
-            (known.col, known.row),
-            (known.col + known.width, known.row),
-            (known.col, known.row + known.height),
-            (known.col + known.width, known.row + known.height),
-        ] {
-            let p = g.map_from_grid() * Point2::new(f64::from(c) * res, f64::from(r) * res);
-            lo = lo.inf(&p);
-            hi = hi.sup(&p);
-        }
+        let (lo, hi) = known.bounds_m(res, &g.map_from_grid());
         let mut spacing = options.piece_m.max(res);
         loop {
             let cols = ((hi.x - lo.x) / spacing).ceil() as usize + 1;

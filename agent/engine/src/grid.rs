@@ -179,6 +179,23 @@ pub struct CellRect {
 }
 
 impl CellRect {
+    /// The bounding box (lowest and highest corner, metres) of the rectangle's corners in the
+    /// frame `to_from_grid` leads to, for cells of `res` metres: the box holds every cell.
+    pub fn bounds_m(&self, res: f64, to_from_grid: &Se2) -> (Point2<f64>, Point2<f64>) {
+        let (c0, r0) = (f64::from(self.col), f64::from(self.row));
+        let (c1, r1) = (c0 + f64::from(self.width), r0 + f64::from(self.height));
+        [(c0, r0), (c1, r0), (c0, r1), (c1, r1)].into_iter().fold(
+            (
+                Point2::new(f64::INFINITY, f64::INFINITY),
+                Point2::new(f64::NEG_INFINITY, f64::NEG_INFINITY),
+            ),
+            |(lo, hi), (c, r)| {
+                let p = to_from_grid * Point2::new(c * res, r * res);
+                (lo.inf(&p), hi.sup(&p))
+            },
+        )
+    }
+
     fn fits_in(&self, width: u32, height: u32) -> bool {
         u64::from(self.col) + u64::from(self.width) <= u64::from(width)
             && u64::from(self.row) + u64::from(self.height) <= u64::from(height)
@@ -571,6 +588,21 @@ mod tests {
 
     fn close(a: Point2<f64>, x: f64, y: f64) -> bool {
         (a.x - x).abs() < 1e-9 && (a.y - y).abs() < 1e-9
+    }
+
+    #[test]
+    fn rect_bounds_turned_a_quarter() {
+        // Cells 1..3 x 0..1 at 0.5 m: corners (0.5, 0) .. (1.5, 0.5); a quarter turn about the
+        // origin then a shift of (10, 0) puts them at x 9.5..10, y 0.5..1.5.
+        let rect = CellRect {
+            col: 1,
+            row: 0,
+            width: 2,
+            height: 1,
+        };
+        let (lo, hi) = rect.bounds_m(0.5, &se2(10.0, 0.0, FRAC_PI_2));
+        assert!(close(lo, 9.5, 0.5), "{lo:?}");
+        assert!(close(hi, 10.0, 1.5), "{hi:?}");
     }
 
     #[test]

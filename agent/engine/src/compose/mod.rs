@@ -207,32 +207,6 @@ pub fn compose(
     Ok(OccupancyGrid::new(geometry, cells)?)
 }
 
-/// The bounding box, in output cells, of the input cells `rect` of a grid at `res_in` cells,
-/// where `out_from_grid` takes the grid's frame to the output's (both in metres) and the
-/// output has `res_out` cells: the corners are mapped, so the box holds every cell centre.
-fn cell_box(
-    rect: &CellRect,
-    res_in: f64,
-    out_from_grid: &Se2,
-    res_out: f64,
-) -> (Point2<f64>, Point2<f64>) {
-    let (mut lo, mut hi) = (
-        Point2::new(f64::INFINITY, f64::INFINITY),
-        Point2::new(f64::NEG_INFINITY, f64::NEG_INFINITY),
-    );
-    for (c, r) in [
-        (rect.col, rect.row),
-        (rect.col + rect.width, rect.row),
-        (rect.col, rect.row + rect.height),
-        (rect.col + rect.width, rect.row + rect.height),
-    ] {
-        let p = out_from_grid * Point2::new(f64::from(c) * res_in, f64::from(r) * res_in) / res_out;
-        lo = lo.inf(&p);
-        hi = hi.sup(&p);
-    }
-    (lo, hi)
-}
-
 /// The bounding box, in cells of `res_out` of the frame `out_from_merged` leads to, of the
 /// input cells `rect` of `input` where it is placed, rigid or through its warp (whose image of
 /// the rectangle is bounded by the image of its border, sampled every few cells, with a cell
@@ -246,8 +220,10 @@ fn input_box(
     let g = input.grid.geometry();
     let res_in = g.res_m_per_cell();
     let Some(warp) = input.bent() else {
+        // The corners bound a rigid image; dividing by the output resolution keeps the order.
         let out_from_grid = out_from_merged * input.merged_from_map * g.map_from_grid();
-        return cell_box(rect, res_in, &out_from_grid, res_out);
+        let (lo, hi) = rect.bounds_m(res_in, &out_from_grid);
+        return (lo / res_out, hi / res_out);
     };
     let (mut lo, mut hi) = (
         Point2::new(f64::INFINITY, f64::INFINITY),
