@@ -8,7 +8,6 @@
 use crate::mesh::zenoh::ZenohSettings;
 use crate::node::{NodeConfig, Timing};
 use clap::Args;
-use engine::bend::BendOptions;
 use engine::merge::MergeOptions;
 use protocol::{RobotId, SwarmId};
 use serde::{Deserialize, Serialize};
@@ -468,10 +467,7 @@ impl Config {
                 epoch,
                 timing,
                 keyframe_interval: self.rates.keyframe_interval,
-                merge: MergeOptions {
-                    bend: self.merge.bend.then(BendOptions::default),
-                    ..MergeOptions::default()
-                },
+                merge: MergeOptions::default().bending(self.merge.bend),
             },
             zenoh: ZenohSettings {
                 listen: self.zenoh.listen.clone(),

@@ -178,16 +178,7 @@ fn init_logging(verbose: u8) {
 /// The engine's options for `swarm-agent merge`: maps bend, and a pair is judged bent too,
 /// unless `rigid`.
 fn merge_options(rigid: bool) -> engine::merge::MergeOptions {
-    let bend = (!rigid).then(engine::bend::BendOptions::default);
-    let defaults = engine::merge::MergeOptions::default();
-    engine::merge::MergeOptions {
-        bend,
-        align: engine::align::AlignOptions {
-            elastic: bend,
-            ..defaults.align
-        },
-        ..defaults
-    }
+    engine::merge::MergeOptions::default().bending(!rigid)
 }
 
 fn parse_known_pose(s: &str) -> Result<(usize, [f64; 3]), String> {

@@ -524,9 +524,9 @@ impl<'w, M: Mesh> Sim<'w, M> {
                 keyframe_interval: 50,
                 merge: MergeOptions {
                     threads: 1,
-                    bend: scenario.bend.then(engine::bend::BendOptions::default),
                     ..MergeOptions::default()
-                },
+                }
+                .bending(scenario.bend),
             };
             // One process prepares each map revision once for all agents, as each robot
             // would on its own core (the same cells give the same preparation).

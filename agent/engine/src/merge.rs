@@ -60,6 +60,24 @@ impl Default for MergeOptions {
     }
 }
 
+impl MergeOptions {
+    /// These options with maps bending (`true`: [`BendOptions::default`] after placement, and
+    /// pairs that fail the rigid verdict only on agreement judged bent, as
+    /// [`AlignOptions::elastic`] says) or every map rigid (`false`). The two go together: a
+    /// pair accepted bent is drawn crooked unless its map bends too.
+    pub fn bending(self, bend: bool) -> Self {
+        let bend = bend.then(BendOptions::default);
+        Self {
+            bend,
+            align: AlignOptions {
+                elastic: bend,
+                ..self.align
+            },
+            ..self
+        }
+    }
+}
+
 /// The merge could not run at all (as opposed to maps that did not merge).
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
@@ -816,6 +834,14 @@ pub fn compose_placed(
 mod tests {
     use super::*;
     use crate::geometry::se2;
+
+    #[test]
+    fn bending_sets_bend_and_bent_verdict_together() {
+        let bent = MergeOptions::default().bending(true);
+        assert!(bent.bend.is_some() && bent.align.elastic.is_some());
+        let rigid = bent.bending(false);
+        assert!(rigid.bend.is_none() && rigid.align.elastic.is_none());
+    }
 
     #[test]
     fn resolution_change_keeps_the_frame() {
