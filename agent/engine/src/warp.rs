@@ -15,6 +15,7 @@
 
 use crate::geometry::{Se2, wrap_angle};
 use nalgebra::{Point2, Vector2};
+use std::f64::consts::PI;
 
 /// Why a warp could not be built.
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -46,6 +47,9 @@ pub struct Warp {
     rows: usize,
     /// `merged_from_map` of each node, row-major.
     nodes: Vec<Se2>,
+    /// Each node's heading (radians), kept because [`Warp::local`] is on composition's
+    /// per-cell path and reading it back from the rotation costs an `atan2`.
+    angles: Vec<f64>,
 }
 
 impl Warp {
@@ -56,6 +60,7 @@ impl Warp {
             spacing_m: 1.0,
             cols: 1,
             rows: 1,
+            angles: vec![merged_from_map.rotation.angle()],
             nodes: vec![merged_from_map],
         }
     }
@@ -90,6 +95,7 @@ impl Warp {
             spacing_m,
             cols,
             rows,
+            angles: nodes.iter().map(|t| t.rotation.angle()).collect(),
             nodes,
         })
     }
@@ -129,8 +135,13 @@ impl Warp {
         if self.nodes.len() == 1 {
             return self.nodes[0] * p;
         }
+        self.blend(&self.corners(p), p)
+    }
+
+    /// The blend of the images of `p` by the nodes `corners` weighs.
+    fn blend(&self, corners: &[(usize, f64); 4], p: Point2<f64>) -> Point2<f64> {
         let mut q = Vector2::zeros();
-        for (k, w) in self.corners(p) {
+        for &(k, w) in corners {
             if w != 0.0 {
                 q += (self.nodes[k] * p).coords * w;
             }
@@ -145,13 +156,19 @@ impl Warp {
             return self.nodes[0];
         }
         let corners = self.corners(p);
-        let base = self.nodes[corners[0].0].rotation.angle();
+        let base = self.angles[corners[0].0];
         let angle = base
             + corners
                 .iter()
-                .map(|&(k, w)| w * wrap_angle(self.nodes[k].rotation.angle() - base))
+                .map(|&(k, w)| {
+                    // Neighbouring nodes differ by far less than a half turn: skip the
+                    // wrap's division then (the same value as wrapping).
+                    let d = self.angles[k] - base;
+                    let d = if d > -PI && d <= PI { d } else { wrap_angle(d) };
+                    w * d
+                })
                 .sum::<f64>();
-        let q = self.apply(p);
+        let q = self.blend(&corners, p);
         let rot = nalgebra::UnitComplex::new(angle);
         Se2::from_parts((q.coords - rot * p.coords).into(), rot)
     }
