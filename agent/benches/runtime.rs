@@ -5,8 +5,9 @@
 //! - time from a new peer's keyframe arriving to its map being placed,
 //! - CPU use of the steady loop (8 merged peers, no new grids, poses at 5 Hz from each).
 //!
-//! `cargo bench -p agent --bench runtime`. Figures, not assertions: the numbers depend on the
-//! machine.
+//! `cargo bench -p agent --bench runtime`; with `SWARM_BEND=true` the agent bends maps, as
+//! `--bend` does (these cuts are rigid, so it shows what bending costs). Figures, not
+//! assertions: the numbers depend on the machine.
 
 #![allow(clippy::unwrap_used, clippy::expect_used, missing_docs)]
 
@@ -149,7 +150,11 @@ fn main() {
             .init();
     }
     let maps = maps();
-    println!("maps: 9 x {SIDE}x{SIDE} cells at {RES} m/cell");
+    let bend = std::env::var("SWARM_BEND").is_ok_and(|v| v == "true" || v == "1");
+    println!(
+        "maps: 9 x {SIDE}x{SIDE} cells at {RES} m/cell, {}",
+        if bend { "bending" } else { "rigid" }
+    );
 
     // Recomposition alone, from 9 placed maps (what the node does at up to 20 Hz): all of it
     // once, then with one map changed (a peer's new revision), as a live agent does.
@@ -205,7 +210,7 @@ fn main() {
             epoch: 1,
             timing: Timing::default(),
             keyframe_interval: 50,
-            merge: MergeOptions::default(),
+            merge: MergeOptions::default().bending(bend),
         });
         let (source, handle) = ChannelSource::new();
         handle.set_grid(maps[0].1.clone());
