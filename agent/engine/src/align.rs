@@ -702,7 +702,7 @@ impl Refiner<'_> {
             warp: &reference,
         };
         let a_from_b = map_from_cells(&a.grid, &b.grid, t, res);
-        let bent = crate::bend::bend_map(b, &a_from_b, &[partner], bend, options, 1);
+        let bent = crate::bend::bend_map(b, &a_from_b, None, &[partner], bend, options, 1);
         let (agree, conflict) = bent.bent;
         let holds = bent.left_rigid.is_none() && agrees_enough(agree, conflict, options);
         let rank = agree as f64 - options.verify.conflict_weight * conflict as f64;

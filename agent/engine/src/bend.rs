@@ -222,6 +222,28 @@ impl Lattice {
     }
 
     /// The warp these node corrections give (shift `d` and turn `th` about each node's image).
+    /// The warp whose nodes are `f` at the nodes' points, if none departs from `rigid` further
+    /// than the passes of one bend could move a piece (an earlier bend that departs further is
+    /// no start: a start never lets a map reach where a bend from its rigid placement could
+    /// not).
+    fn resample(
+        &self,
+        f: impl Fn(Point2<f64>) -> Se2,
+        rigid: &Se2,
+        options: &BendOptions,
+    ) -> Option<Warp> {
+        let reach_m = PASSES as f64 * options.window_m;
+        let reach_rad = PASSES as f64 * options.window_rad;
+        let nodes: Vec<Se2> = (0..self.len()).map(|k| f(self.point(k))).collect();
+        let near = nodes.iter().enumerate().all(|(k, t)| {
+            let p = self.point(k);
+            (t * p - rigid * p).norm() <= reach_m
+                && wrap_angle(t.rotation.angle() - rigid.rotation.angle()).abs() <= reach_rad
+        });
+        near.then(|| Warp::new(self.origin, self.spacing, (self.cols, self.rows), nodes).ok())
+            .flatten()
+    }
+
     fn warp(&self, rigid: &Se2, x: &DVector<f64>) -> Warp {
         let nodes = (0..self.len())
             .map(|k| correct(rigid, self.point(k), x[3 * k], x[3 * k + 1], x[3 * k + 2]))
@@ -290,10 +312,24 @@ struct Job<'a> {
     piece: &'a Piece,
 }
 
-/// Bends `map`, placed rigidly at `merged_from_map`, against `partners` (see the module docs).
+/// Where a map was bent before: its rigid placement then and its warp. A live caller bends
+/// the same maps again and again as they grow; starting from the last warp (moved with the
+/// rigid placement) the passes start near where they end, and most settle in one.
+#[derive(Clone, Copy, Debug)]
+pub struct BentBefore<'a> {
+    /// `merged_from_map` then.
+    pub rigid: Se2,
+    /// The warp then.
+    pub warp: &'a Warp,
+}
+
+/// Bends `map`, placed rigidly at `merged_from_map`, against `partners` (see the module docs),
+/// starting from where it was bent `before` if given. The result is judged against the rigid
+/// placement either way; the start changes only where the pieces are first fitted from.
 pub fn bend_map(
     map: &PreparedMap,
     merged_from_map: &Se2,
+    before: Option<BentBefore<'_>>,
     partners: &[Partner<'_>],
     options: &BendOptions,
     align_options: &AlignOptions,
@@ -361,9 +397,33 @@ pub fn bend_map(
         })
         .collect();
     // Passes: each fits the pieces from where the last one's warp puts them, so a piece the
-    // rigid placement left beyond its window is reached once its neighbours have bent.
-    let mut warp = Warp::rigid(*merged_from_map);
-    let mut tally_rigid = (0, 0);
+    // rigid placement left beyond its window is reached once its neighbours have bent. The
+    // first starts from the earlier bend, if any, carried along with the rigid placement.
+    let start = before.and_then(|b| {
+        let moved = *merged_from_map * b.rigid.inverse();
+        lattice.resample(|p| moved * b.warp.local(p), merged_from_map, options)
+    });
+    let warm = start.is_some();
+    let mut warp = start.unwrap_or_else(|| Warp::rigid(*merged_from_map));
+    // Against the rigid placement: from the first pass's starts when that is where it
+    // started, else measured here.
+    let mut tally_rigid = if warm {
+        jobs.iter()
+            .map(|job| {
+                let agr = piece_agreement(
+                    map,
+                    &job.partner,
+                    merged_from_map,
+                    &lattice,
+                    job.piece,
+                    align_options,
+                );
+                (agr.agree, agr.conflict)
+            })
+            .fold((0, 0), |(a, c), (da, dc)| (a + da, c + dc))
+    } else {
+        (0, 0)
+    };
     let mut used = 0;
     let mut refused = 0;
     for pass in 0..PASSES {
@@ -380,7 +440,7 @@ pub fn bend_map(
                 )
             });
         let measured: Vec<&PieceFit> = fits.iter().flatten().collect();
-        if pass == 0 {
+        if pass == 0 && !warm {
             tally_rigid = measured.iter().fold((0, 0), |(a, c), f| {
                 (a + f.start.agree, c + f.start.conflict)
             });
@@ -780,11 +840,13 @@ const IRLS_ROUNDS: usize = 5;
 /// Huber threshold, in sigmas of a link's residual.
 const HUBER: f64 = 3.0;
 
-/// Bends every placed map of `estimate` but map 0 (see the module docs): the warp of each map,
-/// `None` for maps not placed. Map 0's is the identity.
+/// Bends every placed map of `estimate` but map 0 (see the module docs), each from where it
+/// was bent `before` (by map index; missing or `None`: from its rigid placement): the warp of
+/// each map, `None` for maps not placed. Map 0's is the identity.
 pub fn bend_estimate(
     maps: &[&PreparedMap],
     estimate: &Estimate,
+    before: &[Option<BentBefore<'_>>],
     options: &BendOptions,
     align_options: &AlignOptions,
     threads: usize,
@@ -849,7 +911,15 @@ pub fn bend_estimate(
                     })
                 })
                 .collect();
-            let bend = bend_map(maps[j], &rigid, &partners, options, align_options, threads);
+            let bend = bend_map(
+                maps[j],
+                &rigid,
+                before.get(j).copied().flatten(),
+                &partners,
+                options,
+                align_options,
+                threads,
+            );
             tracing::debug!(
                 map = j,
                 nodes = bend.nodes,

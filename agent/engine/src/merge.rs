@@ -251,6 +251,9 @@ pub struct Priors<'a> {
     pub known: &'a [Option<Se2>],
     /// `previous[i]`: the last round's `map0_from_mapi` (re-verified instead of searched).
     pub previous: &'a [Option<Se2>],
+    /// `previous_bends[i]`: the last round's warp of map i, placed at `previous[i]`: with
+    /// [`MergeOptions::bend`], the map bends again from there (the verdict is unchanged).
+    pub previous_bends: &'a [Option<&'a Warp>],
     /// Pairs verified elsewhere (re-verified instead of searched, like `previous`).
     pub pair_hints: &'a [PairHint],
     /// Pairs `(i, j)`, `i < j`, not to search now: their search failed lately on nearly the
@@ -287,6 +290,7 @@ pub fn estimate(
     let Priors {
         known,
         previous,
+        previous_bends,
         pair_hints,
         skip_search,
         settled,
@@ -586,8 +590,21 @@ pub fn estimate(
         bends: Vec::new(),
     };
     if let Some(bend) = &options.bend {
-        estimate.bends =
-            bend::bend_estimate(maps, &estimate, bend, &options.align, options.threads);
+        let before: Vec<Option<bend::BentBefore<'_>>> = (0..n)
+            .map(|i| {
+                let rigid = previous.get(i).copied().flatten()?;
+                let warp = previous_bends.get(i).copied().flatten()?;
+                Some(bend::BentBefore { rigid, warp })
+            })
+            .collect();
+        estimate.bends = bend::bend_estimate(
+            maps,
+            &estimate,
+            &before,
+            bend,
+            &options.align,
+            options.threads,
+        );
     }
     Ok(estimate)
 }

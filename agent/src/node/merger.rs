@@ -90,6 +90,8 @@ pub struct EstimateJob {
     inputs: Vec<MergeInput>,
     cached: Vec<Option<Prepared>>,
     previous: Vec<Option<Se2>>,
+    /// The warps of maps that bent in the last round (at `previous`), to bend again from.
+    previous_bends: Vec<Option<Arc<Warp>>>,
     hints: Vec<PairHint>,
     skip: Vec<(usize, usize)>,
     settled: Vec<PairReport>,
@@ -219,12 +221,13 @@ impl Placed {
 }
 
 impl EstimateJob {
-    /// A job over `inputs` (own map first), reusing `cache` where revisions match, with what
-    /// the node knows of the pairs (see [`PairKnowledge`]).
+    /// A job over `inputs` (own map first), reusing `cache` where revisions match, with the
+    /// last round's placement of each map (its rigid `my_from_map`, and its warp if it bent)
+    /// and what the node knows of the pairs (see [`PairKnowledge`]).
     pub fn new(
         inputs: Vec<MergeInput>,
         cache: &BTreeMap<MapKey, Prepared>,
-        previous_of: impl Fn(&MapKey) -> Option<Se2>,
+        previous_of: impl Fn(&MapKey) -> Option<(Se2, Option<Arc<Warp>>)>,
         hints: Vec<PairHint>,
         knowledge: PairKnowledge,
         options: MergeOptions,
@@ -248,15 +251,17 @@ impl EstimateJob {
                     .cloned()
             })
             .collect();
-        let previous = inputs
+        let (previous, previous_bends) = inputs
             .iter()
             .enumerate()
             .map(|(k, i)| if k == 0 { None } else { previous_of(&i.key) })
-            .collect();
+            .map(|p| p.map_or((None, None), |(t, w)| (Some(t), w)))
+            .unzip();
         Self {
             inputs,
             cached,
             previous,
+            previous_bends,
             hints,
             skip,
             settled,
@@ -352,6 +357,10 @@ impl EstimateJob {
                 .iter()
                 .map(|&k| self.previous.get(k).copied().flatten())
                 .collect();
+            let previous_bends: Vec<Option<&Warp>> = slots
+                .iter()
+                .map(|&k| self.previous_bends.get(k).and_then(|w| w.as_deref()))
+                .collect();
             let index_of = |input: usize| slots.iter().position(|&k| k == input);
             let remap = |hints: &[PairHint]| -> Vec<PairHint> {
                 hints
@@ -424,6 +433,7 @@ impl EstimateJob {
                 .collect();
             let priors = Priors {
                 previous: &previous,
+                previous_bends: &previous_bends,
                 pair_hints: &hints,
                 skip_search: &skip,
                 settled: &settled,

@@ -221,7 +221,7 @@ impl Node {
             EstimateJob::new(
                 inputs,
                 &self.merge.cache,
-                |k| placed.get(k).map(|p| p.my_from_map),
+                |k| placed.get(k).map(|p| (p.my_from_map, p.warp.clone())),
                 hints,
                 knowledge,
                 self.config.merge,

@@ -122,6 +122,10 @@ fn case(kappa: f64) -> Case {
 }
 
 fn bend_case(case: &Case, rigid: &Se2) -> Bend {
+    bend_case_from(case, rigid, None)
+}
+
+fn bend_case_from(case: &Case, rigid: &Se2, before: Option<BentBefore<'_>>) -> Bend {
     let reference = Warp::rigid(Se2::identity());
     let partner = Partner {
         map: &case.world,
@@ -130,6 +134,7 @@ fn bend_case(case: &Case, rigid: &Se2) -> Bend {
     bend_map(
         &case.map,
         rigid,
+        before,
         &[partner],
         &BendOptions::default(),
         &AlignOptions::default(),
@@ -156,6 +161,49 @@ fn a_synthetic_bend_is_recovered_within_a_cell() {
     );
     assert!(bend.bent.0 > bend.rigid.0, "{bend:?}");
     assert!(bend.turn_rad > 1f64.to_radians(), "{bend:?}");
+}
+
+#[test]
+fn a_bend_started_from_the_last_one_lands_where_it_did() {
+    // A live agent bends the same map at every estimate: started from its last warp, carried
+    // along with a rigid placement that moved a little since, the bend lands on the same walls.
+    let c = case(2f64.to_radians() / 10.0);
+    let rigid = rigid_fit(&known_points(c.map.grid(), 37), &c.truth);
+    let cold = bend_case(&c, &rigid);
+    let moved = Se2::translation(0.03, -0.02) * Se2::rotation(0.002) * rigid;
+    let before = BentBefore {
+        rigid,
+        warp: &cold.warp,
+    };
+    let warm = bend_case_from(&c, &moved, Some(before));
+    assert_eq!(warm.left_rigid, None, "{warm:?}");
+    let rms = |b: &Bend| rms_cells(&c.walls, |p| b.warp.apply(p), &c.truth, 0.05);
+    let (cold_rms, warm_rms) = (rms(&cold), rms(&warm));
+    assert!(
+        warm_rms < 1.0 && warm_rms < cold_rms + 0.2,
+        "warm {warm_rms:.2} cells RMS, cold {cold_rms:.2}: {warm:?}"
+    );
+    // Judged against its own rigid placement, not against where it started.
+    let rigid_again = bend_case(&c, &moved);
+    assert_eq!(warm.rigid, rigid_again.rigid);
+}
+
+#[test]
+fn a_start_beyond_what_a_bend_reaches_is_not_taken() {
+    // A wrong placement 2 m off with an earlier warp that puts the map right (as no earlier
+    // round could have left it): the start departs beyond a bend's reach, is dropped, and the
+    // wrong placement stays refused.
+    let c = case(1f64.to_radians() / 10.0);
+    let right = rigid_fit(&known_points(c.map.grid(), 37), &c.truth);
+    let good = bend_case(&c, &right);
+    let wrong = Se2::translation(2.0, 0.0) * right;
+    let before = BentBefore {
+        rigid: wrong,
+        warp: &good.warp,
+    };
+    let bend = bend_case_from(&c, &wrong, Some(before));
+    assert!(bend.left_rigid.is_some(), "{bend:?}");
+    assert_eq!(bend.warp, Warp::rigid(wrong));
 }
 
 #[test]
