@@ -7,6 +7,7 @@
 
 use crate::mesh::zenoh::ZenohSettings;
 use crate::node::{NodeConfig, Timing};
+use crate::ros2_node::{Ros2Names, Ros2Settings};
 use clap::Args;
 use engine::merge::MergeOptions;
 use protocol::{RobotId, SwarmId};
@@ -76,6 +77,35 @@ interval_ms = 5000
 # Serve the live view (/, /map.png, /status.json). Unset: off. Beyond loopback is your choice:
 # the view is read-only but shows the whole map to anyone who can reach it.
 # addr = "127.0.0.1:8080"
+
+[ros2]
+# Take the robot's map and pose from ROS 2 (rmw_zenoh, over this agent's Zenoh session; connect
+# it to the robot's router with [zenoh] connect) and give back the merged map, teammates' poses
+# and TF. A map source: not together with [map] file. See docs/ros2.md.
+enabled = false
+# ROS_DOMAIN_ID of the robot's ROS 2 graph.
+domain_id = 0
+# The robot's namespace ("" or "/" for none); relative topics below resolve in it.
+namespace = ""
+# This agent's node name in the ROS graph.
+node_name = "swarm_agent"
+# The robot's nav_msgs/msg/OccupancyGrid (transient local, as SLAM nodes publish it).
+map_topic = "map"
+# A geometry_msgs/msg/PoseStamped topic for the robot's pose; empty: from TF instead.
+pose_topic = ""
+# TF topics: the pose is map_frame <- ... <- base_frame (usually map -> odom -> base_link).
+tf_topic = "tf"
+tf_static_topic = "tf_static"
+map_frame = "map"
+odom_frame = "odom"
+base_frame = "base_link"
+# Where the merged map goes (nav_msgs/msg/OccupancyGrid, transient local, in map_frame).
+merged_topic = "swarm/merged_map"
+# Where teammates' poses go (geometry_msgs/msg/PoseArray, in map_frame). Each placed teammate's
+# map also gets a TF frame "<robot>/map" under map_frame, on tf_static_topic.
+teammates_topic = "swarm/teammates"
+# How often to publish what changed, milliseconds.
+publish_interval_ms = 1000
 "#;
 
 /// The config file.
@@ -98,6 +128,8 @@ pub struct Config {
     pub output: OutputConfig,
     /// HTTP view.
     pub http: HttpConfig,
+    /// ROS 2.
+    pub ros2: Ros2Config,
 }
 
 /// `[map]`.
@@ -170,6 +202,61 @@ pub struct HttpConfig {
     pub addr: Option<String>,
 }
 
+/// `[ros2]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Ros2Config {
+    /// The map source is ROS 2.
+    pub enabled: bool,
+    /// ROS domain id.
+    pub domain_id: u32,
+    /// Namespace.
+    pub namespace: String,
+    /// Node name.
+    pub node_name: String,
+    /// Map topic.
+    pub map_topic: String,
+    /// Pose topic (empty: TF).
+    pub pose_topic: String,
+    /// TF topic.
+    pub tf_topic: String,
+    /// Static TF topic.
+    pub tf_static_topic: String,
+    /// Map frame.
+    pub map_frame: String,
+    /// Odometry frame.
+    pub odom_frame: String,
+    /// Base frame.
+    pub base_frame: String,
+    /// Merged map topic.
+    pub merged_topic: String,
+    /// Teammates topic.
+    pub teammates_topic: String,
+    /// Publish interval, milliseconds.
+    pub publish_interval_ms: u64,
+}
+
+impl Default for Ros2Config {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            domain_id: 0,
+            namespace: String::new(),
+            node_name: "swarm_agent".to_owned(),
+            map_topic: "map".to_owned(),
+            pose_topic: String::new(),
+            tf_topic: "tf".to_owned(),
+            tf_static_topic: "tf_static".to_owned(),
+            map_frame: "map".to_owned(),
+            odom_frame: "odom".to_owned(),
+            base_frame: "base_link".to_owned(),
+            merged_topic: "swarm/merged_map".to_owned(),
+            teammates_topic: "swarm/teammates".to_owned(),
+            publish_interval_ms: 1000,
+        }
+    }
+}
+
 impl Default for Config {
     fn default() -> Self {
         Self {
@@ -181,6 +268,7 @@ impl Default for Config {
             merge: MergeConfig::default(),
             output: OutputConfig::default(),
             http: HttpConfig::default(),
+            ros2: Ros2Config::default(),
         }
     }
 }
@@ -326,6 +414,49 @@ pub struct RunArgs {
     /// Serve the live view here, e.g. 127.0.0.1:8080 [default: off]
     #[arg(long, env = "SWARM_HTTP")]
     pub http: Option<String>,
+    /// Take the map and pose from ROS 2 (rmw_zenoh) and publish the merged map back
+    /// [default: false]
+    #[arg(long, env = "SWARM_ROS2", num_args = 0..=1, default_missing_value = "true")]
+    pub ros2: Option<bool>,
+    /// ROS_DOMAIN_ID of the robot [default: 0]
+    #[arg(long, env = "SWARM_ROS2_DOMAIN_ID")]
+    pub ros2_domain_id: Option<u32>,
+    /// The robot's ROS namespace [default: none]
+    #[arg(long, env = "SWARM_ROS2_NAMESPACE")]
+    pub ros2_namespace: Option<String>,
+    /// This agent's ROS node name [default: swarm_agent]
+    #[arg(long, env = "SWARM_ROS2_NODE_NAME")]
+    pub ros2_node_name: Option<String>,
+    /// The robot's OccupancyGrid topic [default: map]
+    #[arg(long, env = "SWARM_ROS2_MAP_TOPIC")]
+    pub ros2_map_topic: Option<String>,
+    /// A PoseStamped topic for the pose instead of TF [default: none]
+    #[arg(long, env = "SWARM_ROS2_POSE_TOPIC")]
+    pub ros2_pose_topic: Option<String>,
+    /// TF topic [default: tf]
+    #[arg(long, env = "SWARM_ROS2_TF_TOPIC")]
+    pub ros2_tf_topic: Option<String>,
+    /// Static TF topic [default: tf_static]
+    #[arg(long, env = "SWARM_ROS2_TF_STATIC_TOPIC")]
+    pub ros2_tf_static_topic: Option<String>,
+    /// The robot's map frame [default: map]
+    #[arg(long, env = "SWARM_ROS2_MAP_FRAME")]
+    pub ros2_map_frame: Option<String>,
+    /// The robot's odometry frame [default: odom]
+    #[arg(long, env = "SWARM_ROS2_ODOM_FRAME")]
+    pub ros2_odom_frame: Option<String>,
+    /// The robot's base frame [default: base_link]
+    #[arg(long, env = "SWARM_ROS2_BASE_FRAME")]
+    pub ros2_base_frame: Option<String>,
+    /// Merged map topic [default: swarm/merged_map]
+    #[arg(long, env = "SWARM_ROS2_MERGED_TOPIC")]
+    pub ros2_merged_topic: Option<String>,
+    /// Teammates' poses topic [default: swarm/teammates]
+    #[arg(long, env = "SWARM_ROS2_TEAMMATES_TOPIC")]
+    pub ros2_teammates_topic: Option<String>,
+    /// How often to publish to ROS 2, milliseconds [default: 1000]
+    #[arg(long, env = "SWARM_ROS2_PUBLISH_INTERVAL_MS")]
+    pub ros2_publish_interval_ms: Option<u64>,
 }
 
 /// Everything the runtime needs, checked.
@@ -347,6 +478,8 @@ pub struct Settings {
     pub output_interval: Duration,
     /// HTTP address.
     pub http: Option<SocketAddr>,
+    /// ROS 2, when it is the map source.
+    pub ros2: Option<Ros2Settings>,
 }
 
 impl Config {
@@ -418,6 +551,21 @@ impl Config {
         if args.http.is_some() {
             self.http.addr.clone_from(&args.http);
         }
+        let r = &mut self.ros2;
+        set(&mut r.enabled, &args.ros2);
+        set(&mut r.domain_id, &args.ros2_domain_id);
+        set(&mut r.namespace, &args.ros2_namespace);
+        set(&mut r.node_name, &args.ros2_node_name);
+        set(&mut r.map_topic, &args.ros2_map_topic);
+        set(&mut r.pose_topic, &args.ros2_pose_topic);
+        set(&mut r.tf_topic, &args.ros2_tf_topic);
+        set(&mut r.tf_static_topic, &args.ros2_tf_static_topic);
+        set(&mut r.map_frame, &args.ros2_map_frame);
+        set(&mut r.odom_frame, &args.ros2_odom_frame);
+        set(&mut r.base_frame, &args.ros2_base_frame);
+        set(&mut r.merged_topic, &args.ros2_merged_topic);
+        set(&mut r.teammates_topic, &args.ros2_teammates_topic);
+        set(&mut r.publish_interval_ms, &args.ros2_publish_interval_ms);
     }
 
     /// Checks every value; `epoch` is this run's map epoch.
@@ -452,6 +600,7 @@ impl Config {
                 })
             })
             .transpose()?;
+        let ros2 = self.ros2_settings()?;
         let timing = Timing {
             grid_interval: period("rates.grid_hz", self.rates.grid_hz)?,
             pose_interval: period("rates.pose_hz", self.rates.pose_hz)?,
@@ -481,6 +630,62 @@ impl Config {
             output_dir: self.output.dir.clone(),
             output_interval: Duration::from_millis(self.output.interval_ms.max(100)),
             http,
+            ros2,
+        })
+    }
+
+    fn ros2_settings(&self) -> Result<Option<Ros2Settings>, ConfigError> {
+        let r = &self.ros2;
+        if !r.enabled {
+            return Ok(None);
+        }
+        if self.map.file.is_some() {
+            return Err(ConfigError::Invalid {
+                key: "ros2.enabled",
+                message: "map.file and ros2 are both map sources; give one".to_owned(),
+            });
+        }
+        for (key, frame) in [
+            ("ros2.map_frame", &r.map_frame),
+            ("ros2.base_frame", &r.base_frame),
+        ] {
+            if frame.is_empty() {
+                return Err(ConfigError::Invalid {
+                    key,
+                    message: "a frame name cannot be empty".to_owned(),
+                });
+            }
+        }
+        let names = Ros2Names {
+            domain: r.domain_id,
+            namespace: r.namespace.clone(),
+            node_name: r.node_name.clone(),
+            map_topic: r.map_topic.clone(),
+            pose_topic: r.pose_topic.clone(),
+            tf_topic: r.tf_topic.clone(),
+            tf_static_topic: r.tf_static_topic.clone(),
+            map_frame: r.map_frame.clone(),
+            odom_frame: r.odom_frame.clone(),
+            base_frame: r.base_frame.clone(),
+            merged_topic: r.merged_topic.clone(),
+            teammates_topic: r.teammates_topic.clone(),
+        };
+        // rmw_zenoh's key starts with the domain id; ROS allows 0..=232 (DDS's port maths).
+        if r.domain_id > 232 {
+            return Err(ConfigError::Invalid {
+                key: "ros2.domain_id",
+                message: format!("{} is not a ROS domain id (0..=232)", r.domain_id),
+            });
+        }
+        Ros2Settings::resolve(
+            &names,
+            Duration::from_millis(r.publish_interval_ms.max(50)),
+            self.map.max_side_cells,
+        )
+        .map(Some)
+        .map_err(|e| ConfigError::Invalid {
+            key: "ros2",
+            message: e.to_string(),
         })
     }
 }
@@ -540,6 +745,66 @@ mod tests {
     fn the_printed_default_is_the_default() {
         let parsed: Config = toml::from_str(DEFAULT_TOML).unwrap();
         assert_eq!(parsed, Config::default());
+    }
+
+    #[test]
+    fn ros2_names_resolve_in_the_namespace_and_conflict_with_a_map_file() {
+        let cli = Cli::parse_from([
+            "x",
+            "--robot-id",
+            "r0",
+            "--ros2",
+            "--ros2-namespace",
+            "robot1",
+            "--ros2-domain-id",
+            "7",
+            "--ros2-pose-topic",
+            "/amcl_pose",
+        ]);
+        let config = Config::from_args(&cli.run).unwrap();
+        assert!(config.ros2.enabled);
+        let ros2 = config.resolve(0).unwrap().ros2.unwrap();
+        assert_eq!(ros2.domain, 7);
+        assert_eq!(ros2.namespace, "/robot1");
+        assert_eq!(ros2.map_topic, "/robot1/map");
+        assert_eq!(ros2.tf_topic, "/robot1/tf");
+        assert_eq!(ros2.merged_topic, "/robot1/swarm/merged_map");
+        assert_eq!(ros2.pose_topic.as_deref(), Some("/amcl_pose"));
+        // Off by default, and then nothing is resolved.
+        let off = Cli::parse_from(["x", "--robot-id", "r0"]);
+        assert!(
+            Config::from_args(&off.run)
+                .unwrap()
+                .resolve(0)
+                .unwrap()
+                .ros2
+                .is_none()
+        );
+        let both = Cli::parse_from(["x", "--robot-id", "r0", "--ros2", "--map", "m.yaml"]);
+        let err = Config::from_args(&both.run)
+            .unwrap()
+            .resolve(0)
+            .unwrap_err();
+        assert!(err.to_string().contains("both map sources"), "{err}");
+        let bad = Cli::parse_from([
+            "x",
+            "--robot-id",
+            "r0",
+            "--ros2",
+            "--ros2-map-topic",
+            "my map",
+        ]);
+        let err = Config::from_args(&bad.run).unwrap().resolve(0).unwrap_err();
+        assert!(err.to_string().starts_with("ros2:"), "{err}");
+        let domain = Cli::parse_from([
+            "x",
+            "--robot-id",
+            "r0",
+            "--ros2=true",
+            "--ros2-domain-id",
+            "300",
+        ]);
+        assert!(Config::from_args(&domain.run).unwrap().resolve(0).is_err());
     }
 
     #[test]

@@ -339,8 +339,16 @@ async fn serve_agent(settings: agent::config::Settings) -> Result<()> {
     for locator in mesh.locators().await {
         tracing::info!(%locator, "listening");
     }
-    let source: Box<dyn MapSource> = match &settings.map_file {
-        Some(path) => {
+    let mut ros2_sinks = None;
+    let source: Box<dyn MapSource> = match (&settings.map_file, &settings.ros2) {
+        (_, Some(ros2)) => {
+            let (source, sinks) = agent::ros2_node::open(mesh.session(), ros2)
+                .await
+                .context("cannot declare the ROS 2 node")?;
+            ros2_sinks = Some(sinks);
+            Box::new(source)
+        }
+        (Some(path), None) => {
             // A robot's first boot may come before SLAM has written a map: wait for it (the
             // source retries and logs the problem once).
             if !path.exists() {
@@ -355,8 +363,8 @@ async fn serve_agent(settings: agent::config::Settings) -> Result<()> {
                 settings.map_check_interval,
             ))
         }
-        None => {
-            tracing::warn!("no --map: relaying only, nothing to merge into");
+        (None, None) => {
+            tracing::warn!("no --map or --ros2: relaying only, nothing to merge into");
             Box::new(ChannelSource::new().0)
         }
     };
@@ -376,6 +384,8 @@ async fn serve_agent(settings: agent::config::Settings) -> Result<()> {
         merged: None,
     };
     let (view_tx, view_rx) = tokio::sync::watch::channel(Arc::new(initial));
+    let ros2 =
+        ros2_sinks.map(|sinks| tokio::spawn(sinks.run(view_rx.clone(), stopped(stop_rx.clone()))));
     let http = match settings.http {
         Some(addr) => {
             if !addr.ip().is_loopback() {
@@ -418,6 +428,11 @@ async fn serve_agent(settings: agent::config::Settings) -> Result<()> {
     )
     .await;
     signals.abort();
+    if let Some(ros2) = ros2 {
+        if let Err(e) = ros2.await {
+            tracing::warn!(error = %e, "ROS 2 publisher task failed");
+        }
+    }
     if let Some(http) = http {
         match http.await {
             Ok(Ok(())) => {}

@@ -4,8 +4,8 @@
 //! - [`FileSource`]: a map_server pair on disk, re-read when it changes (a robot running
 //!   gmapping or slam_toolbox with a periodic map saver).
 //! - [`ChannelSource`]: grids and poses pushed from the same process (the simulator).
-//!
-//! ROS 2 topics come later, as one more implementation.
+//! - [`crate::ros2_node::Ros2Source`]: the robot's ROS 2 `/map` and pose (TF or a
+//!   `PoseStamped`), over Zenoh in rmw_zenoh's format.
 
 use crate::mapfile::{self, LoadOptions, MapFileError};
 use engine::geometry::Se2;

@@ -183,6 +183,12 @@ impl ZenohMesh {
         locators
     }
 
+    /// The Zenoh session, for other traffic on the same connections (ROS 2 topics: see
+    /// [`crate::ros2_node`]). Closed with the mesh.
+    pub fn session(&self) -> &Session {
+        &self.session
+    }
+
     /// Events lost so far because the event channel was full.
     pub fn dropped_events(&self) -> u64 {
         self.outbox.dropped()
