@@ -20,6 +20,8 @@ forbid() {
 forbid engine tokio zenoh
 # The wire protocol knows nothing of runtimes, sessions or image processing.
 forbid protocol tokio zenoh opencv
+# ROS 2's formats are pure: no runtime, no session, no engine.
+forbid ros2 tokio zenoh zenoh-ext engine
 
 [ $status -eq 0 ] && echo "crate invariants hold"
 exit $status
