@@ -27,7 +27,10 @@ if [ -z "$binary" ]; then
     [ -x "$b" ] && binary="$b" && break
   done
 fi
-[ -n "$binary" ] && [ -x "$binary" ] || { echo "install.sh: no executable binary; give --binary PATH" >&2; exit 1; }
+if [ -z "$binary" ] || [ ! -x "$binary" ]; then
+  echo "install.sh: no executable binary; give --binary PATH" >&2
+  exit 1
+fi
 config="$here/config/$example.toml"
 [ -f "$config" ] || { echo "install.sh: no $config (choose lan, static-peers, router or tls)" >&2; exit 1; }
 [ "$dry" = 1 ] || [ "$(id -u)" -eq 0 ] || { echo "install.sh: run as root (or with --dry-run)" >&2; exit 1; }
@@ -55,20 +58,29 @@ fi
 # setgid, group-writable, so a map saver user in group swarm-agent can write there.
 run install -d -m 0755 -o swarm-agent -g swarm-agent /var/lib/swarm-agent
 run install -d -m 2775 -o swarm-agent -g swarm-agent /var/lib/swarm-agent/map
-run install -m 0644 "$here/systemd/swarm-agent.service" /etc/systemd/system/swarm-agent.service
+# The unit is the Debian package's, which runs /usr/bin/swarm-agent.
+echo "+ sed s|/usr/bin/swarm-agent|/usr/local/bin/swarm-agent| $here/systemd/swarm-agent.service >/etc/systemd/system/swarm-agent.service"
+if [ "$dry" = 0 ]; then
+  sed 's|/usr/bin/swarm-agent|/usr/local/bin/swarm-agent|' "$here/systemd/swarm-agent.service" \
+    >/etc/systemd/system/swarm-agent.service
+  chmod 0644 /etc/systemd/system/swarm-agent.service
+fi
 if [ -d /run/systemd/system ]; then
   run systemctl daemon-reload
 else
   echo "# systemd is not running here: skipping systemctl daemon-reload"
 fi
-# The config must load before the service is enabled.
+# The binary must find its libraries, and the config must load, before the service is enabled.
+if [ "$dry" = 0 ] && ldd /usr/local/bin/swarm-agent 2>/dev/null | grep -q 'not found'; then
+  echo "install.sh: missing shared libraries:" >&2
+  ldd /usr/local/bin/swarm-agent | grep 'not found' >&2
+  echo "on Raspberry Pi OS / Debian bookworm install them, then run install.sh again:" >&2
+  echo "  apt-get install libopencv-core406 libopencv-imgproc406 libopencv-features2d406 libopencv-flann406" >&2
+  exit 1
+fi
 check=(/usr/local/bin/swarm-agent config --config /etc/swarm-agent/agent.toml)
 echo "+ ${check[*]} >/dev/null"
 [ "$dry" = 1 ] || "${check[@]}" >/dev/null
-if [ "$dry" = 0 ] && ldd /usr/local/bin/swarm-agent 2>/dev/null | grep -q 'not found'; then
-  echo "install.sh: missing shared libraries; on Raspberry Pi OS / Debian bookworm:" >&2
-  echo "  apt-get install libopencv-core406 libopencv-imgproc406 libopencv-features2d406" >&2
-fi
 
 [ "$dry" = 1 ] && echo "(dry run: nothing was changed)"
 cat <<EOF
