@@ -40,6 +40,10 @@ while [ $# -gt 0 ]; do
   shift
 done
 
+for tool in rustup cargo; do
+  command -v "$tool" >/dev/null || { echo "cross-build.sh: needs Rust through rustup (https://rustup.rs): no $tool" >&2; exit 1; }
+done
+
 say() { printf '\n==> %s\n' "$*" >&2; }
 run() { printf '+ %s\n' "$*" >&2; "$@"; }
 sudo=()
