@@ -362,22 +362,28 @@ async fn a_ros2_robot_gets_the_merged_map_and_its_teammates_frames() {
         })
         .await
         .unwrap();
-    let (payload, attachment) = merged_rx.recv_timeout(Duration::from_secs(10)).unwrap();
-    assert_eq!(attachment.len(), 33, "rmw_zenoh's attachment");
-    assert_eq!(attachment[16], 16);
-    assert!(i64::from_le_bytes(attachment[..8].try_into().unwrap()) >= 1);
-    let merged: msg::OccupancyGrid = msg::decode(&payload).unwrap();
-    assert_eq!(merged.header.frame_id, "map");
-    assert!((f64::from(merged.info.resolution) - 0.05).abs() < 1e-6);
-    assert_eq!(
-        merged.data.len(),
-        merged.info.width as usize * merged.info.height as usize
-    );
-    let known = merged.data.iter().filter(|v| **v >= 0).count();
-    assert!(
-        known > own_map.census().known_cells(),
-        "the merged map holds more than the robot's own: {known}"
-    );
+    // The cache may still hold a merged map from before the peer was placed (the sink
+    // publishes what changed once per interval): take samples until one holds the peer's map.
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let mut known = 0;
+    while known <= own_map.census().known_cells() {
+        let (payload, attachment) = merged_rx
+            .recv_timeout(deadline.saturating_duration_since(Instant::now()))
+            .unwrap_or_else(|_| {
+                panic!("no merged map holding more than the robot's own (last: {known} known)")
+            });
+        assert_eq!(attachment.len(), 33, "rmw_zenoh's attachment");
+        assert_eq!(attachment[16], 16);
+        assert!(i64::from_le_bytes(attachment[..8].try_into().unwrap()) >= 1);
+        let merged: msg::OccupancyGrid = msg::decode(&payload).unwrap();
+        assert_eq!(merged.header.frame_id, "map");
+        assert!((f64::from(merged.info.resolution) - 0.05).abs() < 1e-6);
+        assert_eq!(
+            merged.data.len(),
+            merged.info.width as usize * merged.info.height as usize
+        );
+        known = merged.data.iter().filter(|v| **v >= 0).count();
+    }
     // The peer's frame, against the truth.
     let deadline = Instant::now() + Duration::from_secs(10);
     let r1_map = loop {
