@@ -221,7 +221,6 @@ impl Lattice {
         out
     }
 
-    /// The warp these node corrections give (shift `d` and turn `th` about each node's image).
     /// The warp whose nodes are `f` at the nodes' points, if none departs from `rigid` further
     /// than the passes of one bend could move a piece (an earlier bend that departs further is
     /// no start: a start never lets a map reach where a bend from its rigid placement could
@@ -244,6 +243,7 @@ impl Lattice {
             .flatten()
     }
 
+    /// The warp these node corrections give (shift `d` and turn `th` about each node's image).
     fn warp(&self, rigid: &Se2, x: &DVector<f64>) -> Warp {
         let nodes = (0..self.len())
             .map(|k| correct(rigid, self.point(k), x[3 * k], x[3 * k + 1], x[3 * k + 2]))
