@@ -7,7 +7,8 @@
 
 use crate::mesh::zenoh::ZenohSettings;
 use crate::node::{NodeConfig, Timing};
-use crate::ros2_node::{Ros2Names, Ros2Settings};
+pub use crate::ros2_node::Ros2Config;
+use crate::ros2_node::Ros2Settings;
 use clap::Args;
 use engine::merge::MergeOptions;
 use protocol::{RobotId, SwarmId};
@@ -200,61 +201,6 @@ pub struct OutputConfig {
 pub struct HttpConfig {
     /// Listen address.
     pub addr: Option<String>,
-}
-
-/// `[ros2]`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct Ros2Config {
-    /// The map source is ROS 2.
-    pub enabled: bool,
-    /// ROS domain id.
-    pub domain_id: u32,
-    /// Namespace.
-    pub namespace: String,
-    /// Node name.
-    pub node_name: String,
-    /// Map topic.
-    pub map_topic: String,
-    /// Pose topic (empty: TF).
-    pub pose_topic: String,
-    /// TF topic.
-    pub tf_topic: String,
-    /// Static TF topic.
-    pub tf_static_topic: String,
-    /// Map frame.
-    pub map_frame: String,
-    /// Odometry frame.
-    pub odom_frame: String,
-    /// Base frame.
-    pub base_frame: String,
-    /// Merged map topic.
-    pub merged_topic: String,
-    /// Teammates topic.
-    pub teammates_topic: String,
-    /// Publish interval, milliseconds.
-    pub publish_interval_ms: u64,
-}
-
-impl Default for Ros2Config {
-    fn default() -> Self {
-        Self {
-            enabled: false,
-            domain_id: 0,
-            namespace: String::new(),
-            node_name: "swarm_agent".to_owned(),
-            map_topic: "map".to_owned(),
-            pose_topic: String::new(),
-            tf_topic: "tf".to_owned(),
-            tf_static_topic: "tf_static".to_owned(),
-            map_frame: "map".to_owned(),
-            odom_frame: "odom".to_owned(),
-            base_frame: "base_link".to_owned(),
-            merged_topic: "swarm/merged_map".to_owned(),
-            teammates_topic: "swarm/teammates".to_owned(),
-            publish_interval_ms: 1000,
-        }
-    }
 }
 
 impl Default for Config {
@@ -656,20 +602,6 @@ impl Config {
                 });
             }
         }
-        let names = Ros2Names {
-            domain: r.domain_id,
-            namespace: r.namespace.clone(),
-            node_name: r.node_name.clone(),
-            map_topic: r.map_topic.clone(),
-            pose_topic: r.pose_topic.clone(),
-            tf_topic: r.tf_topic.clone(),
-            tf_static_topic: r.tf_static_topic.clone(),
-            map_frame: r.map_frame.clone(),
-            odom_frame: r.odom_frame.clone(),
-            base_frame: r.base_frame.clone(),
-            merged_topic: r.merged_topic.clone(),
-            teammates_topic: r.teammates_topic.clone(),
-        };
         // rmw_zenoh's key starts with the domain id; ROS allows 0..=232 (DDS's port maths).
         if r.domain_id > 232 {
             return Err(ConfigError::Invalid {
@@ -677,16 +609,12 @@ impl Config {
                 message: format!("{} is not a ROS domain id (0..=232)", r.domain_id),
             });
         }
-        Ros2Settings::resolve(
-            &names,
-            Duration::from_millis(r.publish_interval_ms.max(50)),
-            self.map.max_side_cells,
-        )
-        .map(Some)
-        .map_err(|e| ConfigError::Invalid {
-            key: "ros2",
-            message: e.to_string(),
-        })
+        Ros2Settings::resolve(r, self.map.max_side_cells)
+            .map(Some)
+            .map_err(|e| ConfigError::Invalid {
+                key: "ros2",
+                message: e.to_string(),
+            })
     }
 }
 

@@ -18,7 +18,7 @@ use agent::clock::SystemClock;
 use agent::http::View;
 use agent::mesh::zenoh::{ZenohMesh, ZenohSettings};
 use agent::node::{Node, NodeConfig, Now, Timing};
-use agent::ros2_node::{self, Ros2Names, Ros2Settings};
+use agent::ros2_node::{self, Ros2Config, Ros2Settings};
 use agent::runtime::{self, RuntimeOptions};
 use agent::source::ChannelSource;
 use agent::status::StatusJson;
@@ -123,21 +123,11 @@ fn transform(parent: &str, child: &str, t: &Se2) -> TransformStamped {
 
 fn ros2_settings() -> Ros2Settings {
     Ros2Settings::resolve(
-        &Ros2Names {
-            domain: 0,
-            namespace: String::new(),
-            node_name: "swarm_agent".to_owned(),
-            map_topic: "map".to_owned(),
-            pose_topic: String::new(),
-            tf_topic: "tf".to_owned(),
-            tf_static_topic: "tf_static".to_owned(),
-            map_frame: "map".to_owned(),
-            odom_frame: "odom".to_owned(),
-            base_frame: "base_link".to_owned(),
-            merged_topic: "swarm/merged_map".to_owned(),
-            teammates_topic: "swarm/teammates".to_owned(),
+        &Ros2Config {
+            enabled: true,
+            publish_interval_ms: 200,
+            ..Ros2Config::default()
         },
-        Duration::from_millis(200),
         20_000,
     )
     .unwrap()

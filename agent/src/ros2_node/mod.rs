@@ -17,6 +17,7 @@ pub use sink::Ros2Sinks;
 pub use source::{Ros2Source, SourceStats};
 
 use ros2::rmw::{self, NodeIdentity, Qos};
+use serde::{Deserialize, Serialize};
 use std::time::Duration;
 use zenoh::Session;
 use zenoh::liveliness::LivelinessToken;
@@ -85,15 +86,11 @@ pub struct Ros2Settings {
 impl Ros2Settings {
     /// Resolves the names: `namespace` made absolute, each topic in it (absolute topics
     /// stay).
-    pub fn resolve(
-        raw: &Ros2Names,
-        publish_interval: Duration,
-        max_side_cells: u32,
-    ) -> Result<Self, ros2::NameError> {
+    pub fn resolve(raw: &Ros2Config, max_side_cells: u32) -> Result<Self, ros2::NameError> {
         let ns = rmw::namespace(&raw.namespace)?;
         let topic = |t: &str| rmw::resolve_topic(&ns, t);
         Ok(Self {
-            domain: raw.domain,
+            domain: raw.domain_id,
             node_name: rmw::node_name(&raw.node_name)?,
             map_topic: topic(&raw.map_topic)?,
             pose_topic: match raw.pose_topic.as_str() {
@@ -108,24 +105,27 @@ impl Ros2Settings {
             merged_topic: topic(&raw.merged_topic)?,
             teammates_topic: topic(&raw.teammates_topic)?,
             namespace: ns,
-            publish_interval,
+            publish_interval: Duration::from_millis(raw.publish_interval_ms.max(50)),
             max_side_cells,
         })
     }
 }
 
-/// The names as configured, before resolution.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Ros2Names {
-    /// Domain id.
-    pub domain: u32,
+/// `[ros2]` of the agent's config: the names as configured, before resolution.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Ros2Config {
+    /// The map source is ROS 2.
+    pub enabled: bool,
+    /// ROS domain id.
+    pub domain_id: u32,
     /// Namespace.
     pub namespace: String,
     /// Node name.
     pub node_name: String,
     /// Map topic.
     pub map_topic: String,
-    /// Pose topic, empty for TF.
+    /// Pose topic (empty: TF).
     pub pose_topic: String,
     /// TF topic.
     pub tf_topic: String,
@@ -141,6 +141,29 @@ pub struct Ros2Names {
     pub merged_topic: String,
     /// Teammates topic.
     pub teammates_topic: String,
+    /// Publish interval, milliseconds.
+    pub publish_interval_ms: u64,
+}
+
+impl Default for Ros2Config {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            domain_id: 0,
+            namespace: String::new(),
+            node_name: "swarm_agent".to_owned(),
+            map_topic: "map".to_owned(),
+            pose_topic: String::new(),
+            tf_topic: "tf".to_owned(),
+            tf_static_topic: "tf_static".to_owned(),
+            map_frame: "map".to_owned(),
+            odom_frame: "odom".to_owned(),
+            base_frame: "base_link".to_owned(),
+            merged_topic: "swarm/merged_map".to_owned(),
+            teammates_topic: "swarm/teammates".to_owned(),
+            publish_interval_ms: 1000,
+        }
+    }
 }
 
 /// The QoS of `/map` as map servers and SLAM nodes publish it, and of our merged map.
