@@ -1,6 +1,7 @@
 //! `status.json`: what this agent knows, as the HTTP endpoint and the output folder show it.
 //! An edge type with its own serde derives, converted from the node's state in one place.
 
+use crate::node::guard::{Refusal, Refusals};
 use crate::node::{Node, Now, PeerStatus};
 use engine::geometry::{Se2, xytheta};
 use serde::{Deserialize, Serialize};
@@ -89,8 +90,47 @@ pub struct MergeJson {
     pub last_compose_ms: f64,
     /// Messages accepted.
     pub received: u64,
-    /// Messages refused.
+    /// Messages refused, for every reason but replays.
     pub rejected: u64,
+    /// Messages refused, by reason.
+    #[serde(default)]
+    pub refused: RefusedJson,
+}
+
+/// Messages and queries refused, by reason (see `node::guard::Refusal`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RefusedJson {
+    /// Not a protocol message: garbage, truncated, damaged, a length over its limit.
+    pub undecodable: u64,
+    /// Another protocol major version.
+    pub version: u64,
+    /// An envelope whose sender is not the robot of its key.
+    pub forged: u64,
+    /// A body on a key of another kind.
+    pub misaddressed: u64,
+    /// Decoded but contradicting the protocol.
+    pub invalid: u64,
+    /// An old sequence number: a replay or a duplicate.
+    pub replayed: u64,
+    /// From a robot that found the peer table full of robots that had spoken.
+    pub crowded: u64,
+    /// Snapshot queries over their requester's budget or the node's, not answered.
+    pub query_limited: u64,
+}
+
+impl From<&Refusals> for RefusedJson {
+    fn from(r: &Refusals) -> Self {
+        Self {
+            undecodable: r.count(Refusal::Undecodable),
+            version: r.count(Refusal::Version),
+            forged: r.count(Refusal::Forged),
+            misaddressed: r.count(Refusal::Misaddressed),
+            invalid: r.count(Refusal::Invalid),
+            replayed: r.count(Refusal::Replayed),
+            crowded: r.count(Refusal::Crowded),
+            query_limited: r.count(Refusal::QueryLimited),
+        }
+    }
 }
 
 /// The whole status.
@@ -138,6 +178,7 @@ impl StatusJson {
                 last_compose_ms: stats.last_compose.as_secs_f64() * 1e3,
                 received: stats.received,
                 rejected: stats.rejected,
+                refused: RefusedJson::from(&stats.refused),
             },
             peers: node.peer_status(now).iter().map(PeerJson::from).collect(),
         }

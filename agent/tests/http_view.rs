@@ -4,7 +4,7 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use agent::http::{View, map_png, serve};
-use agent::status::{MapInfo, MergeJson, PeerJson, StatusJson, XyTheta};
+use agent::status::{MapInfo, MergeJson, PeerJson, RefusedJson, StatusJson, XyTheta};
 use engine::geometry::se2;
 use engine::grid::{FREE, GridGeometry, OCCUPIED, OccupancyGrid, UNKNOWN};
 use std::future::Future;
@@ -74,6 +74,10 @@ fn status(robot_id: &str, grid: Option<&OccupancyGrid>) -> StatusJson {
             last_compose_ms: 3.0,
             received: 100,
             rejected: 1,
+            refused: RefusedJson {
+                forged: 1,
+                ..RefusedJson::default()
+            },
         },
         peers: vec![PeerJson {
             id: "bravo".to_string(),

@@ -9,6 +9,7 @@ mod support;
 use agent::clock::{Clock, ManualClock};
 use agent::mesh::Mesh;
 use agent::mesh::memory::{Faults, MemoryEndpoint, MemoryMesh};
+use agent::node::guard::Refusal;
 use agent::node::peers::MapKey;
 use agent::node::{Node, NodeConfig, Now, Timing};
 use engine::geometry::{Se2, se2};
@@ -475,6 +476,15 @@ fn garbage_from_the_network_is_refused_and_counted() {
     let stats = swarm.agents[0].node.stats();
     assert_eq!(stats.rejected, 3);
     assert_eq!(stats.received, 0);
+    let refused = |reason| stats.refused.count(reason);
+    assert_eq!(refused(Refusal::Undecodable), 1, "garbage");
+    // "SWRM", then ' ' as the major version.
+    assert_eq!(refused(Refusal::Version), 1, "the magic, then nonsense");
+    assert_eq!(
+        refused(Refusal::Misaddressed),
+        1,
+        "a key outside the protocol"
+    );
 }
 
 #[test]

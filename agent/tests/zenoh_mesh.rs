@@ -154,7 +154,13 @@ async fn a_snapshot_request_is_answered_by_each_peer() {
                 .await
                 .unwrap_or_else(|_| panic!("{name} was never asked"))
                 .unwrap();
-            if let MeshEvent::Query { key: asked, reply } = event {
+            if let MeshEvent::Query {
+                key: asked,
+                requester,
+                reply,
+            } = event
+            {
+                assert_eq!(requester.as_deref(), Some("a"), "the query names who asks");
                 assert_eq!(asked, key(&swarm, &robot(name), KeyKind::Snapshot));
                 reply.send(format!("snapshot of {name}").into_bytes());
                 break;

@@ -33,6 +33,9 @@ pub enum MeshEvent {
     Query {
         /// The key asked for (our snapshot key).
         key: String,
+        /// The robot that asked, as the query names it (`None`: it does not say). Nothing
+        /// proves it: only for budgets, never for trust.
+        requester: Option<String>,
         /// Where the answer goes.
         reply: Responder,
     },

@@ -12,6 +12,7 @@
 //! out a job when one is due, and [`Node::finish_estimate`] takes its outcome back. Time comes
 //! in as [`Now`] on every call.
 
+pub mod guard;
 pub mod merger;
 pub mod peers;
 mod placements;
@@ -25,14 +26,15 @@ use engine::geometry::{Se2, xytheta};
 use engine::grid::OccupancyGrid;
 use engine::merge::MergeOptions;
 use engine::warp::Warp;
+use guard::{QueryBudget, Refusal, Refusals};
 use merger::{Placed, PreparationPool, Prepared};
 use nalgebra::Point2;
-use peers::{GridOutcome, MapKey, PeerGoal, PeerPose, PeerTable};
+use peers::{GridOutcome, MAX_PEERS, MapKey, PeerGoal, PeerPose, PeerTable};
 pub use placements::HeardLink;
 use placements::Placements;
 use protocol::{
-    Body, GoalBody, GridEncoder, GridEncoderConfig, KeyKind, Link, Meta, PoseBody, RobotId,
-    SnapshotBody, SwarmId, key, parse_key, swarm_wildcard,
+    Body, DecodeError, GoalBody, GridEncoder, GridEncoderConfig, KeyKind, Link, Meta, PoseBody,
+    RobotId, SnapshotBody, SwarmId, key, parse_key, swarm_wildcard,
 };
 use schedule::Rung;
 use std::collections::BTreeMap;
@@ -131,8 +133,10 @@ pub enum Outgoing {
 pub struct NodeStats {
     /// Messages accepted.
     pub received: u64,
-    /// Messages refused (undecodable, misaddressed, invalid).
+    /// Messages refused for every reason but replays (see [`Refusals::total`]).
     pub rejected: u64,
+    /// Messages refused, by reason.
+    pub refused: Refusals,
     /// Snapshot requests sent.
     pub snapshot_requests: u64,
     /// Estimates finished.
@@ -257,11 +261,19 @@ pub struct Node {
     want_snapshot: Vec<RobotId>,
     merge: MergeState,
     stats: NodeStats,
+    queries: QueryBudget,
 }
 
 /// Room kept around the merged map's extent for maps that grow (cells on each side), so that
 /// exploring robots rarely force a full recomposition.
 const COMPOSE_SLACK_CELLS: u32 = 64;
+
+/// How long a peer's map must have stood still here before links showing it newer elsewhere
+/// make us ask for its snapshot (a delta in flight is not a loss).
+const BEHIND_AFTER: Duration = Duration::from_secs(2);
+
+/// How often a peer that speaks but whose map we lack is asked for its snapshot again.
+const MISSING_SNAPSHOT_RETRY: Duration = Duration::from_secs(5);
 
 /// Stream numbers for [`peers::Peer::fresh`].
 const STREAM_POSE: u8 = 0;
@@ -305,6 +317,7 @@ impl Node {
             want_snapshot: Vec::new(),
             merge: MergeState::default(),
             stats: NodeStats::default(),
+            queries: QueryBudget::new(),
         }
     }
 
@@ -393,7 +406,27 @@ impl Node {
             MeshEvent::Sample { key, payload } => self.on_message(&key, &payload, false, now),
             MeshEvent::Reply { key, payload } => self.on_message(&key, &payload, true, now),
             MeshEvent::Liveliness { robot, alive } => self.on_liveliness(robot, alive, now),
-            MeshEvent::Query { key, reply } => {
+            MeshEvent::Query {
+                key,
+                requester,
+                reply,
+            } => {
+                let known = requester.as_deref().is_some_and(|name| {
+                    RobotId::new(name)
+                        .ok()
+                        .and_then(|r| self.peers.peer(&r).map(|p| p.spoke))
+                        .unwrap_or(false)
+                });
+                if !self.queries.allow(requester.as_deref(), known, now.mono) {
+                    let who = requester.as_deref().unwrap_or("an unnamed requester");
+                    // Dropping the responder ends the query with no answer.
+                    return self.reject(
+                        &key,
+                        Refusal::QueryLimited,
+                        &format!("asked by {who}"),
+                        now,
+                    );
+                }
                 if let Some(bytes) = self.snapshot_bytes(now) {
                     reply.send(bytes);
                 } else {
@@ -407,8 +440,16 @@ impl Node {
         if robot == self.config.robot {
             return;
         }
-        let Some(peer) = self.peers.peer_mut(&robot) else {
-            tracing::warn!(%robot, "too many peers; ignoring one more");
+        let known = if alive {
+            self.peers.admit(&robot, false)
+        } else {
+            // A token that leaves a robot we do not list is nothing to us.
+            self.peers.peer_mut(&robot)
+        };
+        let Some(peer) = known else {
+            if alive {
+                tracing::debug!(%robot, "peer table full of robots that spoke; ignoring a token");
+            }
             return;
         };
         let arrived = alive && !peer.alive;
@@ -436,29 +477,33 @@ impl Node {
         }
     }
 
-    fn reject(&mut self, key: &str, why: impl std::fmt::Display) {
-        self.stats.rejected += 1;
-        tracing::warn!(%key, reason = %why, "message refused");
+    fn reject(&mut self, key: &str, reason: Refusal, why: &dyn std::fmt::Display, now: Now) {
+        self.stats.refused.record(reason, key, why, now.mono);
+        self.stats.rejected = self.stats.refused.total();
     }
 
     fn on_message(&mut self, key_expr: &str, payload: &[u8], is_reply: bool, now: Now) {
         let parsed = match parse_key(key_expr) {
             Ok(parsed) => parsed,
-            Err(e) => return self.reject(key_expr, e),
+            Err(e) => return self.reject(key_expr, Refusal::Misaddressed, &e, now),
         };
         if parsed.swarm != self.config.swarm || parsed.robot == self.config.robot {
             return;
         }
         let message = match protocol::decode(payload) {
             Ok(message) => message,
-            Err(e) => return self.reject(key_expr, e),
+            Err(e) => {
+                let reason = match e {
+                    DecodeError::UnsupportedVersion { .. } => Refusal::Version,
+                    _ => Refusal::Undecodable,
+                };
+                return self.reject(key_expr, reason, &e, now);
+            }
         };
         let meta = &message.header.meta;
         if meta.sender != parsed.robot {
-            return self.reject(
-                key_expr,
-                format!("sent by `{}` on another robot's key", meta.sender),
-            );
+            let why = format!("sent by `{}` on another robot's key", meta.sender);
+            return self.reject(key_expr, Refusal::Forged, &why, now);
         }
         let expected = match message.body {
             Body::Grid(_) => KeyKind::Grid,
@@ -467,23 +512,28 @@ impl Node {
             Body::Links(_) => KeyKind::Links,
             Body::Snapshot(_) => KeyKind::Snapshot,
             Body::Goal(_) => KeyKind::Goal,
-            _ => return self.reject(key_expr, "unknown body"),
+            _ => return self.reject(key_expr, Refusal::Invalid, &"unknown body", now),
         };
         if expected != parsed.kind || (expected == KeyKind::Snapshot) != is_reply {
-            return self.reject(
-                key_expr,
-                format!("a {expected} body on a {} key", parsed.kind),
-            );
+            let why = format!("a {expected} body on a {} key", parsed.kind);
+            return self.reject(key_expr, Refusal::Misaddressed, &why, now);
         }
         let robot = parsed.robot;
         let epoch = meta.map_epoch;
         let seq = meta.seq;
-        let Some(peer) = self.peers.peer_mut(&robot) else {
-            tracing::warn!(%robot, "too many peers; ignoring one more");
-            return;
+        let Some(peer) = self.peers.admit(&robot, true) else {
+            let why = format!("{MAX_PEERS} robots that spoke are listed already");
+            return self.reject(key_expr, Refusal::Crowded, &why, now);
         };
-        self.stats.received += 1;
+        if peer.last_seen.is_none() {
+            // Listed by this message: it spoke before its token reached us, or it was
+            // forgotten while silent. Speaking is a sign of life; a newcomer hears our links.
+            peer.alive = true;
+            self.publisher.links_changed = true;
+        }
         peer.last_seen = Some(now.mono);
+        // A replay is refused below; everything else that got this far was accepted.
+        let replays = self.stats.refused.count(Refusal::Replayed);
         if peer.epoch != Some(epoch) {
             if let Some(old) = peer.epoch {
                 tracing::info!(%robot, old, new = epoch, "peer started a new map");
@@ -500,7 +550,7 @@ impl Node {
                     .peers
                     .map_mut(&map_key)
                     .apply_grid(seq, &body, now.mono);
-                self.on_grid_outcome(&map_key, outcome, key_expr);
+                self.on_grid_outcome(&map_key, outcome, key_expr, true, now);
             }
             Body::Snapshot(snapshot) => {
                 let outcome = self.peers.map_mut(&map_key).apply_snapshot(
@@ -509,7 +559,7 @@ impl Node {
                     snapshot.features.as_ref(),
                     now.mono,
                 );
-                self.on_grid_outcome(&map_key, outcome, key_expr);
+                self.on_grid_outcome(&map_key, outcome, key_expr, false, now);
             }
             Body::Features(body) if peer.fresh(epoch, STREAM_FEATURES, seq) => {
                 self.peers.map_mut(&map_key).set_features(&body);
@@ -550,8 +600,28 @@ impl Node {
                         .links
                         .as_ref()
                         .is_none_or(|(e, old)| *e != epoch || !same_links(&old.links, &body.links));
+                // The revisions its links were made on say which maps it had by then.
+                let seen: Vec<(MapKey, u64)> = body
+                    .links
+                    .iter()
+                    .flat_map(|l| {
+                        let sender = MapKey {
+                            robot: robot.clone(),
+                            epoch: l.sender_map_epoch,
+                        };
+                        let other = MapKey {
+                            robot: l.peer.clone(),
+                            epoch: l.peer_map_epoch,
+                        };
+                        [
+                            (sender, l.sender_grid_revision),
+                            (other, l.peer_grid_revision),
+                        ]
+                    })
+                    .collect();
                 peer.links = Some((epoch, body));
                 peer.links_heard_at = Some(now.mono);
+                self.catch_up(&seen, now);
                 if news {
                     self.merge.hints_version += 1;
                 }
@@ -559,11 +629,46 @@ impl Node {
                     self.merge.withdrawn = true;
                 }
             }
-            _ => {}
+            // A pose, goal, links or features message not newer than the last one heard.
+            _ => self.reject(key_expr, Refusal::Replayed, &format!("seq {seq}"), now),
+        }
+        if self.stats.refused.count(Refusal::Replayed) == replays {
+            self.stats.received += 1;
         }
     }
 
-    fn on_grid_outcome(&mut self, map_key: &MapKey, outcome: GridOutcome, key_expr: &str) {
+    /// Asks for the snapshot of each map that a peer's links show newer than our copy, when
+    /// ours has not changed for [`BEHIND_AFTER`]: its stream lost a message that no later
+    /// one repairs (a map that stopped growing sends no more deltas).
+    fn catch_up(&mut self, seen: &[(MapKey, u64)], now: Now) {
+        for (map_key, revision) in seen {
+            if map_key.robot == self.config.robot {
+                continue;
+            }
+            let current = self
+                .peers
+                .peer(&map_key.robot)
+                .is_some_and(|p| p.epoch == Some(map_key.epoch));
+            let behind = self.peers.map(map_key).is_some_and(|m| {
+                m.revision().is_some_and(|held| held < *revision)
+                    && m.updated_at
+                        .is_none_or(|t| now.mono.saturating_sub(t) >= BEHIND_AFTER)
+            });
+            if current && behind {
+                tracing::debug!(robot = %map_key.robot, revision, "behind a peer's map; asking for its snapshot");
+                self.want_snapshot.push(map_key.robot.clone());
+            }
+        }
+    }
+
+    fn on_grid_outcome(
+        &mut self,
+        map_key: &MapKey,
+        outcome: GridOutcome,
+        key_expr: &str,
+        stream: bool,
+        now: Now,
+    ) {
         match outcome {
             GridOutcome::Applied(revision) => {
                 tracing::debug!(robot = %map_key.robot, revision, "peer grid updated");
@@ -572,12 +677,16 @@ impl Node {
                 }
                 self.climb(map_key);
             }
+            // A snapshot may repeat what the stream brought; a grid message may not.
+            GridOutcome::Stale if stream => {
+                self.reject(key_expr, Refusal::Replayed, &"an old grid message", now);
+            }
             GridOutcome::Stale => {}
             GridOutcome::NeedSnapshot => {
                 tracing::debug!(robot = %map_key.robot, "gap in a peer's grid stream");
                 self.want_snapshot.push(map_key.robot.clone());
             }
-            GridOutcome::Invalid(why) => self.reject(key_expr, why),
+            GridOutcome::Invalid(why) => self.reject(key_expr, Refusal::Invalid, &why, now),
         }
     }
 
@@ -680,11 +789,33 @@ impl Node {
             self.publisher.links_sent_at = Some(now.mono);
             self.put(KeyKind::Links, &Body::Links(links), now, &mut out);
         }
-        // Snapshots of peers whose streams we cannot follow.
+        // Snapshots of peers whose streams we cannot follow, and again now and then of peers
+        // that speak but whose map we still lack (a request can go unanswered: lost, or
+        // refused by a peer whose query budget a flood used up).
+        let missing: Vec<RobotId> = self
+            .peers
+            .peers()
+            .filter(|(robot, p)| {
+                p.spoke
+                    && p.alive
+                    && due(p.snapshot_asked_at, MISSING_SNAPSHOT_RETRY)
+                    && p.epoch.is_none_or(|epoch| {
+                        self.peers
+                            .map(&MapKey {
+                                robot: (*robot).clone(),
+                                epoch,
+                            })
+                            .is_none_or(|m| m.grid().is_none())
+                    })
+            })
+            .map(|(robot, _)| robot.clone())
+            .collect();
+        self.want_snapshot.extend(missing);
         let mut asked: Vec<RobotId> = std::mem::take(&mut self.want_snapshot);
         asked.sort();
         asked.dedup();
         for robot in asked {
+            // A robot forgotten since (a silent one, when the table filled up) is not asked.
             let Some(peer) = self.peers.peer_mut(&robot) else {
                 continue;
             };
@@ -1007,6 +1138,151 @@ mod tests {
         }
     }
 
+    fn token(name: &str) -> MeshEvent {
+        MeshEvent::Liveliness {
+            robot: RobotId::new(name).unwrap(),
+            alive: true,
+        }
+    }
+
+    #[test]
+    fn tokens_alone_cannot_crowd_out_a_robot_that_speaks() {
+        let mut node = node();
+        let now = Now::of(&*crate::clock::ManualClock::new(0));
+        for i in 0..1000 {
+            node.handle(token(&format!("fake{i}")), now);
+        }
+        assert_eq!(node.peers.peers().count(), MAX_PEERS);
+        // A robot arriving after the flood speaks, and gets in by forgetting a silent one.
+        node.handle(links_from_r1(vec![], 1), now);
+        let r1 = node
+            .peers
+            .peer(&RobotId::new("r1").unwrap())
+            .expect("r1 listed");
+        assert!(r1.spoke && r1.alive);
+        assert_eq!(node.peers.peers().count(), MAX_PEERS);
+        // More tokens only displace each other, never r1.
+        for i in 0..1000 {
+            node.handle(token(&format!("late{i}")), now);
+        }
+        assert!(node.peers.peer(&RobotId::new("r1").unwrap()).is_some());
+        assert_eq!(node.stats().refused.count(Refusal::Crowded), 0);
+    }
+
+    #[test]
+    fn a_table_full_of_robots_that_spoke_refuses_one_more() {
+        let mut node = node();
+        let now = Now::of(&*crate::clock::ManualClock::new(0));
+        for i in 0..MAX_PEERS {
+            let robot = RobotId::new(&format!("p{i}")).unwrap();
+            let meta = Meta {
+                sender: robot.clone(),
+                map_epoch: 1,
+                seq: 1,
+                stamp_nanos: 0,
+            };
+            let body = Body::Links(protocol::LinksBody::of(vec![]));
+            node.handle(
+                MeshEvent::Sample {
+                    key: key(&node.config.swarm, &robot, KeyKind::Links),
+                    payload: protocol::encode(&meta, &body).unwrap(),
+                },
+                now,
+            );
+        }
+        node.handle(links_from_r1(vec![], 1), now);
+        node.handle(token("r2"), now);
+        assert!(node.peers.peer(&RobotId::new("r1").unwrap()).is_none());
+        assert!(node.peers.peer(&RobotId::new("r2").unwrap()).is_none());
+        assert_eq!(node.stats().refused.count(Refusal::Crowded), 1);
+    }
+
+    #[test]
+    fn refusals_are_counted_by_reason() {
+        let mut node = node();
+        let now = Now::of(&*crate::clock::ManualClock::new(0));
+        let r1 = RobotId::new("r1").unwrap();
+        let swarm = node.config.swarm.clone();
+        node.handle(links_from_r1(vec![], 5), now);
+        // The same sequence number again: a replay.
+        node.handle(links_from_r1(vec![], 5), now);
+        // r1's envelope on r2's key: forged.
+        let MeshEvent::Sample { payload, .. } = links_from_r1(vec![], 6) else {
+            unreachable!()
+        };
+        let r2 = RobotId::new("r2").unwrap();
+        let sample = |key: String, payload: Vec<u8>| MeshEvent::Sample { key, payload };
+        node.handle(
+            sample(key(&swarm, &r2, KeyKind::Links), payload.clone()),
+            now,
+        );
+        // Links on r1's pose key: misaddressed.
+        node.handle(
+            sample(key(&swarm, &r1, KeyKind::Pose), payload.clone()),
+            now,
+        );
+        // Another major version.
+        let mut other = payload.clone();
+        other[4] = other[4].wrapping_add(1);
+        node.handle(sample(key(&swarm, &r1, KeyKind::Links), other), now);
+        // Cut short, and garbage.
+        let cut = payload[..payload.len() / 2].to_vec();
+        node.handle(sample(key(&swarm, &r1, KeyKind::Links), cut), now);
+        node.handle(sample(key(&swarm, &r1, KeyKind::Grid), vec![0xff; 64]), now);
+        let refused = node.stats().refused;
+        let counts: Vec<(&str, u64)> = Refusal::ALL
+            .iter()
+            .map(|r| (r.name(), refused.count(*r)))
+            .collect();
+        assert_eq!(
+            counts,
+            vec![
+                ("undecodable", 2),
+                ("version", 1),
+                ("forged", 1),
+                ("misaddressed", 1),
+                ("invalid", 0),
+                ("replayed", 1),
+                ("crowded", 0),
+                ("query_limited", 0)
+            ]
+        );
+        assert_eq!(node.stats().rejected, 5, "replays apart");
+        assert_eq!(node.stats().received, 1);
+    }
+
+    #[test]
+    fn snapshot_queries_are_answered_within_their_budget() {
+        let mut node = node();
+        let clock = crate::clock::ManualClock::new(0);
+        node.set_local_grid(grid(4100));
+        node.poll(Now::of(&*clock));
+        let answered = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let ask = |node: &mut Node, who: &str, now: Now| {
+            let answered = Arc::clone(&answered);
+            node.handle(
+                MeshEvent::Query {
+                    key: "swarm/test/r0/snapshot".to_owned(),
+                    requester: Some(who.to_owned()),
+                    reply: crate::mesh::Responder::new(move |_| {
+                        answered.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    }),
+                },
+                now,
+            );
+        };
+        for _ in 0..50 {
+            ask(&mut node, "stranger", Now::of(&*clock));
+        }
+        ask(&mut node, "r1", Now::of(&*clock));
+        let count = || answered.load(std::sync::atomic::Ordering::Relaxed);
+        assert_eq!(count(), guard::REQUESTER_BURST as usize + 1);
+        assert_eq!(node.stats().refused.count(Refusal::QueryLimited), 47);
+        clock.advance(Duration::from_secs(2));
+        ask(&mut node, "stranger", Now::of(&*clock));
+        assert_eq!(count(), guard::REQUESTER_BURST as usize + 2);
+    }
+
     fn link_to_r2() -> Link {
         Link {
             peer: RobotId::new("r2").unwrap(),
@@ -1019,6 +1295,88 @@ mod tests {
             sender_grid_revision: 3,
             peer_grid_revision: 4,
         }
+    }
+
+    #[test]
+    fn a_peer_whose_map_never_came_is_asked_again() {
+        let clock = crate::clock::ManualClock::new(0);
+        let mut node = node();
+        let requests = |out: Vec<Outgoing>| {
+            out.into_iter()
+                .filter(
+                    |o| matches!(o, Outgoing::Request { selector } if selector.contains("/r1/")),
+                )
+                .count()
+        };
+        node.handle(token("r1"), Now::of(&*clock));
+        node.handle(links_from_r1(vec![], 1), Now::of(&*clock));
+        assert_eq!(requests(node.poll(Now::of(&*clock))), 1, "asked on arrival");
+        clock.advance(Duration::from_secs(2));
+        assert_eq!(requests(node.poll(Now::of(&*clock))), 0);
+        // No answer came: ask again.
+        clock.advance(MISSING_SNAPSHOT_RETRY);
+        assert_eq!(requests(node.poll(Now::of(&*clock))), 1);
+        // A robot that never spoke (a bare token) is asked once, not again and again.
+        node.handle(token("ghost"), Now::of(&*clock));
+        let ghost = |out: Vec<Outgoing>| {
+            out.into_iter()
+                .filter(
+                    |o| matches!(o, Outgoing::Request { selector } if selector.contains("/ghost/")),
+                )
+                .count()
+        };
+        assert_eq!(ghost(node.poll(Now::of(&*clock))), 1);
+        clock.advance(MISSING_SNAPSHOT_RETRY * 3);
+        assert_eq!(ghost(node.poll(Now::of(&*clock))), 0);
+    }
+
+    #[test]
+    fn links_showing_a_newer_map_than_ours_ask_for_its_snapshot() {
+        let clock = crate::clock::ManualClock::new(0);
+        let mut node = node();
+        let r1 = RobotId::new("r1").unwrap();
+        // r1's map (epoch 7) at revision 1, by its grid stream.
+        let mut encoder = GridEncoder::new(GridEncoderConfig {
+            keyframe_interval: 50,
+        });
+        let body = encoder
+            .next(&convert::snapshot_of(&grid(4000), 1))
+            .unwrap()
+            .unwrap();
+        let meta = Meta {
+            sender: r1.clone(),
+            map_epoch: 7,
+            seq: 1,
+            stamp_nanos: 0,
+        };
+        node.handle(
+            MeshEvent::Sample {
+                key: key(&node.config.swarm, &r1, KeyKind::Grid),
+                payload: protocol::encode(&meta, &Body::Grid(body)).unwrap(),
+            },
+            Now::of(&*clock),
+        );
+        let snapshot_requests = |out: Vec<Outgoing>| {
+            out.into_iter()
+                .filter(
+                    |o| matches!(o, Outgoing::Request { selector } if selector.contains("/r1/")),
+                )
+                .count()
+        };
+        snapshot_requests(node.poll(Now::of(&*clock)));
+        // Its links say it was at revision 3: a delta in flight, not yet a loss.
+        node.handle(links_from_r1(vec![link_to_r2()], 1), Now::of(&*clock));
+        assert_eq!(snapshot_requests(node.poll(Now::of(&*clock))), 0);
+        // Still at revision 1 here when the links come again: ask for the snapshot.
+        clock.advance(BEHIND_AFTER);
+        node.handle(links_from_r1(vec![link_to_r2()], 2), Now::of(&*clock));
+        assert_eq!(snapshot_requests(node.poll(Now::of(&*clock))), 1);
+        // Links on the revision we hold ask for nothing.
+        let mut same = link_to_r2();
+        same.sender_grid_revision = 1;
+        clock.advance(Duration::from_secs(5));
+        node.handle(links_from_r1(vec![same], 3), Now::of(&*clock));
+        assert_eq!(snapshot_requests(node.poll(Now::of(&*clock))), 0);
     }
 
     #[test]

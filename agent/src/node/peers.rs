@@ -3,7 +3,9 @@
 //!
 //! A map is the unit of merging: a robot that restarts with a new SLAM map gets a new epoch and
 //! a new map here, and its old map stays (its knowledge is not lost). Everything is bounded:
-//! [`MAX_PEERS`] robots, [`MAX_EPOCHS_PER_PEER`] maps each (the oldest goes first).
+//! [`MAX_PEERS`] robots, [`MAX_EPOCHS_PER_PEER`] maps each (the oldest goes first). A full
+//! table makes room by forgetting a robot that never sent a valid message (a liveliness token
+//! costs nothing to forge), never one that did.
 
 use crate::convert;
 use engine::features::FeatureSet;
@@ -177,6 +179,8 @@ pub struct Peer {
     pub links_heard_at: Option<Duration>,
     /// When we last asked for its snapshot.
     pub snapshot_asked_at: Option<Duration>,
+    /// Whether it ever sent a valid message (not only a liveliness token).
+    pub spoke: bool,
     last_seq: BTreeMap<(u64, u8), u64>,
 }
 
@@ -191,6 +195,7 @@ impl Peer {
             links: None,
             links_heard_at: None,
             snapshot_asked_at: None,
+            spoke: false,
             last_seq: BTreeMap::new(),
         }
     }
@@ -226,15 +231,34 @@ pub struct PeerTable {
 }
 
 impl PeerTable {
-    /// The peer, created if there is room.
+    /// The peer, if known.
     pub fn peer_mut(&mut self, robot: &RobotId) -> Option<&mut Peer> {
+        self.peers.get_mut(robot)
+    }
+
+    /// The peer, created if there is room; `spoke`: it just sent a valid message. A full
+    /// table forgets the silent robot (no valid message ever) heard from longest ago to make
+    /// room; with none silent, a newcomer is refused (`None`). So tokens alone can fill the
+    /// table only with each other, and a robot that speaks always gets in while a silent one
+    /// is listed.
+    pub fn admit(&mut self, robot: &RobotId, spoke: bool) -> Option<&mut Peer> {
         if !self.peers.contains_key(robot) {
             if self.peers.len() >= MAX_PEERS {
-                return None;
+                let silent = self
+                    .peers
+                    .iter()
+                    .filter(|(_, p)| !p.spoke)
+                    .min_by_key(|(_, p)| p.last_seen)
+                    .map(|(r, _)| r.clone());
+                let victim = silent?;
+                tracing::debug!(%victim, newcomer = %robot, "peer table full: forgetting a silent robot");
+                self.peers.remove(&victim);
             }
             self.peers.insert(robot.clone(), Peer::new());
         }
-        self.peers.get_mut(robot)
+        let peer = self.peers.get_mut(robot)?;
+        peer.spoke |= spoke;
+        Some(peer)
     }
 
     /// A peer, if known.

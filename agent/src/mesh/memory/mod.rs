@@ -454,6 +454,7 @@ impl Mesh for MemoryEndpoint {
             .map(|(o, m)| (*o, key(&m.swarm, &m.robot, KeyKind::Snapshot)))
             .filter(|(_, k)| key_matches(selector, k))
             .collect();
+        let requester = state.members.get(&self.id).map(|m| m.robot.to_string());
         for (target, snapshot_key) in targets {
             let hub = self.hub.clone();
             let asker = self.id;
@@ -480,6 +481,7 @@ impl Mesh for MemoryEndpoint {
                 at,
                 MeshEvent::Query {
                     key: snapshot_key,
+                    requester: requester.clone(),
                     reply,
                 },
             );

@@ -101,7 +101,7 @@ fn queries_reach_matching_peers_and_replies_come_back() {
     clock.advance(Duration::from_millis(5));
     for (endpoint, answer) in [(&mut eb, 2u8), (&mut ec, 3u8)] {
         for event in drain(endpoint) {
-            if let MeshEvent::Query { key, reply } = event {
+            if let MeshEvent::Query { key, reply, .. } = event {
                 assert!(key.ends_with("/snapshot"));
                 reply.send(vec![answer]);
             }

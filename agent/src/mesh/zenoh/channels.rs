@@ -1,11 +1,17 @@
 //! The bounded channels between Zenoh's callbacks and [`super::ZenohMesh`]'s `recv`: samples,
-//! queries and replies on one channel (dropped and counted when full), liveliness on its own
-//! (coalesced per robot when full, never lost).
+//! queries and replies in a fair queue (dropped and counted when full), liveliness on its own
+//! channel (coalesced per robot when full, never lost).
+//!
+//! The fair queue keeps one queue per source (the robot a key names, or who a query says it
+//! is) and hands events out round robin, so a peer that floods (a stranger, or a robot gone
+//! wrong) fills its own queue and delays only itself: when the queue is full, the event that
+//! goes is the newest of the longest queue. It is bounded in events ([`EVENT_CAPACITY`], at
+//! most [`SOURCE_CAPACITY`] per source) and in bytes ([`QUEUED_BYTES_CAPACITY`]).
 
 use super::{EVENT_CAPACITY, LIVELINESS_CAPACITY};
 use crate::mesh::MeshEvent;
 use protocol::RobotId;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, VecDeque};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::time::Instant;
@@ -18,8 +24,111 @@ const DROP_WARN_INTERVAL_NANOS: u64 = 1_000_000_000;
 /// `Drops::last_warn_nanos` before the first warning.
 const NEVER_WARNED: u64 = u64::MAX;
 
+/// Events one source may have waiting.
+pub const SOURCE_CAPACITY: usize = EVENT_CAPACITY / 8;
+
+/// Payload bytes waiting, over all sources (a message may be megabytes).
+pub const QUEUED_BYTES_CAPACITY: usize = 64 << 20;
+
+/// Sources with a queue of their own; events of further ones share [`SHARED_SOURCE`]'s.
+pub const MAX_SOURCES: usize = 256;
+
+/// The source of events that name nobody, or of sources beyond [`MAX_SOURCES`].
+const SHARED_SOURCE: &str = "";
+
+/// Samples, queries and replies waiting, per source.
+#[derive(Default)]
+struct FairQueue {
+    queues: BTreeMap<String, VecDeque<MeshEvent>>,
+    /// Sources with something waiting, in the order they are served.
+    ready: VecDeque<String>,
+    events: usize,
+    bytes: usize,
+}
+
+fn payload_bytes(event: &MeshEvent) -> usize {
+    match event {
+        MeshEvent::Sample { payload, .. } | MeshEvent::Reply { payload, .. } => payload.len(),
+        MeshEvent::Query { .. } | MeshEvent::Liveliness { .. } => 0,
+    }
+}
+
+impl FairQueue {
+    /// Queues `event` from `source`; gives back the event dropped to make room, if any.
+    fn push(&mut self, source: &str, event: MeshEvent) -> Option<MeshEvent> {
+        let own = self.queues.contains_key(source) || self.queues.len() < MAX_SOURCES;
+        let source = if own { source } else { SHARED_SOURCE };
+        if self
+            .queues
+            .get(source)
+            .is_some_and(|q| q.len() >= SOURCE_CAPACITY)
+        {
+            return Some(event);
+        }
+        let size = payload_bytes(&event);
+        let mut dropped = None;
+        if self.events >= EVENT_CAPACITY || self.bytes + size > QUEUED_BYTES_CAPACITY {
+            // Make room at the expense of the longest queue, unless that is this source's.
+            let longest = self
+                .queues
+                .iter()
+                .max_by_key(|(_, q)| q.len())
+                .map(|(k, q)| (k.clone(), q.len()));
+            let mine = self.queues.get(source).map_or(0, VecDeque::len);
+            match longest {
+                Some((victim, len)) if len > mine + 1 => {
+                    dropped = self.pop_back(&victim);
+                }
+                _ => return Some(event),
+            }
+            if self.bytes + size > QUEUED_BYTES_CAPACITY {
+                return dropped.or(Some(event));
+            }
+        }
+        let queue = self.queues.entry(source.to_owned()).or_default();
+        if queue.is_empty() {
+            self.ready.push_back(source.to_owned());
+        }
+        queue.push_back(event);
+        self.events += 1;
+        self.bytes += size;
+        dropped
+    }
+
+    fn pop_back(&mut self, source: &str) -> Option<MeshEvent> {
+        let queue = self.queues.get_mut(source)?;
+        let event = queue.pop_back()?;
+        if queue.is_empty() {
+            self.queues.remove(source);
+            self.ready.retain(|s| s != source);
+        }
+        self.events -= 1;
+        self.bytes -= payload_bytes(&event);
+        Some(event)
+    }
+
+    /// The next event, round robin over the sources.
+    fn pop(&mut self) -> Option<MeshEvent> {
+        let source = self.ready.pop_front()?;
+        let queue = self.queues.get_mut(&source)?;
+        let event = queue.pop_front()?;
+        if queue.is_empty() {
+            self.queues.remove(&source);
+        } else {
+            self.ready.push_back(source);
+        }
+        self.events -= 1;
+        self.bytes -= payload_bytes(&event);
+        Some(event)
+    }
+}
+
 /// State shared by the sending and the receiving half.
 pub(super) struct Shared {
+    /// Samples, queries and replies.
+    events: Mutex<FairQueue>,
+    /// Wakes `recv` when `events` gains one.
+    events_ready: Notify,
     /// Liveliness changes that did not fit in their channel: each robot's latest state.
     overflow: Mutex<BTreeMap<RobotId, bool>>,
     /// Wakes `recv` when `overflow` gains an entry.
@@ -28,6 +137,11 @@ pub(super) struct Shared {
 }
 
 impl Shared {
+    fn events(&self) -> MutexGuard<'_, FairQueue> {
+        // Nothing panics while holding the lock; a poisoned queue is still a valid queue.
+        self.events.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+
     pub(super) fn overflow(&self) -> MutexGuard<'_, BTreeMap<RobotId, bool>> {
         // Nothing panics while holding the lock; a poisoned map is still a valid map.
         self.overflow.lock().unwrap_or_else(PoisonError::into_inner)
@@ -66,7 +180,6 @@ impl Drops {
 /// The sending half, cloned into every Zenoh callback. Never blocks.
 #[derive(Clone)]
 pub(super) struct Outbox {
-    events: mpsc::Sender<MeshEvent>,
     liveliness: mpsc::Sender<(RobotId, bool)>,
     shared: Arc<Shared>,
 }
@@ -77,12 +190,12 @@ impl Outbox {
         self.shared.drops.count.load(Ordering::Relaxed)
     }
 
-    pub(super) fn event(&self, event: MeshEvent) {
-        match self.events.try_send(event) {
-            Ok(()) => {}
-            Err(TrySendError::Full(event)) => self.shared.drops.record(event_name(&event)),
-            // The endpoint is gone; nobody is listening.
-            Err(TrySendError::Closed(_)) => {}
+    /// Queues `event` from `source` (the robot it is from, as far as anyone can tell).
+    pub(super) fn event(&self, source: &str, event: MeshEvent) {
+        let dropped = self.shared.events().push(source, event);
+        match dropped {
+            Some(event) => self.shared.drops.record(event_name(&event)),
+            None => self.shared.events_ready.notify_one(),
         }
     }
 
@@ -117,15 +230,15 @@ fn event_name(event: &MeshEvent) -> &'static str {
 
 /// The receiving half, owned by the endpoint.
 pub(super) struct Inbox {
-    events: mpsc::Receiver<MeshEvent>,
     liveliness: mpsc::Receiver<(RobotId, bool)>,
     shared: Arc<Shared>,
 }
 
 pub(super) fn channels() -> (Outbox, Inbox) {
-    let (events_tx, events_rx) = mpsc::channel(EVENT_CAPACITY);
     let (liveliness_tx, liveliness_rx) = mpsc::channel(LIVELINESS_CAPACITY);
     let shared = Arc::new(Shared {
+        events: Mutex::new(FairQueue::default()),
+        events_ready: Notify::new(),
         overflow: Mutex::new(BTreeMap::new()),
         overflowed: Notify::new(),
         drops: Drops {
@@ -135,12 +248,10 @@ pub(super) fn channels() -> (Outbox, Inbox) {
         },
     });
     let outbox = Outbox {
-        events: events_tx,
         liveliness: liveliness_tx,
         shared: Arc::clone(&shared),
     };
     let inbox = Inbox {
-        events: events_rx,
         liveliness: liveliness_rx,
         shared,
     };
@@ -161,23 +272,23 @@ impl Inbox {
     }
 
     pub(super) fn try_recv(&mut self) -> Option<MeshEvent> {
-        self.try_liveliness()
-            .or_else(|| self.events.try_recv().ok())
+        self.try_liveliness().or_else(|| self.shared.events().pop())
     }
 
+    /// The next event. The Zenoh session holds the sending half until the endpoint closes,
+    /// so this waits rather than ending.
     pub(super) async fn recv(&mut self) -> Option<MeshEvent> {
         loop {
-            if let Some(event) = self.try_liveliness() {
+            // A robot came or went; it goes before data, which may be about it.
+            if let Some(event) = self.try_recv() {
                 return Some(event);
             }
             tokio::select! {
                 biased;
-                // A robot came or went; it goes before data, which may be about it.
                 Some(change) = self.liveliness.recv() => return Some(liveliness_event(change)),
-                // Liveliness overflowed into the map: loop to hand it out.
+                // Liveliness overflowed into the map, or an event was queued: loop.
                 () = self.shared.overflowed.notified() => {}
-                // Samples, queries and replies; `None` once every sender is gone.
-                event = self.events.recv() => return event,
+                () = self.shared.events_ready.notified() => {}
             }
         }
     }
@@ -213,11 +324,26 @@ mod tests {
             .collect()
     }
 
+    fn sample_from(source: &str, n: usize) -> MeshEvent {
+        MeshEvent::Sample {
+            key: format!("swarm/s/{source}/grid"),
+            payload: n.to_le_bytes().to_vec(),
+        }
+    }
+
+    fn key_of(event: &MeshEvent) -> String {
+        match event {
+            MeshEvent::Sample { key, .. } => key.clone(),
+            other => panic!("expected a sample, got {other:?}"),
+        }
+    }
+
     #[test]
-    fn a_full_event_channel_drops_and_counts_but_liveliness_still_passes() {
+    fn a_full_event_queue_drops_and_counts_but_liveliness_still_passes() {
         let (outbox, mut inbox) = channels();
+        // Sixteen sources fill the queue; three more events find no room.
         for n in 0..EVENT_CAPACITY + 3 {
-            outbox.event(sample(u8::try_from(n % 256).unwrap()));
+            outbox.event(&format!("s{}", n % 16), sample_from("x", n));
         }
         outbox.liveliness(robot("c"), true);
         assert_eq!(outbox.shared.drops.count.load(Ordering::Relaxed), 3);
@@ -227,6 +353,63 @@ mod tests {
         ));
         let samples = std::iter::from_fn(|| inbox.try_recv()).count();
         assert_eq!(samples, EVENT_CAPACITY);
+    }
+
+    #[test]
+    fn a_flooding_source_delays_only_itself() {
+        let (outbox, mut inbox) = channels();
+        for n in 0..10_000 {
+            outbox.event("evil", sample_from("evil", n));
+        }
+        outbox.event("r1", sample_from("r1", 0));
+        // The flood kept its own queue's worth; r1 is served next, not after it.
+        let first: Vec<String> = std::iter::from_fn(|| inbox.try_recv())
+            .take(2)
+            .map(|e| key_of(&e))
+            .collect();
+        assert_eq!(first, ["swarm/s/evil/grid", "swarm/s/r1/grid"]);
+        assert_eq!(
+            outbox.shared.drops.count.load(Ordering::Relaxed),
+            10_000 - SOURCE_CAPACITY as u64
+        );
+    }
+
+    #[test]
+    fn a_full_queue_makes_room_from_the_longest_one() {
+        let (outbox, mut inbox) = channels();
+        // Strangers under many names fill the queue to the brim.
+        for n in 0..EVENT_CAPACITY {
+            outbox.event(&format!("fake{}", n % 8), sample_from("fake", n));
+        }
+        // A robot that sends little still gets in, at a stranger's expense.
+        for n in 0..3 {
+            outbox.event("r1", sample_from("r1", n));
+        }
+        let events: Vec<String> = std::iter::from_fn(|| inbox.try_recv())
+            .map(|e| key_of(&e))
+            .collect();
+        assert_eq!(events.len(), EVENT_CAPACITY);
+        assert_eq!(events.iter().filter(|k| k.contains("/r1/")).count(), 3);
+        // Sources beyond MAX_SOURCES share one queue rather than growing the map.
+        for n in 0..MAX_SOURCES + 10 {
+            outbox.event(&format!("n{n}"), sample_from("n", n));
+        }
+        assert!(outbox.shared.events().queues.len() <= MAX_SOURCES + 1);
+    }
+
+    #[test]
+    fn queued_bytes_are_bounded() {
+        let (outbox, mut inbox) = channels();
+        let big = |n: usize| MeshEvent::Sample {
+            key: "swarm/s/b/grid".to_owned(),
+            payload: vec![u8::try_from(n % 256).unwrap(); 8 << 20],
+        };
+        for n in 0..16 {
+            outbox.event(&format!("s{n}"), big(n));
+        }
+        assert!(outbox.shared.events().bytes <= QUEUED_BYTES_CAPACITY);
+        let kept = std::iter::from_fn(|| inbox.try_recv()).count();
+        assert_eq!(kept, QUEUED_BYTES_CAPACITY / (8 << 20));
     }
 
     #[test]
@@ -257,7 +440,7 @@ mod tests {
     #[tokio::test]
     async fn recv_puts_liveliness_first_and_wakes_on_overflow() {
         let (outbox, mut inbox) = channels();
-        outbox.event(sample(1));
+        outbox.event("b", sample(1));
         outbox.liveliness(robot("b"), true);
         assert!(matches!(
             inbox.recv().await,

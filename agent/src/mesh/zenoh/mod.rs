@@ -7,10 +7,12 @@
 //! Zenoh calls back on its own threads, and those callbacks never block: they `try_send` into
 //! bounded channels that [`Mesh::recv`] and [`Mesh::try_recv`] read.
 //!
-//! - Samples, queries and replies share one channel of [`EVENT_CAPACITY`]. When it is full the
-//!   new event is dropped, counted ([`ZenohMesh::dropped_events`]) and logged at most once a
-//!   second. Losing a sample is repaired by the protocol's keyframes; a query dropped this way
-//!   finishes with no answer and the peer asks again.
+//! - Samples, queries and replies share one fair queue of [`EVENT_CAPACITY`], served round
+//!   robin by source (the robot a key names), so that one peer's flood delays that peer, not
+//!   the others. When it is full an event is dropped (the newest of the longest queue),
+//!   counted ([`ZenohMesh::dropped_events`]) and logged at most once a second. Losing a sample
+//!   is repaired by the protocol's keyframes; a query dropped this way finishes with no answer
+//!   and the peer asks again.
 //! - Liveliness has its own channel of [`LIVELINESS_CAPACITY`], so a flood of samples cannot
 //!   crowd out a robot's arrival or departure, and it is read first. If even that channel
 //!   fills up, later changes are kept as each robot's latest state and handed out after the
@@ -55,6 +57,10 @@ pub const DUPLICATE_CHECK_TIMEOUT: Duration = Duration::from_millis(500);
 
 /// How long a [`Mesh::request`] waits for answers.
 pub const REQUEST_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// The selector parameter that names who asks for snapshots (`…/snapshot?from=<robot>`), so
+/// that peers can budget their answers per requester.
+pub const REQUESTER_PARAMETER: &str = "from";
 
 /// How long [`ZenohMesh::locators`] waits for the session's admin space.
 const ADMIN_TIMEOUT: Duration = Duration::from_secs(1);
@@ -347,14 +353,21 @@ fn on_sample(outbox: &Outbox, own: &RobotId, sample: &Sample) {
     {
         return;
     }
-    outbox.event(MeshEvent::Sample {
+    let event = MeshEvent::Sample {
         key: key.to_owned(),
         payload: sample.payload().to_bytes().into_owned(),
-    });
+    };
+    outbox.event(parsed.robot.as_str(), event);
 }
 
 /// A peer asks for our snapshot: hand the query to the runtime with a way to answer it.
 fn on_query(outbox: &Outbox, runtime: &Handle, snapshot_key: &str, query: Query) {
+    // Read before the query moves into the responder.
+    let requester = query
+        .parameters()
+        .get(REQUESTER_PARAMETER)
+        .filter(|name| RobotId::new(name).is_ok())
+        .map(str::to_owned);
     let reply_key = snapshot_key.to_owned();
     let runtime = runtime.clone();
     // Dropping the responder drops the query, which finishes it with no answer.
@@ -367,10 +380,14 @@ fn on_query(outbox: &Outbox, runtime: &Handle, snapshot_key: &str, query: Query)
             }
         });
     });
-    outbox.event(MeshEvent::Query {
+    // Queries queue by who they say they are: one that floods waits behind the others.
+    let source = requester.clone().unwrap_or_default();
+    let event = MeshEvent::Query {
         key: snapshot_key.to_owned(),
+        requester,
         reply,
-    });
+    };
+    outbox.event(&source, event);
 }
 
 /// An answer to one of our requests.
@@ -385,10 +402,13 @@ fn on_reply(outbox: &Outbox, own: &RobotId, reply: &Reply) {
     let key = sample.key_expr().as_str();
     match parse_key(key) {
         Ok(parsed) if parsed.robot == *own => {}
-        Ok(_) => outbox.event(MeshEvent::Reply {
-            key: key.to_owned(),
-            payload: sample.payload().to_bytes().into_owned(),
-        }),
+        Ok(parsed) => {
+            let event = MeshEvent::Reply {
+                key: key.to_owned(),
+                payload: sample.payload().to_bytes().into_owned(),
+            };
+            outbox.event(parsed.robot.as_str(), event);
+        }
         Err(_) => tracing::debug!(%key, "ignoring a reply outside the protocol"),
     }
 }
@@ -413,6 +433,9 @@ impl Mesh for ZenohMesh {
             key: selector.to_owned(),
             reason: e.to_string(),
         })?;
+        let mut parameters = parsed.parameters().clone();
+        parameters.insert(REQUESTER_PARAMETER, self.robot.as_str());
+        let parsed = Selector::owned(parsed.key_expr().clone(), parameters);
         let session = self.session.clone();
         let outbox = self.outbox.clone();
         let own = self.robot.clone();
