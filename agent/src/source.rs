@@ -189,6 +189,32 @@ mod tests {
         save_map(&grid(7), &path, &SaveOptions::default()).unwrap();
         let again = source.poll(Duration::from_secs(6)).unwrap();
         assert_eq!(again.grid.unwrap().get(7, 0), Some(OCCUPIED));
+        // Every other kind of corrupt file is an error too (the runtime keeps the last good
+        // grid), and a good write after them is read.
+        let yaml = std::fs::read_to_string(&path).unwrap();
+        let absurd = b"P5\n4000000000 4000000000\n255\n".to_vec();
+        let cases: Vec<(&str, PathBuf, Vec<u8>)> = vec![
+            ("an empty yaml", path.clone(), Vec::new()),
+            ("a garbage yaml", path.clone(), vec![0xff, 0x00, b':', b'{']),
+            (
+                "a yaml cut short",
+                path.clone(),
+                yaml.as_bytes()[..yaml.len() / 2].to_vec(),
+            ),
+            ("an absurd image size", image.clone(), absurd),
+            ("a garbage image", image.clone(), vec![0x42; 100]),
+        ];
+        let mut t = 8;
+        for (what, file, bytes) in cases {
+            save_map(&grid(7), &path, &SaveOptions::default()).unwrap();
+            std::fs::write(&file, &bytes).unwrap();
+            t += 2;
+            let read = source.poll(Duration::from_secs(t));
+            assert!(read.is_err(), "{what} was read: {read:?}");
+        }
+        save_map(&grid(9), &path, &SaveOptions::default()).unwrap();
+        let last = source.poll(Duration::from_secs(t + 2)).unwrap();
+        assert_eq!(last.grid.unwrap().get(9, 0), Some(OCCUPIED));
     }
 
     #[test]
