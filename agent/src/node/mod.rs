@@ -7,6 +7,8 @@
 //! - `schedule`: when an estimate runs and on which revision of each map.
 //! - `placements`: what the node believes of each pair it verified (proven or on probation,
 //!   settled, rivals) and which peers it links to directly.
+//! - [`persist`]: what a node keeps across a restart ([`Node::export_state`],
+//!   [`Node::restore`]).
 //!
 //! A node never waits: [`Node::poll`] returns messages to send, [`Node::start_estimate`] hands
 //! out a job when one is due, and [`Node::finish_estimate`] takes its outcome back. Time comes
@@ -14,6 +16,7 @@
 
 pub mod merger;
 pub mod peers;
+pub mod persist;
 mod placements;
 mod schedule;
 
@@ -257,6 +260,8 @@ pub struct Node {
     want_snapshot: Vec<RobotId>,
     merge: MergeState,
     stats: NodeStats,
+    /// A restored epoch not yet confirmed by the first local grid (see [`persist`]).
+    resume: Option<persist::Resume>,
 }
 
 /// Room kept around the merged map's extent for maps that grow (cells on each side), so that
@@ -305,6 +310,7 @@ impl Node {
             want_snapshot: Vec::new(),
             merge: MergeState::default(),
             stats: NodeStats::default(),
+            resume: None,
         }
     }
 
@@ -320,6 +326,7 @@ impl Node {
 
     /// The local map changed. A grid equal to the current one is ignored.
     pub fn set_local_grid(&mut self, grid: OccupancyGrid) {
+        self.settle_epoch(&grid);
         if let Some(current) = &self.local.grid {
             if current.geometry() == grid.geometry() && current.cells() == grid.cells() {
                 return;
@@ -641,8 +648,9 @@ impl Node {
                 self.put(KeyKind::Features, &body, now, &mut out);
             }
         }
-        // Pose, at the pose rate.
-        if let Some((map_from_robot, covariance, observed_at)) = self.local.pose {
+        // Pose, at the pose rate (not while a restored epoch waits for the map to confirm it).
+        let pose = self.local.pose.filter(|_| !self.epoch_pending());
+        if let Some((map_from_robot, covariance, observed_at)) = pose {
             if due(self.publisher.pose_sent_at, timing.pose_interval) {
                 self.publisher.pose_sent_at = Some(now.mono);
                 let age = now.mono.saturating_sub(observed_at);
@@ -656,7 +664,7 @@ impl Node {
             }
         }
         // Goal: when it changes, and at the pose rate.
-        if let Some(goal) = self.local.goal {
+        if let Some(goal) = self.local.goal.filter(|_| !self.epoch_pending()) {
             if self.publisher.goal_changed || due(self.publisher.goal_sent_at, timing.pose_interval)
             {
                 self.publisher.goal_changed = false;

@@ -64,6 +64,11 @@ impl PeerMap {
         self.assembler.revision()
     }
 
+    /// The grid stream's position the grid stands for.
+    pub fn last_grid_seq(&self) -> Option<u64> {
+        self.last_grid_seq
+    }
+
     /// The peer's features, if they were computed on the current revision.
     pub fn features(&self) -> Option<&Arc<FeatureSet>> {
         let (revision, features) = self.features.as_ref()?;

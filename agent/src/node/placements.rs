@@ -11,6 +11,7 @@
 
 use super::merger::{self, EstimateOutcome, KnownRivals, MergeInput, RivalsFrom};
 use super::peers::MapKey;
+use super::persist::PairState;
 use super::{LINKS_EXPIRE, Node, Now, same_links, same_pose};
 use crate::convert;
 use engine::align::PairAlignment;
@@ -43,6 +44,8 @@ struct PairRecord {
     proven: bool,
     /// Known cells at the search that found `alignment.rivals` (`None`: none did).
     rivals_known: Option<(usize, usize)>,
+    /// Taken from a saved state, not verified by this run: never settled, only re-verified.
+    restored: bool,
 }
 
 /// A link a peer published, between two inputs, with the revisions it was verified on.
@@ -311,7 +314,11 @@ impl Placements {
                 // leaves the re-verification to them until the maps grew by a quarter.
                 let held = !owners.is_empty() && !grew_by(OWNERS_SETTLED_GROWTH, *i, *j, r);
                 let settled = !grew_by(SETTLED_GROWTH, *i, *j, r) || confirmed || held;
-                r.proven && !moved && settled && now.saturating_sub(r.at) < SETTLED_FOR
+                r.proven
+                    && !r.restored
+                    && !moved
+                    && settled
+                    && now.saturating_sub(r.at) < SETTLED_FOR
             })
             .map(|(i, j, r)| PairReport {
                 i,
@@ -384,6 +391,7 @@ impl Placements {
                     first_agree,
                     proven: !v.on_probation,
                     rivals_known,
+                    restored: false,
                 },
             );
         }
@@ -399,6 +407,71 @@ impl Placements {
                 _ => None,
             })
             .collect();
+    }
+
+    /// Every record, for a saved state.
+    pub(super) fn export(&self) -> Vec<PairState> {
+        self.records
+            .iter()
+            .filter_map(|((a, b), r)| {
+                Some(PairState {
+                    a: a.clone(),
+                    b: b.clone(),
+                    a_map_from_b_map: r.alignment.a_map_from_b_map?,
+                    rivals: r.alignment.rivals.clone(),
+                    rivals_known: r.rivals_known,
+                    known: r.known,
+                    first_known: r.first_known,
+                    first_agree: r.first_agree,
+                    proven: r.proven,
+                    confidence: r.alignment.confidence,
+                })
+            })
+            .collect()
+    }
+
+    /// Records from a saved state, as of `now`. They give the first estimate its priors'
+    /// rivals and proofs, as this run's records would, but settle nothing: each pair is
+    /// verified again before it is taken as it stands. A pair on probation starts its
+    /// probation again.
+    pub(super) fn restore(&mut self, pairs: Vec<PairState>, now: Duration) {
+        for p in pairs {
+            let alignment = PairAlignment {
+                verdict: Ok(()),
+                a_map_from_b_map: Some(p.a_map_from_b_map),
+                agreement: engine::verify::Agreement {
+                    agree: p.first_agree,
+                    ..Default::default()
+                },
+                runner_up_ratio: 0.0,
+                confidence: p.confidence,
+                keypoints: (0, 0),
+                matches: 0,
+                orb_inliers: 0,
+                candidates: 0,
+                rivals: p.rivals,
+                contradicted: false,
+                searched: false,
+            };
+            let record = PairRecord {
+                known: p.known,
+                at: now,
+                alignment,
+                first_known: p.first_known,
+                first_at: now,
+                first_agree: p.first_agree,
+                proven: p.proven,
+                rivals_known: p.rivals_known,
+                restored: true,
+            };
+            self.records.insert((p.a, p.b), record);
+        }
+    }
+
+    /// Forgets every pair of `key` (a map whose frame is gone).
+    pub(super) fn forget(&mut self, key: &MapKey) {
+        self.records.retain(|(a, b), _| a != key && b != key);
+        self.direct.remove(key);
     }
 }
 
@@ -755,6 +828,43 @@ mod tests {
         p.update(&key("a"), &outcome(&grown, vec![flipped]), known, soon);
         assert!(p.proven(&grown, soon).is_empty());
         assert!(p.proven(&grown, PROBATION_FOR).is_empty());
+    }
+
+    #[test]
+    fn a_restored_pair_gives_its_rivals_and_proof_but_is_never_settled() {
+        let t = se2(1.0, 2.0, 0.3);
+        let inputs = [input("a", 100, 1), input("b", 100, 1)];
+        let mut live = Placements::default();
+        let known = |k: &MapKey| inputs.iter().find(|i| i.key == *k).unwrap().known_cells;
+        let v = VerifiedPair {
+            a: key("a"),
+            b: key("b"),
+            alignment: accepted(t, true),
+            on_probation: false,
+            rivals_from: RivalsFrom::Searched,
+        };
+        live.update(&key("a"), &outcome(&inputs, vec![v]), known, Duration::ZERO);
+        let soon = Duration::from_secs(1);
+        assert_eq!(live.settled(&inputs, &[], soon).len(), 1);
+        let saved = live.export();
+        assert_eq!(saved.len(), 1);
+        let mut restored = Placements::default();
+        restored.restore(saved, soon);
+        // Settled on this run's word only: a restored pair is verified again first...
+        assert!(restored.settled(&inputs, &[], soon).is_empty());
+        // ...against the rivals its last search found, and proven where it was.
+        let here = |_, _| Refresh::Here;
+        let rivals = restored.rivals(&inputs, &[], here);
+        assert_eq!(rivals.len(), 1);
+        assert!(same_placement(
+            &rivals[0].rivals.i_from_j[0],
+            &(se2(3.0, 0.0, 0.0) * t)
+        ));
+        let proven = restored.proven(&inputs, soon);
+        assert_eq!((proven.len(), proven[0].min_agree), (1, 0));
+        assert!(same_placement(&proven[0].hint.i_from_j, &t));
+        restored.forget(&key("b"));
+        assert!(restored.export().is_empty());
     }
 
     #[test]
