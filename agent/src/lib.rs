@@ -4,6 +4,7 @@
 //! - [`mapfile`]: ROS map_server map files (YAML + PGM/PNG), read and written exactly.
 //! - [`fsutil`]: durable, atomic file writes.
 //! - [`merge_files`]: `swarm-agent merge`, map files in, merged map and report out.
+//! - [`state`]: the state file an agent resumes from after a crash.
 //! - [`ros2_node`]: the robot's ROS 2 map and pose in, merged map, teammates and TF out, over
 //!   the agent's Zenoh session in rmw_zenoh's format.
 //!
@@ -22,4 +23,5 @@ pub mod node;
 pub mod ros2_node;
 pub mod runtime;
 pub mod source;
+pub mod state;
 pub mod status;
