@@ -74,6 +74,16 @@ bend = false
 # How often to write them while the merged map changes, milliseconds (and always on shutdown).
 interval_ms = 5000
 
+[state]
+# Keep what the agent needs to resume after a crash or a restart (peers' maps and features,
+# placements, its map epoch and stream positions) in state.bin, written atomically.
+enabled = true
+# Its folder. Unset: the output folder (no state without either).
+# dir = "/var/lib/swarm-agent"
+# How often to write it while something changes, milliseconds (and always on shutdown);
+# 100 to 60000.
+interval_ms = 10000
+
 [http]
 # Serve the live view (/, /map.png, /status.json). Unset: off. Beyond loopback is your choice:
 # the view is read-only but shows the whole map to anyone who can reach it.
@@ -127,6 +137,8 @@ pub struct Config {
     pub merge: MergeConfig,
     /// Output files.
     pub output: OutputConfig,
+    /// Crash-safe state.
+    pub state: StateConfig,
     /// HTTP view.
     pub http: HttpConfig,
     /// ROS 2.
@@ -195,6 +207,32 @@ pub struct OutputConfig {
     pub interval_ms: u64,
 }
 
+/// `[state]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct StateConfig {
+    /// Keep a state file.
+    pub enabled: bool,
+    /// Its folder (unset: the output folder).
+    pub dir: Option<PathBuf>,
+    /// Interval, milliseconds.
+    pub interval_ms: u64,
+}
+
+/// Bounds of `state.interval_ms`: the resumed streams' margin (`node::persist`) assumes at
+/// most a minute between writes.
+pub const STATE_INTERVAL_MS: std::ops::RangeInclusive<u64> = 100..=60_000;
+
+impl Default for StateConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            dir: None,
+            interval_ms: 10_000,
+        }
+    }
+}
+
 /// `[http]`.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -213,6 +251,7 @@ impl Default for Config {
             rates: RatesConfig::default(),
             merge: MergeConfig::default(),
             output: OutputConfig::default(),
+            state: StateConfig::default(),
             http: HttpConfig::default(),
             ros2: Ros2Config::default(),
         }
@@ -357,6 +396,15 @@ pub struct RunArgs {
     /// Output interval, milliseconds [default: 5000]
     #[arg(long, env = "SWARM_OUTPUT_INTERVAL_MS")]
     pub output_interval_ms: Option<u64>,
+    /// Keep a state file to resume from after a crash [default: true]
+    #[arg(long, env = "SWARM_STATE")]
+    pub state: Option<bool>,
+    /// Folder of the state file [default: the output folder]
+    #[arg(long, env = "SWARM_STATE_DIR")]
+    pub state_dir: Option<PathBuf>,
+    /// State write interval, milliseconds, 100 to 60000 [default: 10000]
+    #[arg(long, env = "SWARM_STATE_INTERVAL_MS")]
+    pub state_interval_ms: Option<u64>,
     /// Serve the live view here, e.g. 127.0.0.1:8080 [default: off]
     #[arg(long, env = "SWARM_HTTP")]
     pub http: Option<String>,
@@ -422,6 +470,10 @@ pub struct Settings {
     pub output_dir: Option<PathBuf>,
     /// Output interval.
     pub output_interval: Duration,
+    /// Folder of the state file, if one is kept.
+    pub state_dir: Option<PathBuf>,
+    /// State write interval.
+    pub state_interval: Duration,
     /// HTTP address.
     pub http: Option<SocketAddr>,
     /// ROS 2, when it is the map source.
@@ -494,6 +546,11 @@ impl Config {
             self.output.dir.clone_from(&args.output);
         }
         set(&mut self.output.interval_ms, &args.output_interval_ms);
+        set(&mut self.state.enabled, &args.state);
+        if args.state_dir.is_some() {
+            self.state.dir.clone_from(&args.state_dir);
+        }
+        set(&mut self.state.interval_ms, &args.state_interval_ms);
         if args.http.is_some() {
             self.http.addr.clone_from(&args.http);
         }
@@ -547,6 +604,22 @@ impl Config {
             })
             .transpose()?;
         let ros2 = self.ros2_settings()?;
+        if !STATE_INTERVAL_MS.contains(&self.state.interval_ms) {
+            return Err(ConfigError::Invalid {
+                key: "state.interval_ms",
+                message: format!(
+                    "{} ms; give {} to {}",
+                    self.state.interval_ms,
+                    STATE_INTERVAL_MS.start(),
+                    STATE_INTERVAL_MS.end()
+                ),
+            });
+        }
+        let state_dir = self
+            .state
+            .enabled
+            .then(|| self.state.dir.clone().or_else(|| self.output.dir.clone()))
+            .flatten();
         let timing = Timing {
             grid_interval: period("rates.grid_hz", self.rates.grid_hz)?,
             pose_interval: period("rates.pose_hz", self.rates.pose_hz)?,
@@ -575,6 +648,8 @@ impl Config {
             max_side_cells: self.map.max_side_cells,
             output_dir: self.output.dir.clone(),
             output_interval: Duration::from_millis(self.output.interval_ms.max(100)),
+            state_dir,
+            state_interval: Duration::from_millis(self.state.interval_ms),
             http,
             ros2,
         })
@@ -770,6 +845,26 @@ mod tests {
             Duration::from_millis(100)
         );
         assert_eq!(settings.http.map(|a| a.port()), Some(8080));
+    }
+
+    #[test]
+    fn the_state_folder_defaults_to_the_output_folder_and_its_interval_is_bounded() {
+        let resolve = |args: &[&str]| {
+            let cli = Cli::parse_from([&["x", "--robot-id", "r0"], args].concat());
+            Config::from_args(&cli.run).unwrap().resolve(1)
+        };
+        assert_eq!(resolve(&[]).unwrap().state_dir, None);
+        let out = resolve(&["--output", "/tmp/out"]).unwrap();
+        assert_eq!(out.state_dir, Some(PathBuf::from("/tmp/out")));
+        assert_eq!(out.state_interval, Duration::from_secs(10));
+        let own = resolve(&["--output", "/tmp/out", "--state-dir", "/tmp/st"]).unwrap();
+        assert_eq!(own.state_dir, Some(PathBuf::from("/tmp/st")));
+        let off = resolve(&["--output", "/tmp/out", "--state", "false"]).unwrap();
+        assert_eq!(off.state_dir, None);
+        for bad in ["99", "60001"] {
+            let err = resolve(&["--state-interval-ms", bad]).unwrap_err();
+            assert!(err.to_string().contains("state.interval_ms"), "{err}");
+        }
     }
 
     #[test]

@@ -313,6 +313,7 @@ fn map_info(path: &Path, options: &LoadOptions) -> Result<()> {
 /// `swarm-agent run`: the mesh, the map source, the HTTP view and the loop, until a signal.
 fn run_agent(args: &RunArgs) -> Result<ExitCode> {
     let config = Config::from_args(args)?;
+    // This run's map epoch, unless a saved state shows the robot's map is the same map.
     let settings = config.resolve(rand::random::<u64>())?;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -332,7 +333,7 @@ async fn serve_agent(settings: agent::config::Settings) -> Result<()> {
     use std::sync::Arc;
 
     let node_config = settings.node.clone();
-    tracing::info!(robot = %node_config.robot, swarm = %node_config.swarm, epoch = node_config.epoch, "starting");
+    tracing::info!(robot = %node_config.robot, swarm = %node_config.swarm, "starting");
     let mesh = ZenohMesh::open(&settings.zenoh, &node_config.swarm, &node_config.robot)
         .await
         .context("cannot join the Zenoh mesh")?;
@@ -378,7 +379,18 @@ async fn serve_agent(settings: agent::config::Settings) -> Result<()> {
         }
     };
     let clock = SystemClock::shared();
-    let node = agent::node::Node::new(node_config);
+    let mut node = agent::node::Node::new(node_config);
+    if let Some(dir) = settings.state_dir.clone() {
+        let (fresh_epoch, now) = (node.config().epoch, agent::node::Now::of(&*clock));
+        // Before the loop sends anything: see `agent::state::resume`.
+        node = tokio::task::spawn_blocking(move || {
+            agent::state::resume(&mut node, &dir, fresh_epoch, now);
+            node
+        })
+        .await
+        .context("restoring the saved state")?;
+    }
+    tracing::info!(epoch = node.config().epoch, "map epoch");
     let initial = agent::http::View {
         status: agent::status::StatusJson::of(&node, agent::node::Now::of(&*clock)),
         merged: None,
@@ -415,6 +427,8 @@ async fn serve_agent(settings: agent::config::Settings) -> Result<()> {
             .min(std::time::Duration::from_millis(50)),
         output_dir: settings.output_dir.clone(),
         output_interval: settings.output_interval,
+        state_dir: settings.state_dir.clone(),
+        state_interval: settings.state_interval,
         ..RuntimeOptions::default()
     };
     let summary = runtime::run(

@@ -30,6 +30,10 @@ pub struct RuntimeOptions {
     pub output_interval: Duration,
     /// How often to refresh the published [`View`] when nothing else changed.
     pub status_interval: Duration,
+    /// Where to keep the state file ([`crate::state`]), if anywhere.
+    pub state_dir: Option<PathBuf>,
+    /// How often to write it while something it holds changes.
+    pub state_interval: Duration,
 }
 
 impl Default for RuntimeOptions {
@@ -39,6 +43,8 @@ impl Default for RuntimeOptions {
             output_dir: None,
             output_interval: Duration::from_secs(5),
             status_interval: Duration::from_millis(500),
+            state_dir: None,
+            state_interval: Duration::from_secs(10),
         }
     }
 }
@@ -52,6 +58,8 @@ pub struct RunSummary {
     pub compositions: u64,
     /// Output writes.
     pub writes: u64,
+    /// State file writes begun.
+    pub state_writes: u64,
 }
 
 /// Runs `node` on `mesh` with `source` until `shutdown` resolves or the mesh closes. The
@@ -77,6 +85,7 @@ pub async fn run<M: Mesh, S: MapSource>(
     let mut shown_at: Option<Duration> = None;
     let mut shown_compositions = u64::MAX;
     let mut writer: Option<tokio::task::JoinHandle<()>> = None;
+    let mut state_writer = StateWriter::default();
     tokio::pin!(shutdown);
     loop {
         tokio::select! {
@@ -161,6 +170,11 @@ pub async fn run<M: Mesh, S: MapSource>(
                     summary.writes += 1;
                     writer = Some(tokio::task::spawn_blocking(move || write_outputs(&dir, merged.as_deref(), &status)));
                 }
+                if let Some(dir) = &options.state_dir {
+                    if state_writer.tick(&node, dir, options.state_interval, now) {
+                        summary.state_writes += 1;
+                    }
+                }
             }
         }
     }
@@ -188,6 +202,16 @@ pub async fn run<M: Mesh, S: MapSource>(
             tracing::warn!(error = %e, "final output write failed");
         }
     }
+    if let Some(dir) = &options.state_dir {
+        state_writer.finish().await;
+        let (dir, state) = (dir.clone(), node.export_state());
+        summary.state_writes += 1;
+        match tokio::task::spawn_blocking(move || crate::state::save(&dir, &state)).await {
+            Ok(Ok(_)) => {}
+            Ok(Err(e)) => tracing::warn!(error = %e, "final state not written"),
+            Err(e) => tracing::warn!(error = %e, "final state write failed"),
+        }
+    }
     if let Err(e) = mesh.close().await {
         tracing::warn!(error = %e, "mesh did not close cleanly");
     }
@@ -199,6 +223,49 @@ pub async fn run<M: Mesh, S: MapSource>(
         "agent stopped"
     );
     summary
+}
+
+/// Writes the state file on the blocking pool, one write at a time, when what it holds changed
+/// ([`Node::state_version`]) and the interval has passed.
+#[derive(Default)]
+struct StateWriter {
+    written_at: Option<Duration>,
+    version: Option<u64>,
+    task: Option<tokio::task::JoinHandle<()>>,
+}
+
+impl StateWriter {
+    /// Starts a write if one is due; returns whether it did.
+    fn tick(&mut self, node: &Node, dir: &Path, interval: Duration, now: Now) -> bool {
+        let busy = self.task.as_ref().is_some_and(|t| !t.is_finished());
+        let due = self
+            .written_at
+            .is_none_or(|t| now.mono.saturating_sub(t) >= interval);
+        let version = node.state_version();
+        if busy || !due || self.version == Some(version) {
+            return false;
+        }
+        self.written_at = Some(now.mono);
+        self.version = Some(version);
+        // Grids and features are shared, not copied; encoding happens on the worker.
+        let (dir, state) = (dir.to_owned(), node.export_state());
+        self.task = Some(tokio::task::spawn_blocking(
+            move || match crate::state::save(&dir, &state) {
+                Ok(bytes) => tracing::debug!(bytes, "state written"),
+                Err(e) => tracing::warn!(error = %e, "state not written"),
+            },
+        ));
+        true
+    }
+
+    /// Waits for a write in progress.
+    async fn finish(&mut self) {
+        if let Some(task) = self.task.take() {
+            if let Err(e) = task.await {
+                tracing::warn!(error = %e, "state writer failed");
+            }
+        }
+    }
 }
 
 fn send<M: Mesh>(mesh: &M, out: Vec<Outgoing>) {
