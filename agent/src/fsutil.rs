@@ -5,6 +5,9 @@
 use std::io::Write;
 use std::path::Path;
 
+/// Name prefix of the temporary files [`atomic_write`] makes beside its target.
+pub const TEMP_PREFIX: &str = ".swarm-tmp-";
+
 /// Writes `bytes` to `path` atomically and durably.
 pub fn atomic_write(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     let dir = match path.parent() {
@@ -12,7 +15,7 @@ pub fn atomic_write(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
         _ => Path::new("."),
     };
     let mut tmp = tempfile::Builder::new()
-        .prefix(".swarm-tmp-")
+        .prefix(TEMP_PREFIX)
         .tempfile_in(dir)?;
     tmp.write_all(bytes)?;
     // Temporary files are private (0600); outputs are for other programs (a ROS node, a web
@@ -26,6 +29,22 @@ pub fn atomic_write(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     tmp.persist(path).map_err(|e| e.error)?;
     // The rename itself is durable only once the folder is synced.
     std::fs::File::open(dir)?.sync_all()
+}
+
+/// Removes the temporary files that writes into `dir` left when their process was killed
+/// mid-write (a clean exit removes its own); returns how many. Only for a folder that nothing
+/// else writes into at the time, such as an agent's state folder before it starts.
+pub fn remove_temporaries(dir: &Path) -> std::io::Result<usize> {
+    let mut removed = 0;
+    for entry in std::fs::read_dir(dir)? {
+        let entry = entry?;
+        let ours = entry.file_name().to_string_lossy().starts_with(TEMP_PREFIX);
+        if ours && entry.file_type()?.is_file() {
+            std::fs::remove_file(entry.path())?;
+            removed += 1;
+        }
+    }
+    Ok(removed)
 }
 
 #[cfg(test)]
@@ -47,5 +66,18 @@ mod tests {
         use std::os::unix::fs::PermissionsExt;
         let mode = std::fs::metadata(&p).unwrap().permissions().mode() & 0o777;
         assert_eq!(mode, 0o644, "readable by others, like a plain file");
+    }
+
+    #[test]
+    fn leftover_temporaries_are_removed_and_nothing_else() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join(".swarm-tmp-abc"), b"half").unwrap();
+        std::fs::write(dir.path().join("state.bin"), b"whole").unwrap();
+        assert_eq!(remove_temporaries(dir.path()).unwrap(), 1);
+        let names: Vec<_> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(names, vec![std::ffi::OsString::from("state.bin")]);
     }
 }

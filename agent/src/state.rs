@@ -410,10 +410,20 @@ pub fn save(dir: &Path, state: &NodeState) -> Result<usize, StateError> {
 /// Resumes `node` (new, not run yet) from the state in `dir`, if there is one it can take,
 /// then writes the state back at once: the streams' new positions are on disk before any
 /// message goes out, so a crash before the next write cannot make the run after it reuse
-/// them. A refused file is moved aside (to [`REFUSED_FILE`]) and logged; the node then starts
-/// afresh with `fresh_epoch`, which it has already.
+/// them. Temporaries of writes a kill interrupted are removed first. A refused file is moved
+/// aside (to [`REFUSED_FILE`]) and logged; the node then starts afresh with `fresh_epoch`,
+/// which it has already.
 pub fn resume(node: &mut Node, dir: &Path, fresh_epoch: u64, now: Now) {
     let path = dir.join(STATE_FILE);
+    // A kill mid-write leaves the write's temporary file; the state file itself is whole.
+    match fsutil::remove_temporaries(dir) {
+        Ok(0) => {}
+        Ok(n) => {
+            tracing::info!(dir = %dir.display(), n, "removed temporaries of interrupted writes")
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+        Err(e) => tracing::warn!(dir = %dir.display(), error = %e, "temporaries not removed"),
+    }
     match load(dir) {
         Ok(None) => tracing::info!(path = %path.display(), "no saved state; starting afresh"),
         Ok(Some(state)) => match node.restore(state, fresh_epoch, now) {
