@@ -96,7 +96,8 @@ fn spawn(s: &Spawn<'_>) -> Agent {
             "--map-check-interval-ms",
             "50",
         ])
-        .env("RUST_LOG", "info")
+        // Each estimate's line says how many pairs it re-verified rather than searched.
+        .env("RUST_LOG", "info,agent::node::placements=debug")
         .env("NO_COLOR", "1")
         .stdout(Stdio::null())
         .stderr(Stdio::piped());
@@ -239,6 +240,15 @@ fn an_agent_killed_at_random_moments_resumes_its_state_and_epoch() {
     });
     let cold = started.elapsed();
     assert!(r1.log_has("no saved state"), "{}", r1.log_text());
+    // From scratch the pair is searched: what the restarts below must not need.
+    let searched = r1
+        .log
+        .lock()
+        .unwrap()
+        .iter()
+        .find(|l| l.contains("estimate done"))
+        .cloned();
+    assert!(searched.is_some_and(|l| l.contains("reverified=0")));
     let epoch = first.map_epoch;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(SEED);
     let mut figures = Vec::new();
@@ -295,6 +305,18 @@ fn an_agent_killed_at_random_moments_resumes_its_state_and_epoch() {
         let to_verified = restarted.elapsed();
         let p = peer(&verified, "r0").unwrap();
         assert!(p.merged, "re-verified: {verified:?}");
+        let estimate = r1
+            .log
+            .lock()
+            .unwrap()
+            .iter()
+            .find(|l| l.contains("estimate done"))
+            .cloned();
+        let estimate = estimate.expect("the first estimate's line");
+        assert!(
+            estimate.contains("pairs=1 reverified=1"),
+            "the restored placement is re-verified, not searched again: {estimate}"
+        );
         let XyTheta { x, y, theta } = p.transform.unwrap();
         assert_close(1, 0, &se2(x, y, theta));
         // r0 takes what the restarted agent sends as news.
