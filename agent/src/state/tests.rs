@@ -268,6 +268,50 @@ proptest! {
     }
 }
 
+/// A state file around `records`, with a correct header and checksum.
+fn sealed(records: &[(u8, Vec<u8>)]) -> Vec<u8> {
+    let mut out = Vec::new();
+    out.extend_from_slice(&MAGIC);
+    out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
+    out.extend_from_slice(&(records.len() as u16).to_le_bytes());
+    out.extend_from_slice(&[0; 8]);
+    for (kind, bytes) in records {
+        out.push(*kind);
+        out.extend_from_slice(&(bytes.len() as u32).to_le_bytes());
+        out.extend_from_slice(bytes);
+    }
+    let total = (out.len() + 4) as u64;
+    out[8..16].copy_from_slice(&total.to_le_bytes());
+    out.extend_from_slice(&[0; 4]);
+    reseal(&mut out);
+    out
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(300))]
+
+    /// Records that pass the checksum but hold anything (a forged or buggy file) are refused,
+    /// never a panic (random bytes are never a meta record).
+    #[test]
+    fn sealed_garbage_never_panics(
+        records in prop::collection::vec((0u8..5, prop::collection::vec(any::<u8>(), 0..300)), 0..6),
+    ) {
+        prop_assert!(decode(&sealed(&records)).is_err());
+    }
+
+    /// The same with a real meta record first and garbage after it.
+    #[test]
+    fn a_real_meta_record_and_garbage_maps_are_refused(
+        garbage in prop::collection::vec(any::<u8>(), 0..2000),
+    ) {
+        let (state, _) = sample_state();
+        let meta = serde_json::to_vec(&MetaJson::of(&state)).unwrap();
+        let bytes = sealed(&[(KIND_META, meta), (KIND_PEER, garbage)]);
+        let refused = matches!(decode(&bytes), Err(StateError::Record { index: 1, .. }));
+        prop_assert!(refused);
+    }
+}
+
 #[test]
 fn a_restored_agent_resumes_its_streams_above_what_its_peer_heard() {
     let clock = ManualClock::new(0);
