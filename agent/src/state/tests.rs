@@ -1,14 +1,19 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+use super::meta::xyt;
 use super::*;
 use crate::clock::ManualClock;
 use crate::mesh::MeshEvent;
+use crate::node::merger::Placed;
+use crate::node::persist::PairState;
 use crate::node::persist::{RestoreError, SEQ_RESUME_MARGIN, same_map};
 use crate::node::{NodeConfig, Outgoing, Timing};
 use engine::features::{FeatureSet, Keypoint};
+use engine::geometry::{Se2, se2};
 use engine::grid::{FREE, GridGeometry, OCCUPIED, OccupancyGrid, UNKNOWN};
 use engine::merge::MergeOptions;
 use proptest::prelude::*;
+use protocol::{RobotId, SwarmId};
 use std::time::Duration;
 
 /// A room of `w` x `h` cells: walls around, free inside, unknown beyond column `known_cols`.
