@@ -5,7 +5,7 @@
 //! the environment too); [`Config::overlay`] applies the flags; [`Config::resolve`] checks
 //! everything and gives [`Settings`], the typed values the runtime uses.
 
-use crate::mesh::zenoh::ZenohSettings;
+use crate::mesh::zenoh::{TlsSettings, ZenohSettings};
 use crate::node::{NodeConfig, Timing};
 pub use crate::ros2_node::Ros2Config;
 use crate::ros2_node::Ros2Settings;
@@ -46,6 +46,18 @@ connect = []
 multicast = true
 # A Zenoh JSON5 configuration file to start from; the keys above are applied on top.
 # config_file = "/etc/swarm-agent/zenoh.json5"
+
+[zenoh.tls]
+# Mutual TLS with the swarm's own CA (make it with deploy/tls-certs.sh): links only over TLS
+# (listen and connect endpoints tls/..., Zenoh's default listener becomes tls/[::]:0), both ends
+# show a certificate the CA signed. Give all three, or none for plain TCP.
+# ca = "/etc/swarm-agent/tls/ca.pem"
+# cert = "/etc/swarm-agent/tls/robot.pem"
+# key = "/etc/swarm-agent/tls/robot-key.pem"
+# The swarm's robots, by their certificates' CN (= robot id), this robot included. With a list,
+# access control is on: each robot may publish only on its own keys, and a certificate outside
+# the list can neither publish, query nor hear anything. Empty: any certificate of the CA may.
+robots = []
 
 [rates]
 # Recomposition of the merged map when something changed, per second.
@@ -157,6 +169,22 @@ pub struct ZenohConfig {
     pub multicast: bool,
     /// Zenoh JSON5 file.
     pub config_file: Option<PathBuf>,
+    /// `[zenoh.tls]`.
+    pub tls: TlsConfig,
+}
+
+/// `[zenoh.tls]`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TlsConfig {
+    /// The swarm CA's certificate.
+    pub ca: Option<PathBuf>,
+    /// This robot's certificate.
+    pub cert: Option<PathBuf>,
+    /// Its private key.
+    pub key: Option<PathBuf>,
+    /// The swarm's robots (certificate CNs).
+    pub robots: Vec<String>,
 }
 
 /// `[rates]`.
@@ -236,6 +264,7 @@ impl Default for ZenohConfig {
             connect: Vec::new(),
             multicast: true,
             config_file: None,
+            tls: TlsConfig::default(),
         }
     }
 }
@@ -330,6 +359,19 @@ pub struct RunArgs {
     /// A Zenoh JSON5 config file to start from.
     #[arg(long, env = "SWARM_ZENOH_CONFIG")]
     pub zenoh_config: Option<PathBuf>,
+    /// The swarm CA's certificate (PEM): TLS only, with --tls-cert and --tls-key.
+    #[arg(long, env = "SWARM_TLS_CA")]
+    pub tls_ca: Option<PathBuf>,
+    /// This robot's certificate (PEM), signed by the swarm CA, CN = robot id.
+    #[arg(long, env = "SWARM_TLS_CERT")]
+    pub tls_cert: Option<PathBuf>,
+    /// This robot's private key (PKCS#8 PEM).
+    #[arg(long, env = "SWARM_TLS_KEY")]
+    pub tls_key: Option<PathBuf>,
+    /// The swarm's robot ids, for access control (repeatable; comma-separated in the
+    /// environment) [default: none, no access control]
+    #[arg(long, env = "SWARM_TLS_ROBOTS", value_delimiter = ',')]
+    pub tls_robots: Vec<String>,
     /// Merged-map recompositions per second when something changed [default: 20]
     #[arg(long, env = "SWARM_MERGE_HZ")]
     pub merge_hz: Option<f64>,
@@ -480,6 +522,19 @@ impl Config {
         if args.zenoh_config.is_some() {
             self.zenoh.config_file.clone_from(&args.zenoh_config);
         }
+        let tls = &mut self.zenoh.tls;
+        for (slot, flag) in [
+            (&mut tls.ca, &args.tls_ca),
+            (&mut tls.cert, &args.tls_cert),
+            (&mut tls.key, &args.tls_key),
+        ] {
+            if flag.is_some() {
+                slot.clone_from(flag);
+            }
+        }
+        if !args.tls_robots.is_empty() {
+            tls.robots.clone_from(&args.tls_robots);
+        }
         set(&mut self.rates.merge_hz, &args.merge_hz);
         set(&mut self.rates.grid_hz, &args.grid_hz);
         set(&mut self.rates.pose_hz, &args.pose_hz);
@@ -547,6 +602,7 @@ impl Config {
             })
             .transpose()?;
         let ros2 = self.ros2_settings()?;
+        let tls = self.tls_settings(&robot)?;
         let timing = Timing {
             grid_interval: period("rates.grid_hz", self.rates.grid_hz)?,
             pose_interval: period("rates.pose_hz", self.rates.pose_hz)?,
@@ -569,6 +625,7 @@ impl Config {
                 connect: self.zenoh.connect.clone(),
                 multicast: self.zenoh.multicast,
                 config_file: self.zenoh.config_file.clone(),
+                tls,
             },
             map_file: self.map.file.clone(),
             map_check_interval: Duration::from_millis(self.map.check_interval_ms.max(10)),
@@ -578,6 +635,89 @@ impl Config {
             http,
             ros2,
         })
+    }
+
+    /// `[zenoh.tls]`, checked: all three files or none, each readable, the roster valid and
+    /// holding this robot, and every endpoint TLS (or loopback TCP for the ROS 2 router).
+    fn tls_settings(&self, robot: &RobotId) -> Result<Option<TlsSettings>, ConfigError> {
+        let t = &self.zenoh.tls;
+        let (Some(ca), Some(cert), Some(key)) = (&t.ca, &t.cert, &t.key) else {
+            let missing: Vec<&str> = [("ca", &t.ca), ("cert", &t.cert), ("key", &t.key)]
+                .into_iter()
+                .filter(|(_, path)| path.is_none())
+                .map(|(name, _)| name)
+                .collect();
+            return match (missing.len(), t.robots.is_empty()) {
+                (3, true) => Ok(None),
+                (3, false) => Err(ConfigError::Invalid {
+                    key: "zenoh.tls.robots",
+                    message: "access control tells robots apart by their TLS certificates: \
+                              give zenoh.tls ca, cert and key too"
+                        .to_owned(),
+                }),
+                _ => Err(ConfigError::Invalid {
+                    key: "zenoh.tls",
+                    message: format!(
+                        "give ca, cert and key together (missing: {})",
+                        missing.join(", ")
+                    ),
+                }),
+            };
+        };
+        for (key, path) in [
+            ("zenoh.tls.ca", ca),
+            ("zenoh.tls.cert", cert),
+            ("zenoh.tls.key", key),
+        ] {
+            // Zenoh would say only that the session did not open; name the file here.
+            if let Err(e) = std::fs::File::open(path) {
+                return Err(ConfigError::Invalid {
+                    key,
+                    message: format!("cannot read {}: {e}", path.display()),
+                });
+            }
+        }
+        let roster = t
+            .robots
+            .iter()
+            .map(|r| RobotId::new(r))
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|e| ConfigError::Invalid {
+                key: "zenoh.tls.robots",
+                message: e.to_string(),
+            })?;
+        if !roster.is_empty() && !roster.contains(robot) {
+            return Err(ConfigError::Invalid {
+                key: "zenoh.tls.robots",
+                message: format!("this robot, `{robot}`, is not in the list"),
+            });
+        }
+        let local_ros2_domain = self.ros2.enabled.then_some(self.ros2.domain_id);
+        for (key, endpoints) in [
+            ("zenoh.listen", &self.zenoh.listen),
+            ("zenoh.connect", &self.zenoh.connect),
+        ] {
+            for endpoint in endpoints {
+                let allowed = endpoint.starts_with("tls/")
+                    || (local_ros2_domain.is_some() && is_loopback_tcp(endpoint));
+                if !allowed {
+                    return Err(ConfigError::Invalid {
+                        key,
+                        message: format!(
+                            "`{endpoint}`: with zenoh.tls every endpoint is tls/HOST:PORT \
+                             (with ros2, also tcp/127.0.0.1:PORT for the robot's router)"
+                        ),
+                    });
+                }
+            }
+        }
+        Ok(Some(TlsSettings {
+            ca: ca.clone(),
+            cert: cert.clone(),
+            key: key.clone(),
+            roster,
+            local_ros2_domain,
+        }))
     }
 
     fn ros2_settings(&self) -> Result<Option<Ros2Settings>, ConfigError> {
@@ -615,6 +755,20 @@ impl Config {
                 key: "ros2",
                 message: e.to_string(),
             })
+    }
+}
+
+/// Whether `endpoint` is plain TCP to or on this machine's loopback (`tcp/127.x.y.z:PORT`,
+/// `tcp/[::1]:PORT`, `tcp/localhost:PORT`).
+fn is_loopback_tcp(endpoint: &str) -> bool {
+    let Some(address) = endpoint.strip_prefix("tcp/") else {
+        return false;
+    };
+    // Endpoint options or metadata (`#...`, `?...`) do not change the address.
+    let address = address.split(['#', '?']).next().unwrap_or_default();
+    match address.parse::<SocketAddr>() {
+        Ok(socket) => socket.ip().is_loopback(),
+        Err(_) => address.strip_prefix("localhost:").is_some(),
     }
 }
 
@@ -818,6 +972,109 @@ mod tests {
                 .to_string()
                 .contains("http.addr")
         );
+    }
+
+    #[test]
+    fn tls_takes_three_readable_files_a_roster_with_us_and_tls_endpoints() {
+        let dir = tempfile::tempdir().unwrap();
+        for f in ["ca.pem", "robot.pem", "robot-key.pem"] {
+            std::fs::write(dir.path().join(f), "pem").unwrap();
+        }
+        let path = |f: &str| dir.path().join(f).to_str().unwrap().to_owned();
+        let file = dir.path().join("agent.toml");
+        std::fs::write(
+            &file,
+            format!(
+                "robot_id = \"r1\"\n[zenoh]\nlisten = [\"tls/0.0.0.0:7447\"]\n[zenoh.tls]\n\
+                 ca = \"{}\"\ncert = \"{}\"\nkey = \"/nowhere/key.pem\"\nrobots = [\"r0\"]\n",
+                path("ca.pem"),
+                path("robot.pem")
+            ),
+        )
+        .unwrap();
+        let resolve = |args: &[&str]| {
+            let mut all = vec!["x", "--config", file.to_str().unwrap()];
+            all.extend_from_slice(args);
+            Config::from_args(&Cli::parse_from(all).run)
+                .unwrap()
+                .resolve(0)
+                .map_err(|e| e.to_string())
+        };
+        // The file's key path is unreadable; the error names the key and the file.
+        let err = resolve(&[]).unwrap_err();
+        assert!(
+            err.starts_with("zenoh.tls.key") && err.contains("/nowhere/key.pem"),
+            "{err}"
+        );
+        let key = path("robot-key.pem");
+        // The roster must hold this robot.
+        let err = resolve(&["--tls-key", &key]).unwrap_err();
+        assert!(
+            err.starts_with("zenoh.tls.robots") && err.contains("r1"),
+            "{err}"
+        );
+        let settings = resolve(&["--tls-key", &key, "--tls-robots", "r0,r1"]).unwrap();
+        let tls = settings.zenoh.tls.unwrap();
+        assert_eq!(tls.key, dir.path().join("robot-key.pem"));
+        assert_eq!(tls.roster.len(), 2);
+        assert_eq!(tls.local_ros2_domain, None);
+        // Plain TCP endpoints are refused, except loopback for the ROS 2 router.
+        let tcp = [
+            "--tls-key",
+            &key,
+            "--tls-robots",
+            "r1",
+            "--connect",
+            "tcp/127.0.0.1:7447",
+        ];
+        assert!(resolve(&tcp).unwrap_err().starts_with("zenoh.connect"));
+        let ros2 = resolve(&[&tcp[..], &["--ros2", "--ros2-domain-id", "4"]].concat()).unwrap();
+        assert_eq!(ros2.zenoh.tls.unwrap().local_ros2_domain, Some(4));
+        let remote = [
+            "--tls-key",
+            &key,
+            "--tls-robots",
+            "r1",
+            "--ros2",
+            "--connect",
+            "tcp/10.0.0.1:7447",
+        ];
+        assert!(resolve(&remote).unwrap_err().starts_with("zenoh.connect"));
+
+        // Not all three files, or a roster without TLS.
+        let mut partial = Config {
+            robot_id: Some("r0".into()),
+            ..Config::default()
+        };
+        partial.zenoh.tls.ca = Some(dir.path().join("ca.pem"));
+        let err = partial.resolve(0).unwrap_err().to_string();
+        assert!(err.contains("missing: cert, key"), "{err}");
+        partial.zenoh.tls.ca = None;
+        partial.zenoh.tls.robots = vec!["r0".into()];
+        let err = partial.resolve(0).unwrap_err().to_string();
+        assert!(err.starts_with("zenoh.tls.robots"), "{err}");
+        partial.zenoh.tls.robots.clear();
+        assert!(partial.resolve(0).unwrap().zenoh.tls.is_none());
+    }
+
+    #[test]
+    fn loopback_tcp_endpoints() {
+        for yes in [
+            "tcp/127.0.0.1:7447",
+            "tcp/[::1]:7447",
+            "tcp/localhost:7447",
+            "tcp/127.0.0.2:1#x",
+        ] {
+            assert!(is_loopback_tcp(yes), "{yes}");
+        }
+        for no in [
+            "tcp/10.0.0.1:7447",
+            "tls/127.0.0.1:7447",
+            "tcp/[::]:7447",
+            "udp/127.0.0.1:1",
+        ] {
+            assert!(!is_loopback_tcp(no), "{no}");
+        }
     }
 
     #[test]

@@ -37,6 +37,7 @@ fn settings(connect: &[String]) -> ZenohSettings {
         connect: connect.to_vec(),
         multicast: false,
         config_file: None,
+        tls: None,
     }
 }
 

@@ -27,6 +27,9 @@
 //! not change) and [`ZenohMesh::locators`] reads its own `@/<zid>/peer` entry.
 
 mod channels;
+mod tls;
+
+pub use tls::{TlsSettings, access_control};
 
 use super::{Mesh, MeshError, MeshEvent, Responder};
 use channels::{Inbox, Outbox, channels};
@@ -56,6 +59,10 @@ pub const DUPLICATE_CHECK_TIMEOUT: Duration = Duration::from_millis(500);
 /// How long a [`Mesh::request`] waits for answers.
 pub const REQUEST_TIMEOUT: Duration = Duration::from_secs(5);
 
+/// Where a TLS session listens when neither the settings nor a config file say: every
+/// address, a free port (Zenoh's default listener, over TLS).
+pub const DEFAULT_TLS_LISTEN: &str = "tls/[::]:0";
+
 /// How long [`ZenohMesh::locators`] waits for the session's admin space.
 const ADMIN_TIMEOUT: Duration = Duration::from_secs(1);
 
@@ -73,8 +80,11 @@ pub struct ZenohSettings {
     /// Multicast scouting: find peers on the local network without naming them.
     pub multicast: bool,
     /// A Zenoh JSON5 configuration to start from; the mode (always `peer`), `listen`,
-    /// `connect` and `multicast` above are applied on top of it.
+    /// `connect`, `multicast` and `tls` are applied on top of it.
     pub config_file: Option<PathBuf>,
+    /// Mutual TLS with the swarm's CA and, with a roster, access control. `None`: links as
+    /// the endpoints (or the file) say, usually plain TCP.
+    pub tls: Option<TlsSettings>,
 }
 
 /// One agent's endpoint on a Zenoh peer session.
@@ -124,7 +134,7 @@ impl ZenohMesh {
                 "a Zenoh session needs a multi-thread tokio runtime".to_owned(),
             ));
         }
-        let config = session_config(settings)?;
+        let config = session_config(settings, swarm)?;
         let session = zenoh::open(config)
             .await
             .map_err(|e| MeshError::Zenoh(format!("opening the session: {e}")))?;
@@ -196,7 +206,7 @@ impl ZenohMesh {
 }
 
 /// The session configuration: the file (if any), then peer mode and `settings` on top.
-fn session_config(settings: &ZenohSettings) -> Result<Config, MeshError> {
+fn session_config(settings: &ZenohSettings, swarm: &SwarmId) -> Result<Config, MeshError> {
     let mut config = match &settings.config_file {
         Some(path) => Config::from_file(path)
             .map_err(|e| MeshError::Config(format!("{}: {e}", path.display())))?,
@@ -210,6 +220,12 @@ fn session_config(settings: &ZenohSettings) -> Result<Config, MeshError> {
     insert("mode", "\"peer\"".to_owned())?;
     if !settings.listen.is_empty() {
         insert("listen/endpoints", json_list(&settings.listen)?)?;
+    } else if settings.tls.is_some() && settings.config_file.is_none() {
+        // Zenoh's default listener is plain TCP, which the TLS-only link list refuses.
+        insert(
+            "listen/endpoints",
+            json_list(&[DEFAULT_TLS_LISTEN.to_owned()])?,
+        )?;
     }
     if !settings.connect.is_empty() {
         insert("connect/endpoints", json_list(&settings.connect)?)?;
@@ -217,6 +233,9 @@ fn session_config(settings: &ZenohSettings) -> Result<Config, MeshError> {
     insert("scouting/multicast/enabled", settings.multicast.to_string())?;
     // Read-only by Zenoh's default permissions; it is how `locators` learns the bound ports.
     insert("adminspace/enabled", "true".to_owned())?;
+    if let Some(tls) = &settings.tls {
+        tls::apply(&mut config, tls, swarm)?;
+    }
     Ok(config)
 }
 
