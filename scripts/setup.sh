@@ -3,8 +3,8 @@
 set -euo pipefail
 
 # opencv crate: OpenCV headers and libraries, found by pkg-config; clang for its binding
-# generator.
-packages=(libopencv-dev clang libclang-dev pkg-config)
+# generator. openssl: deploy/tls-certs.sh, which the TLS tests (agent/tests/zenoh_tls.rs) run.
+packages=(libopencv-dev clang libclang-dev pkg-config openssl)
 
 missing=()
 for p in "${packages[@]}"; do
