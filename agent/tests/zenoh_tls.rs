@@ -579,3 +579,103 @@ async fn the_local_ros2_router_gets_ros2_keys_over_loopback_tcp_and_nothing_of_t
     router.close().await.unwrap();
     agent.close().await.unwrap();
 }
+
+/// The loopback TLS locator `session` listens on, from its admin space (`@/<zid>/<mode>`).
+async fn admin_locator(session: &Session, mode: &str) -> String {
+    let replies = session
+        .get(format!("@/{}/{mode}", session.zid()))
+        .await
+        .unwrap();
+    while let Ok(reply) = replies.recv_async().await {
+        let Ok(sample) = reply.result() else { continue };
+        let info: serde_json::Value = serde_json::from_slice(&sample.payload().to_bytes()).unwrap();
+        if let Some(locator) = info["locators"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .filter_map(|l| l.as_str())
+            .find(|l| l.starts_with("tls/127.0.0.1:"))
+        {
+            return locator.to_owned();
+        }
+    }
+    panic!("no loopback TLS locator in {session:?}'s admin space");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn robots_that_meet_through_a_router_link_directly_and_are_checked_by_certificate() {
+    let roster = ["r0", "r1"];
+    let certs = Certs::make(&["r0", "r1", "hub"], &[]);
+    let swarm = swarm("router");
+
+    // The swarm's zenohd (tls.toml's set-up), in process: router mode with the hub's
+    // certificate, not in the roster.
+    let hub = certs.settings("swarm", "hub", &[]);
+    let mut config = Config::default();
+    let mut set = |key: &str, value: String| config.insert_json5(key, &value).unwrap();
+    let path = |p: &Path| format!("\"{}\"", p.display());
+    set("mode", "\"router\"".to_owned());
+    set("scouting/multicast/enabled", "false".to_owned());
+    set("adminspace/enabled", "true".to_owned());
+    set("listen/endpoints", "[\"tls/127.0.0.1:0\"]".to_owned());
+    set("transport/link/protocols", "[\"tls\"]".to_owned());
+    set("transport/link/tls/root_ca_certificate", path(&hub.ca));
+    set("transport/link/tls/listen_certificate", path(&hub.cert));
+    set("transport/link/tls/listen_private_key", path(&hub.key));
+    set("transport/link/tls/enable_mtls", "true".to_owned());
+    let router = zenoh::open(config).await.unwrap();
+    let hub_locator = admin_locator(&router, "router").await;
+
+    // Both connect to the hub only; the agent listens, so the member can dial it once the hub
+    // has told it where.
+    let mut agent = open_agent(
+        &certs,
+        &swarm,
+        "r0",
+        &roster,
+        std::slice::from_ref(&hub_locator),
+    )
+    .await;
+    let member = bare_peer(&hub_locator, Some(&certs.settings("swarm", "r1", &[]))).await;
+    let _forged_token = member
+        .liveliness()
+        .declare_token(format!("swarm/{swarm}/r0/alive"))
+        .await
+        .unwrap();
+    let _own_token = member
+        .liveliness()
+        .declare_token(format!("swarm/{swarm}/r1/alive"))
+        .await
+        .unwrap();
+    let own_sample = format!("sample swarm/{swarm}/r1/grid");
+    let mut events = Vec::new();
+    let deadline = Instant::now() + WAIT;
+    while !events.contains(&own_sample) {
+        assert!(
+            Instant::now() < deadline,
+            "r1's own sample never came: {events:?}"
+        );
+        for key in ["r0/grid", "r0/pose", "r1/grid"] {
+            member
+                .put(format!("swarm/{swarm}/{key}"), vec![7])
+                .await
+                .unwrap();
+        }
+        events.extend(mesh_events(&mut agent, Duration::from_millis(200)).await);
+    }
+    events.extend(mesh_events(&mut agent, QUIET).await);
+    assert!(events.contains(&"alive r1 true".to_owned()), "{events:?}");
+    for event in &events {
+        assert!(
+            event == "alive r1 true" || *event == own_sample,
+            "r1 spoke for another robot: {event}"
+        );
+    }
+    // What came, came over the direct link, under r1's certificate.
+    let peers: Vec<_> = agent.session().info().peers_zid().await.collect();
+    assert_eq!(peers, [member.zid()]);
+
+    member.close().await.unwrap();
+    agent.close().await.unwrap();
+    router.close().await.unwrap();
+}
