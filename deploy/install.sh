@@ -50,7 +50,6 @@ else
   run install -m 0644 "$config" /etc/swarm-agent/agent.toml
 fi
 if [ "$example" = tls ]; then
-  [ -e /etc/swarm-agent/zenoh-tls.json5 ] || run install -m 0644 "$here/config/zenoh-tls.json5" /etc/swarm-agent/
   # Keys go here, readable by the agent's group only.
   run install -d -m 0750 -g swarm-agent /etc/swarm-agent/tls
 fi
@@ -80,7 +79,13 @@ if [ "$dry" = 0 ] && ldd /usr/local/bin/swarm-agent 2>/dev/null | grep -q 'not f
 fi
 check=(/usr/local/bin/swarm-agent config --config /etc/swarm-agent/agent.toml)
 echo "+ ${check[*]} >/dev/null"
-[ "$dry" = 1 ] || "${check[@]}" >/dev/null
+if [ "$example" = tls ] && [ ! -e /etc/swarm-agent/tls/robot.pem ]; then
+  # tls.toml needs this robot's certificate and its robot_id, which come after the install.
+  echo "# no /etc/swarm-agent/tls/robot.pem yet: install the certificates and set robot_id"
+  echo "# (deploy/README.md, TLS), then check with: ${check[*]}"
+elif [ "$dry" = 0 ]; then
+  "${check[@]}" >/dev/null
+fi
 
 [ "$dry" = 1 ] && echo "(dry run: nothing was changed)"
 cat <<EOF

@@ -37,14 +37,27 @@ fi
 
 # `config` loads the file, applies the environment, validates every value and prints the
 # resolved TOML; unknown keys and bad values exit non-zero with the reason on stderr.
+# tls.toml names certificates in /etc/swarm-agent/tls/ and leaves robot_id to each robot: it is
+# checked with fresh certificates from tls-certs.sh in their place, as tb3-0 of its roster.
 for f in deploy/config/*.toml; do
-  if err="$("$agent" config --config "$f" 2>&1 >/dev/null)"; then ok "$f"; else fail "$f: $err"; fi
+  env=()
+  if [ "$(basename "$f")" = tls.toml ]; then
+    if ! command -v openssl >/dev/null 2>&1; then
+      skip "$f: no openssl here to make its certificates"
+      continue
+    fi
+    deploy/tls-certs.sh "$tmp/tls-toml" ca >/dev/null 2>&1
+    deploy/tls-certs.sh "$tmp/tls-toml" cert tb3-0 >/dev/null 2>&1
+    env=(SWARM_ROBOT_ID=tb3-0 SWARM_TLS_CA="$tmp/tls-toml/tb3-0/ca.pem"
+      SWARM_TLS_CERT="$tmp/tls-toml/tb3-0/robot.pem" SWARM_TLS_KEY="$tmp/tls-toml/tb3-0/robot-key.pem")
+  fi
+  if err="$(env "${env[@]}" "$agent" config --config "$f" 2>&1 >/dev/null)"; then ok "$f"; else fail "$f: $err"; fi
 done
 
 # A Zenoh JSON5 file is read only when the session opens. Open one on loopback with its
 # endpoints replaced and multicast off: once Zenoh has accepted the file, the run stops at
-# "opening the session" (no TLS transport built in, or no certificates here); a bad file
-# stops earlier, at "zenoh configuration: FILE: ...".
+# "opening the session" (no certificates here); a bad file stops earlier, at
+# "zenoh configuration: FILE: ...".
 for f in deploy/config/*.json5; do
   err="$(NO_COLOR=1 timeout 20 "$agent" run --zenoh-config "$f" --no-multicast \
     --robot-id check-deploy --swarm check-deploy \
