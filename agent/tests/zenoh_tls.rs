@@ -229,7 +229,7 @@ fn describe(event: MeshEvent) -> String {
     match event {
         MeshEvent::Sample { key, .. } => format!("sample {key}"),
         MeshEvent::Liveliness { robot, alive } => format!("alive {robot} {alive}"),
-        MeshEvent::Query { key, reply } => {
+        MeshEvent::Query { key, reply, .. } => {
             reply.send(b"snapshot".to_vec());
             format!("query {key}")
         }

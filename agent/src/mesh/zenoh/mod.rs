@@ -29,7 +29,7 @@
 mod channels;
 mod tls;
 
-pub use tls::{TlsSettings, access_control};
+pub use tls::{DEFAULT_TLS_LISTEN, TlsSettings, access_control};
 
 use super::{Mesh, MeshError, MeshEvent, Responder};
 use channels::{Inbox, Outbox, channels};
@@ -58,10 +58,6 @@ pub const DUPLICATE_CHECK_TIMEOUT: Duration = Duration::from_millis(500);
 
 /// How long a [`Mesh::request`] waits for answers.
 pub const REQUEST_TIMEOUT: Duration = Duration::from_secs(5);
-
-/// Where a TLS session listens when neither the settings nor a config file say: every
-/// address, a free port (Zenoh's default listener, over TLS).
-pub const DEFAULT_TLS_LISTEN: &str = "tls/[::]:0";
 
 /// How long [`ZenohMesh::locators`] waits for the session's admin space.
 const ADMIN_TIMEOUT: Duration = Duration::from_secs(1);

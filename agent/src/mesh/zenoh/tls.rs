@@ -36,6 +36,10 @@ pub struct TlsSettings {
     pub local_ros2_domain: Option<u32>,
 }
 
+/// Where a TLS session listens when neither the settings nor a config file say: every
+/// address, a free port (Zenoh's default listener, over TLS).
+pub const DEFAULT_TLS_LISTEN: &str = "tls/[::]:0";
+
 /// The ROS 2 router link's protocol and interface (see [`TlsSettings::local_ros2_domain`]).
 const LOCAL_PROTOCOL: &str = "tcp";
 const LOCAL_INTERFACE: &str = "lo";
