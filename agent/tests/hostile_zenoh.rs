@@ -9,24 +9,18 @@
 
 mod support;
 
-use agent::clock::SystemClock;
-use agent::http::View;
 use agent::mesh::zenoh::{ZenohMesh, ZenohSettings};
 use agent::node::guard::{NODE_BURST, NODE_RATE, REQUESTER_BURST, REQUESTER_RATE};
 use agent::node::peers::MAX_PEERS;
-use agent::node::{Node, NodeConfig, Now, Timing};
-use agent::runtime::{self, RuntimeOptions};
-use agent::source::{ChannelSource, SourceHandle};
 use agent::status::{StatusJson, XyTheta};
 use engine::geometry::se2;
-use engine::merge::MergeOptions;
 use protocol::{Body, KeyKind, Meta, PoseBody, RobotId, SwarmId, key};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
+use support::live::{self, LiveAgent};
 use support::{assert_close, map_of_robot};
 use tokio::sync::watch;
-use tokio::task::JoinHandle;
 use zenoh::Wait;
 
 const DEADLINE: Duration = Duration::from_secs(60);
@@ -35,64 +29,16 @@ fn robot(i: usize) -> RobotId {
     RobotId::new(&format!("r{i}")).unwrap()
 }
 
-/// An agent on robot `i`'s map, in this process: its view, and its task.
-struct Agent {
-    view: watch::Receiver<Arc<View>>,
-    source: SourceHandle,
-    task: JoinHandle<runtime::RunSummary>,
-}
-
-fn start(i: usize, swarm: &SwarmId, mesh: ZenohMesh, stop: watch::Receiver<bool>) -> Agent {
-    let node = Node::new(NodeConfig {
-        swarm: swarm.clone(),
-        robot: robot(i),
-        epoch: 1000 + i as u64,
-        timing: Timing::default(),
-        keyframe_interval: 50,
-        merge: MergeOptions {
-            threads: 1,
-            ..MergeOptions::default()
-        },
-    });
-    let clock = SystemClock::shared();
-    let (source, handle) = ChannelSource::new();
-    handle.set_grid(map_of_robot(i));
-    let (view_tx, view) = watch::channel(Arc::new(View {
-        status: StatusJson::of(&node, Now::of(&*clock)),
-        merged: None,
-    }));
-    let mut stop = stop;
-    let task = tokio::spawn(runtime::run(
-        node,
-        mesh,
-        source,
-        clock,
-        RuntimeOptions::default(),
-        view_tx,
-        async move {
-            while !*stop.borrow_and_update() {
-                if stop.changed().await.is_err() {
-                    break;
-                }
-            }
-        },
-    ));
-    Agent {
-        view,
-        source: handle,
-        task,
-    }
-}
-
-fn status(agent: &Agent) -> StatusJson {
-    agent.view.borrow().status.clone()
+fn start(i: usize, swarm: &SwarmId, mesh: ZenohMesh, stop: watch::Receiver<bool>) -> LiveAgent {
+    let node = live::node(swarm, robot(i), 1000 + i as u64);
+    live::start(node, map_of_robot(i), mesh, stop)
 }
 
 /// Waits until `done` holds for `agent`'s status, or fails with `what`.
-async fn wait_for(agent: &Agent, what: &str, done: impl Fn(&StatusJson) -> bool) -> StatusJson {
+async fn wait_for(agent: &LiveAgent, what: &str, done: impl Fn(&StatusJson) -> bool) -> StatusJson {
     let start = Instant::now();
     loop {
-        let s = status(agent);
+        let s = agent.status();
         if done(&s) {
             return s;
         }
@@ -305,7 +251,7 @@ async fn a_stranger_on_the_network_is_refused_and_a_real_robot_still_merges() {
     let flood_s = flood_start.elapsed().as_secs_f64();
     publisher.join().unwrap();
     querier.join().unwrap();
-    let after = status(&r0);
+    let after = r0.status();
     assert!(after.merge.compositions >= followed.merge.compositions);
 
     let peer = after.peers.iter().find(|p| p.id == "r1").unwrap();
@@ -361,9 +307,6 @@ async fn a_stranger_on_the_network_is_refused_and_a_real_robot_still_merges() {
     stranger.close().await.unwrap();
     stop_tx.send(true).unwrap();
     for agent in [r0, r1] {
-        tokio::time::timeout(Duration::from_secs(10), agent.task)
-            .await
-            .expect("the agent stops promptly")
-            .unwrap();
+        agent.stopped().await;
     }
 }

@@ -17,18 +17,18 @@ mod support;
 use agent::clock::SystemClock;
 use agent::http::View;
 use agent::mesh::zenoh::{ZenohMesh, ZenohSettings};
-use agent::node::{Node, NodeConfig, Now, Timing};
+use agent::node::{Node, Now};
 use agent::ros2_node::{self, Ros2Config, Ros2Settings};
 use agent::runtime::{self, RuntimeOptions};
 use agent::source::ChannelSource;
 use agent::status::StatusJson;
 use engine::geometry::{Se2, se2, xytheta};
-use engine::merge::MergeOptions;
 use protocol::{RobotId, SwarmId};
 use ros2::msg::{self, Header, Quaternion, TfMessage, Time, Transform, TransformStamped, Vector3};
 use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
+use support::live;
 use support::{assert_close, map_of_robot};
 use tokio::sync::watch;
 use zenoh::Wait;
@@ -57,17 +57,7 @@ fn robot(i: usize) -> RobotId {
 }
 
 fn node(swarm: &SwarmId, i: usize) -> Node {
-    Node::new(NodeConfig {
-        swarm: swarm.clone(),
-        robot: robot(i),
-        epoch: 2000 + i as u64,
-        timing: Timing::default(),
-        keyframe_interval: 50,
-        merge: MergeOptions {
-            threads: 1,
-            ..MergeOptions::default()
-        },
-    })
+    live::node(swarm, robot(i), 2000 + i as u64)
 }
 
 fn loopback(locators: &[String]) -> String {

@@ -7,21 +7,15 @@
 
 mod support;
 
-use agent::clock::SystemClock;
-use agent::http::View;
 use agent::mesh::zenoh::{ZenohMesh, ZenohSettings};
-use agent::node::{Node, NodeConfig, Now, Timing};
-use agent::runtime::{self, RuntimeOptions};
-use agent::source::ChannelSource;
 use agent::status::{StatusJson, XyTheta};
 use engine::geometry::se2;
-use engine::merge::MergeOptions;
 use protocol::{RobotId, SwarmId};
 use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
-use std::sync::Arc;
 use std::time::{Duration, Instant};
+use support::live::{self, LiveAgent};
 use support::{assert_close, map_of_robot, map_path_of_robot};
 use tokio::sync::watch;
 
@@ -81,48 +75,17 @@ async fn three_agents_in_one_process_find_each_other_and_agree() {
         meshes.push(ZenohMesh::open(&others, &swarm, &robot(i)).await.unwrap());
     }
     let (stop_tx, stop_rx) = watch::channel(false);
-    let mut views = Vec::new();
-    let mut tasks = Vec::new();
-    for (i, mesh) in meshes.into_iter().enumerate() {
-        let node = Node::new(NodeConfig {
-            swarm: swarm.clone(),
-            robot: robot(i),
-            epoch: 1000 + i as u64,
-            timing: Timing::default(),
-            keyframe_interval: 50,
-            merge: MergeOptions {
-                threads: 1,
-                ..MergeOptions::default()
-            },
-        });
-        let clock = SystemClock::shared();
-        let (source, handle) = ChannelSource::new();
-        handle.set_grid(map_of_robot(i));
-        let (view_tx, view_rx) = watch::channel(Arc::new(View {
-            status: StatusJson::of(&node, Now::of(&*clock)),
-            merged: None,
-        }));
-        views.push(view_rx);
-        let mut stop = stop_rx.clone();
-        tasks.push(tokio::spawn(runtime::run(
-            node,
-            mesh,
-            source,
-            clock,
-            RuntimeOptions::default(),
-            view_tx,
-            async move {
-                while !*stop.borrow_and_update() {
-                    if stop.changed().await.is_err() {
-                        break;
-                    }
-                }
-            },
-        )));
-    }
+    let agents: Vec<LiveAgent> = meshes
+        .into_iter()
+        .enumerate()
+        .map(|(i, mesh)| {
+            let node = live::node(&swarm, robot(i), 1000 + i as u64);
+            live::start(node, map_of_robot(i), mesh, stop_rx.clone())
+        })
+        .collect();
     let start = Instant::now();
     loop {
-        let statuses: Vec<StatusJson> = views.iter().map(|v| v.borrow().status.clone()).collect();
+        let statuses: Vec<StatusJson> = agents.iter().map(LiveAgent::status).collect();
         if statuses.iter().all(all_merged) {
             check_agreement(&statuses);
             break;
@@ -130,15 +93,12 @@ async fn three_agents_in_one_process_find_each_other_and_agree() {
         assert!(start.elapsed() < DEADLINE, "not all merged: {statuses:#?}");
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
-    for view in &views {
-        assert!(view.borrow().merged.is_some());
+    for agent in &agents {
+        assert!(agent.view.borrow().merged.is_some());
     }
     stop_tx.send(true).unwrap();
-    for task in tasks {
-        let summary = tokio::time::timeout(Duration::from_secs(10), task)
-            .await
-            .expect("the agent stops promptly")
-            .unwrap();
+    for agent in agents {
+        let summary = agent.stopped().await;
         assert!(summary.estimates >= 1);
     }
 }

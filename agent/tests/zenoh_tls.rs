@@ -12,21 +12,15 @@
 
 mod support;
 
-use agent::clock::SystemClock;
-use agent::http::View;
 use agent::mesh::zenoh::{TlsSettings, ZenohMesh, ZenohSettings};
 use agent::mesh::{Mesh, MeshEvent};
-use agent::node::{Node, NodeConfig, Now, Timing};
-use agent::runtime::{self, RuntimeOptions};
-use agent::source::ChannelSource;
 use agent::status::{StatusJson, XyTheta};
 use engine::geometry::se2;
-use engine::merge::MergeOptions;
 use protocol::{RobotId, SwarmId};
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::sync::Arc;
 use std::time::{Duration, Instant};
+use support::live::{self, LiveAgent};
 use support::{assert_close, map_of_robot};
 use tokio::sync::watch;
 use tokio::time::timeout;
@@ -423,48 +417,17 @@ async fn two_agents_merge_each_others_maps_over_tls_with_access_control() {
     let hub = tls_locator(&mesh0).await;
     let mesh1 = open_agent(&certs, &swarm, "r1", &roster, &[hub]).await;
     let (stop_tx, stop_rx) = watch::channel(false);
-    let mut views = Vec::new();
-    let mut tasks = Vec::new();
-    for (i, mesh) in [mesh0, mesh1].into_iter().enumerate() {
-        let node = Node::new(NodeConfig {
-            swarm: swarm.clone(),
-            robot: robot(roster[i]),
-            epoch: 1000 + i as u64,
-            timing: Timing::default(),
-            keyframe_interval: 50,
-            merge: MergeOptions {
-                threads: 1,
-                ..MergeOptions::default()
-            },
-        });
-        let clock = SystemClock::shared();
-        let (source, handle) = ChannelSource::new();
-        handle.set_grid(map_of_robot(i));
-        let (view_tx, view_rx) = watch::channel(Arc::new(View {
-            status: StatusJson::of(&node, Now::of(&*clock)),
-            merged: None,
-        }));
-        views.push(view_rx);
-        let mut stop = stop_rx.clone();
-        tasks.push(tokio::spawn(runtime::run(
-            node,
-            mesh,
-            source,
-            clock,
-            RuntimeOptions::default(),
-            view_tx,
-            async move {
-                while !*stop.borrow_and_update() {
-                    if stop.changed().await.is_err() {
-                        break;
-                    }
-                }
-            },
-        )));
-    }
+    let agents: Vec<LiveAgent> = [mesh0, mesh1]
+        .into_iter()
+        .enumerate()
+        .map(|(i, mesh)| {
+            let node = live::node(&swarm, robot(roster[i]), 1000 + i as u64);
+            live::start(node, map_of_robot(i), mesh, stop_rx.clone())
+        })
+        .collect();
     let start = Instant::now();
     loop {
-        let statuses: Vec<StatusJson> = views.iter().map(|v| v.borrow().status.clone()).collect();
+        let statuses: Vec<StatusJson> = agents.iter().map(LiveAgent::status).collect();
         if statuses
             .iter()
             .all(|s| s.peers.len() == 1 && s.peers.iter().all(|p| p.merged))
@@ -484,11 +447,8 @@ async fn two_agents_merge_each_others_maps_over_tls_with_access_control() {
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
     stop_tx.send(true).unwrap();
-    for task in tasks {
-        timeout(Duration::from_secs(10), task)
-            .await
-            .expect("the agent stops promptly")
-            .unwrap();
+    for agent in agents {
+        agent.stopped().await;
     }
 }
 

@@ -3,6 +3,8 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used, dead_code)]
 
+pub mod live;
+
 use agent::mapfile::{LoadOptions, load_map};
 use engine::geometry::{Se2, se2};
 use engine::grid::OccupancyGrid;
