@@ -13,8 +13,9 @@ use agent::node::guard::Refusal;
 use agent::node::peers::MapKey;
 use agent::node::{Node, NodeConfig, Now, Timing};
 use engine::geometry::{Se2, se2};
-use engine::grid::{OccupancyGrid, UNKNOWN};
+use engine::grid::{GridGeometry, OccupancyGrid, UNKNOWN};
 use engine::merge::MergeOptions;
+use nalgebra::Translation2;
 use protocol::{RobotId, SwarmId};
 use std::sync::Arc;
 use std::time::Duration;
@@ -357,6 +358,69 @@ fn a_partitioned_swarm_merges_again_after_the_partition_heals() {
     });
     swarm.assert_correct(2, 0);
     swarm.assert_correct(0, 2);
+}
+
+/// `grid` moved in its own map frame: its cells shifted by `(dc, dr)` cells (a SLAM map that
+/// relocalised, same origin) and then its origin moved by `origin` (a frame that jumped).
+/// Returns the grid and the move `m` (new map point = `m` * old map point of the same wall).
+fn moved(grid: &OccupancyGrid, dc: i64, dr: i64, origin: Se2) -> (OccupancyGrid, Se2) {
+    let g = grid.geometry();
+    let mut shifted = OccupancyGrid::filled(*g, UNKNOWN);
+    for row in 0..g.height() {
+        for col in 0..g.width() {
+            let (c, r) = (i64::from(col) + dc, i64::from(row) + dr);
+            if let (Ok(c), Ok(r)) = (u32::try_from(c), u32::try_from(r)) {
+                if c < g.width() && r < g.height() {
+                    shifted.set(c, r, grid.get(col, row).unwrap());
+                }
+            }
+        }
+    }
+    let res = g.res_m_per_cell();
+    let in_map = g.map_from_grid()
+        * Translation2::new(dc as f64 * res, dr as f64 * res)
+        * g.map_from_grid().inverse();
+    let geometry =
+        GridGeometry::new(g.width(), g.height(), res, origin * g.map_from_grid()).unwrap();
+    let jumped = OccupancyGrid::new(geometry, shifted.cells().to_vec()).unwrap();
+    (jumped, origin * in_map)
+}
+
+/// A robot whose SLAM relocalises: its map moves in its own frame (the same walls, shifted
+/// and turned). Its peers must place it again where it now is, and when it is the own map,
+/// every peer again, not keep the old placements.
+#[test]
+fn a_map_that_jumps_is_placed_again_where_it_now_is() {
+    for (who, dc, dr, origin) in [
+        (1, 0, 0, se2(1.5, -0.8, 0.1)),
+        (1, 24, -16, Se2::identity()),
+        (0, -20, 12, Se2::identity()),
+    ] {
+        let mut swarm = Swarm::new(Faults::default());
+        swarm.join(0, 50, map_of_robot(0));
+        swarm.join(1, 51, map_of_robot(1));
+        swarm.run_until(Duration::from_secs(20), "merged", |s| s.merged_all(0, &[1]));
+        swarm.assert_correct(0, 1);
+        let (grid, m) = moved(&map_of_robot(who), dc, dr, origin);
+        swarm.agents[who].node.set_local_grid(grid);
+        // Where robot 0 must now place robot 1's map: the walls did not move, the frame did.
+        let truth = if who == 1 {
+            support::truth(0, 1) * m.inverse()
+        } else {
+            m * support::truth(0, 1)
+        };
+        let g = map_of_robot(1);
+        let g = g.geometry();
+        let centre = g.cell_centre_m(i64::from(g.width() / 2), i64::from(g.height() / 2));
+        let centre = if who == 1 { m * centre } else { centre };
+        let off = |s: &Swarm| {
+            s.placement(0, 1)
+                .map(|est| (est * centre - truth * centre).norm())
+        };
+        swarm.run_until(Duration::from_secs(60), "placed where it now is", |s| {
+            off(s).is_some_and(|e| e < 0.15)
+        });
+    }
 }
 
 #[test]

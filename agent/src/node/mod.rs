@@ -233,6 +233,8 @@ struct MergeState {
     hints_version: u64,
     /// A peer withdrew a link (or its links expired) since the last estimate started.
     withdrawn: bool,
+    /// A map moved in its own frame since the last estimate started (`schedule::jumped`).
+    jumped: bool,
     in_flight: bool,
     started_at: Option<Duration>,
     merged: Option<Arc<OccupancyGrid>>,

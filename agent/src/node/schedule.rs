@@ -7,6 +7,7 @@ use super::peers::MapKey;
 use super::placements::{Refresh, SETTLED_FOR};
 use super::{Node, Now, same_link};
 use engine::features::FeatureSet;
+use engine::features::WALL_THRESHOLD;
 use engine::grid::OccupancyGrid;
 use engine::merge::PairHint;
 use std::sync::Arc;
@@ -38,6 +39,49 @@ pub(super) fn rung_step(known: usize) -> i64 {
     } else {
         ((known as f64).ln() / RUNG_GROWTH.ln()).floor() as i64
     }
+}
+
+/// A new revision whose frame moved by a fraction of a cell or turned, or in which more than
+/// this share of the walls of the one before are no wall any more, is not the old map grown
+/// but the map moved: its SLAM relocalised, or closed a loop. A growing map adds walls and
+/// settles a few; a map moved by two cells or more leaves most of its walls' cells.
+pub(super) const JUMP_SHARE: f64 = 0.5;
+
+/// Whether `new` is `old` moved rather than grown; see [`JUMP_SHARE`].
+pub(super) fn jumped(old: &OccupancyGrid, new: &OccupancyGrid) -> bool {
+    let (go, gn) = (old.geometry(), new.geometry());
+    if (go.res_m_per_cell() - gn.res_m_per_cell()).abs() > 1e-9 {
+        return true;
+    }
+    // Where old's cell (0, 0) lies in new's cells: whole cells, or the frame moved.
+    let d = gn.map_from_grid().inverse() * go.map_from_grid();
+    let offset = d.translation.vector / go.res_m_per_cell();
+    let whole = |v: f64| (v - v.round()).abs() < 1e-3;
+    if d.rotation.angle().abs() > 1e-6 || !whole(offset.x) || !whole(offset.y) {
+        return true;
+    }
+    let (dx, dy) = (offset.x.round() as i64, offset.y.round() as i64);
+    let wall = |v: Option<i8>| v.is_some_and(|v| v >= WALL_THRESHOLD);
+    let (mut walls, mut gone) = (0u64, 0u64);
+    // Every second cell of every second row: walls are two or three cells thick, and this
+    // runs on every revision a peer sends.
+    for row in (0..go.height()).step_by(2) {
+        for col in (0..go.width()).step_by(2) {
+            if !wall(old.get(col, row)) {
+                continue;
+            }
+            walls += 1;
+            let (c, r) = (i64::from(col) + dx, i64::from(row) + dy);
+            let now = u32::try_from(c)
+                .ok()
+                .zip(u32::try_from(r).ok())
+                .and_then(|(c, r)| new.get(c, r));
+            if !wall(now) {
+                gone += 1;
+            }
+        }
+    }
+    walls > 0 && gone as f64 > JUMP_SHARE * walls as f64
 }
 
 /// An input that grew by this factor of known cells since the last estimate is worth a new
@@ -102,8 +146,16 @@ impl Node {
         };
         let known_cells = self.known_cells(key, revision, &grid);
         let step = rung_step(known_cells);
+        let jump = self
+            .merge
+            .rungs
+            .get(key)
+            .is_some_and(|r| r.revision < revision && jumped(&r.grid, &grid));
+        if jump {
+            self.on_jump(key);
+        }
         match self.merge.rungs.get_mut(key) {
-            Some(rung) if rung.step == step && rung.revision <= revision => {
+            Some(rung) if rung.step == step && rung.revision <= revision && !jump => {
                 if rung.revision == revision && rung.features.is_none() {
                     rung.features = features;
                 }
@@ -121,6 +173,30 @@ impl Node {
                 );
             }
         }
+    }
+
+    /// A map moved in its own frame (see [`jumped`]): what this node placed through it holds no
+    /// more. Its placements and pair records go (all of them when it is the own map, since
+    /// every placement is into its frame), the merged map leaves it out until an estimate
+    /// places it again, and that estimate starts at once.
+    fn on_jump(&mut self, key: &MapKey) {
+        tracing::info!(robot = %key.robot, epoch = key.epoch, "a map moved in its own frame (relocalised?); placing it again");
+        let gone: Vec<MapKey> = if *key == self.me {
+            self.merge.placed.keys().cloned().collect()
+        } else {
+            vec![key.clone()]
+        };
+        for k in &gone {
+            self.merge.placements.forget(k);
+            if *k != self.me {
+                self.merge.placed.remove(k);
+            }
+        }
+        self.merge
+            .failed
+            .retain(|(a, b), _| !gone.contains(a) && !gone.contains(b) && a != key && b != key);
+        self.merge.jumped = true;
+        self.merge.compose_dirty = true;
     }
 
     /// The maps an estimate would run on, own map first, at their rungs.
@@ -166,7 +242,7 @@ impl Node {
             inputs.iter().map(|i| (i.key.clone(), i.revision)).collect();
         // New links matter only where they could change something: a pair joining a placed
         // map to an unplaced one, or two placed maps this agent puts elsewhere.
-        let withdrawn = self.merge.withdrawn;
+        let withdrawn = self.merge.withdrawn || self.merge.jumped;
         let new_hints = withdrawn
             || self.merge.hints_version != self.merge.hints_seen
                 && self.hints(&inputs, now).iter().any(|h| {
@@ -201,6 +277,7 @@ impl Node {
         self.merge.started_at = Some(now.mono);
         self.merge.hints_seen = self.merge.hints_version;
         self.merge.withdrawn = false;
+        self.merge.jumped = false;
         let heard = self.heard_links(&inputs, now);
         // A pair on probation whose maps are placed by nothing else has no prior here, and is
         // searched again: re-verified from its first placement instead, it stayed where that
@@ -326,5 +403,50 @@ impl Node {
             }
         }
         skip
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use engine::geometry::se2;
+    use engine::grid::{FREE, GridGeometry, OCCUPIED, UNKNOWN};
+
+    /// A room: free inside, walls around, in a 60 x 40 grid at `origin`, known up to `cols`.
+    fn room(origin: engine::geometry::Se2, cols: u32) -> OccupancyGrid {
+        let geometry = GridGeometry::new(60, 40, 0.05, origin).unwrap();
+        let mut g = OccupancyGrid::filled(geometry, UNKNOWN);
+        for row in 5..35 {
+            for col in 5..cols.min(55) {
+                let wall = row == 5 || row == 34 || col == 5 || col == 54;
+                g.set(col, row, if wall { OCCUPIED } else { FREE });
+            }
+        }
+        g
+    }
+
+    #[test]
+    fn a_map_that_grows_has_not_jumped_one_that_moves_has() {
+        let before = room(se2(0.0, 0.0, 0.0), 40);
+        // Grown, and grown with its origin moved by whole cells (the grid widened).
+        assert!(!jumped(&before, &room(se2(0.0, 0.0, 0.0), 55)));
+        let widened = GridGeometry::new(70, 40, 0.05, se2(-0.5, 0.0, 0.0)).unwrap();
+        let mut grown = OccupancyGrid::filled(widened, UNKNOWN);
+        for row in 0..40 {
+            for col in 0..60 {
+                grown.set(col + 10, row, before.get(col, row).unwrap());
+            }
+        }
+        assert!(!jumped(&before, &grown));
+        // Turned, moved by half a cell, or its walls shifted within the same grid.
+        assert!(jumped(&before, &room(se2(0.0, 0.0, 0.02), 40)));
+        assert!(jumped(&before, &room(se2(0.025, 0.0, 0.0), 40)));
+        let mut shifted = OccupancyGrid::filled(*before.geometry(), UNKNOWN);
+        for row in 0..36 {
+            for col in 0..60 {
+                shifted.set(col, row + 4, before.get(col, row).unwrap());
+            }
+        }
+        assert!(jumped(&before, &shifted));
     }
 }
