@@ -2,9 +2,11 @@
 //! the time, that says what to publish and when to merge. The async runtime
 //! ([`crate::runtime`]) and the simulator drive it; tests step it by hand.
 //!
-//! - [`peers`]: the peer table (per robot and per map).
+//! - [`peers`]: the peer table (per robot and per map; a full table forgets silent robots).
+//! - [`guard`]: messages refused, counted by reason, and the snapshot-query budget.
 //! - [`merger`]: estimate jobs (pure, run on any thread) and composition.
-//! - `schedule`: when an estimate runs and on which revision of each map.
+//! - `schedule`: when an estimate runs and on which revision of each map, and when a map moved
+//!   in its own frame rather than grew.
 //! - `placements`: what the node believes of each pair it verified (proven or on probation,
 //!   settled, rivals) and which peers it links to directly.
 //! - [`persist`]: what a node keeps across a restart ([`Node::export_state`],
