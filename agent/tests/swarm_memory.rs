@@ -358,6 +358,40 @@ fn a_partitioned_swarm_merges_again_after_the_partition_heals() {
     swarm.assert_correct(0, 2);
 }
 
+/// Regression: a map that grew while its robot was cut off never arrived after the heal when
+/// it did not change again. The deltas sent meanwhile were lost, and with no later delta to
+/// show the gap, nothing asked for the snapshot (found by the fault harness on real links: a
+/// 15 s cut, then a map that stayed as it was).
+#[test]
+fn a_map_that_grew_behind_a_partition_arrives_after_the_heal() {
+    let mut swarm = Swarm::new(Faults::default());
+    let full = map_of_robot(1);
+    swarm.join(0, 40, map_of_robot(0));
+    swarm.join(1, 41, partial(&full, 0.8));
+    swarm.run_until(Duration::from_secs(20), "merged", |s| s.merged_all(0, &[1]));
+    swarm.hub.partition(&[&[robot(0)], &[robot(1)]]);
+    swarm.run_for(Duration::from_secs(1));
+    swarm.agents[1].node.set_local_grid(full.clone());
+    swarm.run_for(Duration::from_secs(3));
+    let key = MapKey {
+        robot: robot(1),
+        epoch: 41,
+    };
+    let held = |s: &Swarm| {
+        s.agents[0]
+            .node
+            .peers()
+            .map(&key)
+            .and_then(|m| m.grid().cloned())
+    };
+    assert_ne!(held(&swarm).unwrap().cells(), full.cells(), "cut off");
+    swarm.hub.heal();
+    swarm.run_until(Duration::from_secs(10), "the grown map arrived", |s| {
+        held(s).is_some_and(|g| g.cells() == full.cells())
+    });
+    swarm.assert_correct(0, 1);
+}
+
 #[test]
 fn a_peer_that_leaves_keeps_its_map_and_a_new_epoch_is_a_new_map() {
     let mut swarm = Swarm::new(Faults::default());

@@ -427,7 +427,10 @@ impl Node {
                     })
                     .is_some_and(|m| m.grid().is_some())
             });
-            if !has_grid {
+            // A peer back from a cut link or a partition may have changed its map while away,
+            // and what it sent then is lost: with no later delta to show the gap, only its
+            // snapshot brings us up to date (the same revision again is ignored).
+            if !has_grid || arrived {
                 self.want_snapshot.push(robot.clone());
             }
             tracing::info!(%robot, "peer is alive");
