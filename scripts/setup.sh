@@ -5,6 +5,9 @@ set -euo pipefail
 # opencv crate: OpenCV headers and libraries, found by pkg-config; clang for its binding
 # generator.
 packages=(libopencv-dev clang libclang-dev pkg-config)
+# The fault harness (tests/tests/faults_netns.rs): network namespaces, veths and tbf (iproute2),
+# loss, duplication and partitions (nftables), the delay queue (iptables' NFQUEUE target).
+packages+=(iproute2 nftables iptables)
 
 missing=()
 for p in "${packages[@]}"; do
