@@ -1,6 +1,6 @@
 //! The short fault profile: three real `swarm-agent run` processes, each in its own network
 //! namespace on a bridge, through a 50 ms delay, 10 % loss, a 1 Mbit/s limit, a cut link, a
-//! partition and a SIGKILL with restart; after each the swarm must converge again (every agent
+//! partition, a SIGKILL with restart, and 30 % loss with 30 % duplication and reordering; after each the swarm must converge again (every agent
 //! places every peer within 0.15 m and 2 degrees of the truth and holds its newest map) within
 //! the stated bound, with no panic, and end with merged maps that match the truth's merge.
 //!
@@ -54,13 +54,14 @@ fn real_agents_in_namespaces_converge_after_every_fault_kind() {
         // One connection per pair: with every robot naming every other, a partition can leave
         // a pair deaf to each other (docs/faults.md); that finding is run by hand.
         connect: ConnectMode::Lower,
+        seed: 1,
         verbose: true,
     };
     let report = run(options).unwrap();
     let md = markdown(&report);
     println!("{md}");
     assert!(report.passed(), "{md}");
-    assert_eq!(report.stages.len(), 6, "{md}");
+    assert_eq!(report.stages.len(), 7, "{md}");
     for stage in std::iter::once(&report.baseline).chain(&report.stages) {
         assert!(stage.converged_after_s.is_some(), "{md}");
         // Every robot spoke on its link in every stage: the faults were on real traffic.

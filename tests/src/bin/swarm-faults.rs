@@ -57,11 +57,17 @@ enum Command {
         #[arg(long)]
         to: SocketAddr,
     },
-    /// Hold every packet of netfilter queue 0 this long (run in a robot's namespace).
+    /// Hold every packet of netfilter queue 0 (run in a robot's namespace).
     Delay {
-        /// Milliseconds.
+        /// Milliseconds every packet is held.
         #[arg(long)]
         ms: u64,
+        /// Up to this many milliseconds more, drawn per packet (packets overtake each other).
+        #[arg(long, default_value_t = 0)]
+        jitter_ms: u64,
+        /// Seeds the draws.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
     },
 }
 
@@ -90,8 +96,13 @@ fn real_main() -> Result<ExitCode> {
             drop(stream);
             Ok(ExitCode::SUCCESS)
         }
-        Command::Delay { ms } => {
-            delay::serve(std::time::Duration::from_millis(ms))?;
+        Command::Delay {
+            ms,
+            jitter_ms,
+            seed,
+        } => {
+            let ms_ = std::time::Duration::from_millis;
+            delay::serve(ms_(ms), ms_(jitter_ms), seed)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Run {
@@ -129,6 +140,7 @@ fn real_main() -> Result<ExitCode> {
                 plan: plan(profile, 3, seed),
                 prefix: format!("swf{}", std::process::id()),
                 connect,
+                seed,
                 verbose: true,
             };
             let report = run::run(options)?;

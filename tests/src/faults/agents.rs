@@ -149,9 +149,25 @@ pub fn spawn_forward(paths: &Paths, ns: &str, i: usize) -> Result<Proc> {
     )
 }
 
-/// Starts robot `i`'s packet delayer in namespace `ns`.
-pub fn spawn_delay(paths: &Paths, ns: &str, i: usize, ms: u32) -> Result<Proc> {
-    let args = vec!["delay".to_owned(), "--ms".to_owned(), ms.to_string()];
+/// Starts robot `i`'s packet delayer in namespace `ns`: `ms` plus up to `jitter_ms`, drawn
+/// from `seed`.
+pub fn spawn_delay(
+    paths: &Paths,
+    ns: &str,
+    i: usize,
+    ms: u32,
+    jitter_ms: u32,
+    seed: u64,
+) -> Result<Proc> {
+    let args = vec![
+        "delay".to_owned(),
+        "--ms".to_owned(),
+        ms.to_string(),
+        "--jitter-ms".to_owned(),
+        jitter_ms.to_string(),
+        "--seed".to_owned(),
+        seed.to_string(),
+    ];
     spawn_in(
         ns,
         &paths.harness_bin,

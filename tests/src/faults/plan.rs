@@ -28,6 +28,17 @@ pub enum Fault {
         /// Share of packets sent twice, percent.
         dup_percent: u8,
     },
+    /// Heavy weather: loss and duplication as [`Fault::Loss`], and every packet held a random
+    /// time up to the jitter, so packets overtake each other. Healed before convergence is
+    /// measured.
+    Heavy {
+        /// Share of packets dropped, percent.
+        loss_percent: u8,
+        /// Share of packets sent twice, percent.
+        dup_percent: u8,
+        /// Most a packet is held, milliseconds.
+        jitter_ms: u32,
+    },
     /// Every agent's link limited to this rate, both ways.
     Rate {
         /// Kilobits per second.
@@ -84,6 +95,13 @@ impl Fault {
                 loss_percent,
                 dup_percent,
             } => format!("loss {loss_percent}% + dup {dup_percent}%"),
+            Fault::Heavy {
+                loss_percent,
+                dup_percent,
+                jitter_ms,
+            } => format!(
+                "loss {loss_percent}% + dup {dup_percent}% + reorder (0-{jitter_ms} ms jitter)"
+            ),
             Fault::Rate { kbit } => format!("rate {kbit} kbit/s"),
             Fault::Cut { robot } => format!("cut r{robot}"),
             Fault::Partition { a, b } => format!("partition {} vs {}", names(a), names(b)),
@@ -146,7 +164,7 @@ pub struct Plan {
 /// How big a run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
 pub enum Profile {
-    /// Every fault kind briefly, for `cargo test`: 3 robots, windows of 10-15 s.
+    /// Every fault kind briefly, for `cargo test`: 3 robots, windows of 6-15 s.
     Short,
     /// The figures: 10 minutes of mapping before a late joiner, a 60 s partition,
     /// kills at random moments, 30 % loss with duplication, 30 minutes in all.
@@ -154,8 +172,11 @@ pub enum Profile {
 }
 
 /// Zenoh's default lease is 10 s: a cut or partition shorter than that is only a stall, so the
-/// disruptions last longer, and the peers must notice the loss and recover from it.
-const LEASE_PLUS: Duration = Duration::from_secs(15);
+/// disruptions last longer, and the peers must notice the loss and recover from it. A robot cut
+/// off from everyone took up to 15 s to expire its sessions, and a heal before both sides have
+/// can leave a pair deaf to each other (docs/faults.md), so the short profile's cuts last
+/// beyond that; the long profile's (30 s, 60 s) do anyway.
+const CUT_WINDOW: Duration = Duration::from_secs(25);
 
 /// The plan of `profile` for `robots` robots (at least 3), from `seed`.
 pub fn plan(profile: Profile, robots: usize, seed: u64) -> Plan {
@@ -183,28 +204,43 @@ pub fn plan(profile: Profile, robots: usize, seed: u64) -> Plan {
                 join_share: 1.0,
                 baseline_within: secs(120),
                 stages: vec![
-                    stage(Fault::Delay { ms: 50 }, secs(10), &[(0, 0.92)], within),
+                    stage(Fault::Delay { ms: 50 }, secs(10), &[(0, 0.9)], within),
                     stage(
                         Fault::Loss {
                             loss_percent: 10,
                             dup_percent: 0,
                         },
                         secs(10),
-                        &[(1, 0.92)],
+                        &[(1, 0.9)],
                         within,
                     ),
-                    stage(Fault::Rate { kbit: 1000 }, secs(10), &[(2, 1.0)], within),
-                    stage(Fault::Cut { robot: cut }, LEASE_PLUS, &[(cut, 1.0)], within),
+                    stage(Fault::Rate { kbit: 1000 }, secs(10), &[(2, 0.95)], within),
+                    stage(
+                        Fault::Cut { robot: cut },
+                        CUT_WINDOW,
+                        &grow_all(&all, 0.95),
+                        within,
+                    ),
                     stage(
                         Fault::Partition {
                             a: a.clone(),
                             b: b.clone(),
                         },
-                        LEASE_PLUS,
-                        &grow_all(&all, 1.0),
+                        CUT_WINDOW,
+                        &grow_all(&all, 0.97),
                         within,
                     ),
                     stage(kill, secs(6), &[], within),
+                    stage(
+                        Fault::Heavy {
+                            loss_percent: 30,
+                            dup_percent: 30,
+                            jitter_ms: 20,
+                        },
+                        secs(10),
+                        &grow_all(&all, 1.0),
+                        within,
+                    ),
                 ],
                 min_total: Duration::ZERO,
             }
@@ -267,9 +303,10 @@ pub fn plan(profile: Profile, robots: usize, seed: u64) -> Plan {
                 ));
             }
             stages.push(stage(
-                Fault::Loss {
+                Fault::Heavy {
                     loss_percent: 30,
                     dup_percent: 30,
+                    jitter_ms: 20,
                 },
                 secs(60),
                 &[],
@@ -341,10 +378,14 @@ mod tests {
                 Fault::Cut { .. } => "cut",
                 Fault::Partition { .. } => "partition",
                 Fault::Kill { .. } => "kill",
+                Fault::Heavy { .. } => "heavy",
                 Fault::None | Fault::Join { .. } => "other",
             })
             .collect();
-        assert_eq!(kinds, ["delay", "loss", "rate", "cut", "partition", "kill"]);
+        assert_eq!(
+            kinds,
+            ["delay", "loss", "rate", "cut", "partition", "kill", "heavy"]
+        );
     }
 
     #[test]

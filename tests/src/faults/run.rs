@@ -36,6 +36,8 @@ pub struct Options {
     pub prefix: String,
     /// Whom each agent names in `--connect`.
     pub connect: ConnectMode,
+    /// Seeds the packet delayers' draws (the plan has its own seed).
+    pub seed: u64,
     /// Print progress on stderr.
     pub verbose: bool,
 }
@@ -576,25 +578,35 @@ impl Swarm {
             Fault::Delay { ms } => {
                 if on {
                     let before = self.connect_ms();
-                    for i in 0..self.n() {
-                        let p = agents::spawn_delay(&self.options.paths, self.net.ns(i), i, *ms)?;
-                        self.delays.push(p);
-                    }
-                    // The queue must be bound before packets go to it, or they are dropped.
-                    std::thread::sleep(Duration::from_millis(500));
-                    self.net.set_delay(true)?;
+                    self.hold_packets(*ms, 0)?;
                     let during = self.connect_ms();
                     self.notes.borrow_mut().push(format!(
                         "TCP connect r0 -> r1 (one round trip): {before:.1} ms before, {during:.1} ms with the delay"
                     ));
                     self.round_trip.set(Some([before, during]));
                 } else {
-                    self.net.set_delay(false)?;
-                    for mut p in self.delays.drain(..) {
-                        p.kill()?;
-                    }
+                    self.release_packets()?;
                 }
                 "iptables NFQUEUE on every robot's output; a user-space holder releases each packet after the delay"
+                    .to_owned()
+            }
+            Fault::Heavy {
+                loss_percent,
+                dup_percent,
+                jitter_ms,
+            } => {
+                let loss = Fault::Loss {
+                    loss_percent: *loss_percent,
+                    dup_percent: *dup_percent,
+                };
+                if on {
+                    self.hold_packets(0, *jitter_ms)?;
+                    self.apply(&loss, true)?;
+                } else {
+                    self.apply(&loss, false)?;
+                    self.release_packets()?;
+                }
+                "nft numgen random drop + dup on every robot's output; NFQUEUE holds each packet a seeded random 0-20 ms, so packets overtake each other"
                     .to_owned()
             }
             Fault::Loss {
@@ -650,6 +662,28 @@ impl Swarm {
             Fault::Kill { .. } => "SIGKILL of the agent, restarted by the harness".to_owned(),
             Fault::Join { .. } => "the agent started late".to_owned(),
         })
+    }
+
+    /// Every robot's outgoing packets held `ms` plus up to `jitter_ms` by a delayer in its
+    /// namespace.
+    fn hold_packets(&mut self, ms: u32, jitter_ms: u32) -> Result<()> {
+        for i in 0..self.n() {
+            let seed = self.options.seed.wrapping_add(i as u64);
+            let p =
+                agents::spawn_delay(&self.options.paths, self.net.ns(i), i, ms, jitter_ms, seed)?;
+            self.delays.push(p);
+        }
+        // The queue must be bound before packets go to it, or they are dropped.
+        std::thread::sleep(Duration::from_millis(500));
+        self.net.set_delay(true)
+    }
+
+    fn release_packets(&mut self) -> Result<()> {
+        self.net.set_delay(false)?;
+        for mut p in self.delays.drain(..) {
+            p.kill()?;
+        }
+        Ok(())
     }
 
     /// How long a TCP connect from robot 0 to robot 1's Zenoh port takes (one round trip),
