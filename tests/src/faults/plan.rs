@@ -164,10 +164,10 @@ pub struct Plan {
 /// How big a run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
 pub enum Profile {
-    /// Every fault kind briefly, for `cargo test`: 3 robots, windows of 6-15 s.
+    /// Every fault kind briefly, for `cargo test`: 3 robots, windows of 6-25 s.
     Short,
     /// The figures: 10 minutes of mapping before a late joiner, a 60 s partition,
-    /// kills at random moments, 30 % loss with duplication, 30 minutes in all.
+    /// kills at random moments, 30 % loss with duplication and reordering, 30 minutes in all.
     Long,
 }
 
@@ -337,9 +337,11 @@ fn grow_all(robots: &[usize], share: f64) -> Vec<(usize, f64)> {
     robots.iter().map(|&r| (r, share)).collect()
 }
 
+/// A kill of a robot other than robot 0, at a seeded moment: robot 0's agent lives the whole
+/// run, so its memory over the run is the leak check.
 fn kill_at_random(rng: &mut ChaCha8Rng, robots: usize) -> Fault {
     Fault::Kill {
-        robot: rng.random_range(0..robots),
+        robot: rng.random_range(1..robots.max(2)),
         after: Duration::from_millis(rng.random_range(2_000..50_000)),
         down_for: Duration::from_millis(rng.random_range(500..8_000)),
     }
@@ -386,6 +388,17 @@ mod tests {
             kinds,
             ["delay", "loss", "rate", "cut", "partition", "kill", "heavy"]
         );
+    }
+
+    #[test]
+    fn the_long_profile_never_kills_robot_0() {
+        for seed in 0..20 {
+            for stage in plan(Profile::Long, 3, seed).stages {
+                if let Fault::Kill { robot, .. } = stage.fault {
+                    assert_ne!(robot, 0);
+                }
+            }
+        }
     }
 
     #[test]
