@@ -5,6 +5,9 @@ set -euo pipefail
 # opencv crate: OpenCV headers and libraries, found by pkg-config; clang for its binding
 # generator. openssl: deploy/tls-certs.sh, which the TLS tests (agent/tests/zenoh_tls.rs) run.
 packages=(libopencv-dev clang libclang-dev pkg-config openssl)
+# The fault harness (tests/tests/faults_netns.rs): network namespaces, veths and tbf (iproute2),
+# loss, duplication and partitions (nftables), the delay queue (iptables' NFQUEUE target).
+packages+=(iproute2 nftables iptables)
 
 missing=()
 for p in "${packages[@]}"; do
