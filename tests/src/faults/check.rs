@@ -270,6 +270,7 @@ mod tests {
                             last_compose_ms: 1.0,
                             received: 1,
                             rejected: 0,
+                            refused: Default::default(),
                         },
                         peers: (0..3)
                             .filter(|&p| p != me)
