@@ -45,6 +45,16 @@ impl Agent {
         self.log.lock().unwrap().iter().any(|l| l.contains(needle))
     }
 
+    /// The first log line holding `needle`.
+    fn first_line(&self, needle: &str) -> Option<String> {
+        self.log
+            .lock()
+            .unwrap()
+            .iter()
+            .find(|l| l.contains(needle))
+            .cloned()
+    }
+
     fn log_text(&self) -> String {
         self.log.lock().unwrap().join("\n")
     }
@@ -241,13 +251,7 @@ fn an_agent_killed_at_random_moments_resumes_its_state_and_epoch() {
     let cold = started.elapsed();
     assert!(r1.log_has("no saved state"), "{}", r1.log_text());
     // From scratch the pair is searched: what the restarts below must not need.
-    let searched = r1
-        .log
-        .lock()
-        .unwrap()
-        .iter()
-        .find(|l| l.contains("estimate done"))
-        .cloned();
+    let searched = r1.first_line("estimate done");
     assert!(searched.is_some_and(|l| l.contains("reverified=0")));
     let epoch = first.map_epoch;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(SEED);
@@ -316,13 +320,7 @@ fn an_agent_killed_at_random_moments_resumes_its_state_and_epoch() {
         let to_verified = restarted.elapsed();
         let p = peer(&verified, "r0").unwrap();
         assert!(p.merged, "re-verified: {verified:?}");
-        let estimate = r1
-            .log
-            .lock()
-            .unwrap()
-            .iter()
-            .find(|l| l.contains("estimate done"))
-            .cloned();
+        let estimate = r1.first_line("estimate done");
         let estimate = estimate.expect("the first estimate's line");
         assert!(
             estimate.contains("pairs=1 reverified=1"),

@@ -161,6 +161,15 @@ impl Swarm {
         .map(|p| p.my_from_map)
     }
 
+    /// The grid agent `k` holds of robot `peer`'s map of `epoch`.
+    fn held_grid(&self, k: usize, peer: usize, epoch: u64) -> Option<Arc<OccupancyGrid>> {
+        let key = MapKey {
+            robot: robot(peer),
+            epoch,
+        };
+        self.agents[k].node.peers().map(&key)?.grid().cloned()
+    }
+
     fn merged_all(&self, k: usize, peers: &[usize]) -> bool {
         peers.iter().all(|&p| self.placement(k, p).is_some())
     }
@@ -277,17 +286,7 @@ fn a_lost_delta_is_detected_and_repaired_by_a_snapshot() {
     swarm.join(0, 10, map_of_robot(0));
     swarm.join(1, 11, partial(&full, 0.4));
     swarm.run_for(Duration::from_secs(2));
-    let key = MapKey {
-        robot: robot(1),
-        epoch: 11,
-    };
-    let held = |s: &Swarm| {
-        s.agents[0]
-            .node
-            .peers()
-            .map(&key)
-            .and_then(|m| m.grid().cloned())
-    };
+    let held = |s: &Swarm| s.held_grid(0, 1, 11);
     assert_eq!(held(&swarm).unwrap().cells(), partial(&full, 0.4).cells());
     // The next delta is lost...
     swarm.hub.set_faults(Faults {
@@ -438,17 +437,7 @@ fn a_map_that_grew_behind_a_partition_arrives_after_the_heal() {
     swarm.run_for(Duration::from_secs(1));
     swarm.agents[1].node.set_local_grid(full.clone());
     swarm.run_for(Duration::from_secs(3));
-    let key = MapKey {
-        robot: robot(1),
-        epoch: 41,
-    };
-    let held = |s: &Swarm| {
-        s.agents[0]
-            .node
-            .peers()
-            .map(&key)
-            .and_then(|m| m.grid().cloned())
-    };
+    let held = |s: &Swarm| s.held_grid(0, 1, 41);
     assert_ne!(held(&swarm).unwrap().cells(), full.cells(), "cut off");
     swarm.hub.heal();
     swarm.run_until(Duration::from_secs(10), "the grown map arrived", |s| {

@@ -24,6 +24,7 @@ use support::live::{self, LiveAgent};
 use support::{assert_close, map_of_robot};
 use tokio::sync::watch;
 use tokio::time::timeout;
+use zenoh::liveliness::LivelinessToken;
 use zenoh::sample::SampleKind;
 use zenoh::{Config, Session, Wait};
 
@@ -123,6 +124,15 @@ async fn tls_locator(mesh: &ZenohMesh) -> String {
 }
 
 /// A bare Zenoh peer session connecting to `endpoint`, with a TLS identity when given.
+/// `session`'s liveliness token for robot `robot` of `swarm` (its own, or a forged one).
+async fn alive_token(session: &Session, swarm: &SwarmId, robot: &str) -> LivelinessToken {
+    session
+        .liveliness()
+        .declare_token(format!("swarm/{swarm}/{robot}/alive"))
+        .await
+        .unwrap()
+}
+
 async fn bare_peer(endpoint: &str, tls: Option<&TlsSettings>) -> Session {
     let mut config = Config::default();
     let mut set = |key: &str, value: String| config.insert_json5(key, &value).unwrap();
@@ -264,20 +274,10 @@ async fn peers_without_a_swarm_certificate_never_join() {
     let mut stranger_tokens = Vec::new();
     for session in [&plain, &rogue] {
         strangers.push(listen_to(session, &swarm).await);
-        stranger_tokens.push(
-            session
-                .liveliness()
-                .declare_token(format!("swarm/{swarm}/r9/alive"))
-                .await
-                .unwrap(),
-        );
+        stranger_tokens.push(alive_token(session, &swarm, "r9").await);
     }
     let mut ears = listen_to(&member, &swarm).await;
-    let _token = member
-        .liveliness()
-        .declare_token(format!("swarm/{swarm}/r1/alive"))
-        .await
-        .unwrap();
+    let _token = alive_token(&member, &swarm, "r1").await;
     for session in [&plain, &rogue] {
         session
             .put(format!("swarm/{swarm}/r9/grid"), vec![9])
@@ -333,16 +333,8 @@ async fn a_robot_cannot_speak_for_another_and_outsiders_cannot_query() {
 
     // r1 announces r2 and itself, and publishes on r2's and r0's keys, then on its own: in the
     // same order on the same link, so once its own sample is in, the forged ones would be too.
-    let forged_token = member
-        .liveliness()
-        .declare_token(format!("swarm/{swarm}/r2/alive"))
-        .await
-        .unwrap();
-    let own_token = member
-        .liveliness()
-        .declare_token(format!("swarm/{swarm}/r1/alive"))
-        .await
-        .unwrap();
+    let forged_token = alive_token(&member, &swarm, "r2").await;
+    let own_token = alive_token(&member, &swarm, "r1").await;
     let mut events = Vec::new();
     let deadline = Instant::now() + WAIT;
     let own_sample = format!("sample swarm/{swarm}/r1/grid");
@@ -597,16 +589,8 @@ async fn robots_that_meet_through_a_router_link_directly_and_are_checked_by_cert
     )
     .await;
     let member = bare_peer(&hub_locator, Some(&certs.settings("swarm", "r1", &[]))).await;
-    let _forged_token = member
-        .liveliness()
-        .declare_token(format!("swarm/{swarm}/r0/alive"))
-        .await
-        .unwrap();
-    let _own_token = member
-        .liveliness()
-        .declare_token(format!("swarm/{swarm}/r1/alive"))
-        .await
-        .unwrap();
+    let _forged_token = alive_token(&member, &swarm, "r0").await;
+    let _own_token = alive_token(&member, &swarm, "r1").await;
     let own_sample = format!("sample swarm/{swarm}/r1/grid");
     let mut events = Vec::new();
     let deadline = Instant::now() + WAIT;
