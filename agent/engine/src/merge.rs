@@ -279,6 +279,10 @@ pub struct Priors<'a> {
     /// maps that do not overlap, rarely keeps passing as the maps grow, and its agreement does
     /// not grow with them.
     pub proven: Option<&'a [ProvenLink]>,
+    /// Inputs whose maps no longer change (the caller decides: a live caller, a map that
+    /// stood still). A pair of two such is judged as files are, with no probation: no growth
+    /// is left to wait for, and a later round would only repeat this verdict.
+    pub still: &'a [usize],
 }
 
 /// Aligns every pair and solves for every map's pose in map 0's frame, from `priors`.
@@ -296,6 +300,7 @@ pub fn estimate(
         settled,
         rivals,
         proven,
+        still,
     } = *priors;
     let n = maps.len();
     if n == 0 {
@@ -322,14 +327,15 @@ pub fn estimate(
             .or_else(|| between(known).map(PairPrior::Guess))
     };
     let is_proven = |i: usize, j: usize, a: &PairAlignment| {
-        proven.is_none_or(|links| {
-            links.iter().any(|l| {
-                hinted(std::slice::from_ref(&l.hint), i, j)
-                    .zip(a.a_map_from_b_map)
-                    .is_some_and(|(h, t)| same_placement(&h, &t))
-                    && a.agreement.agree >= l.min_agree
+        still.contains(&i) && still.contains(&j)
+            || proven.is_none_or(|links| {
+                links.iter().any(|l| {
+                    hinted(std::slice::from_ref(&l.hint), i, j)
+                        .zip(a.a_map_from_b_map)
+                        .is_some_and(|(h, t)| same_placement(&h, &t))
+                        && a.agreement.agree >= l.min_agree
+                })
             })
-        })
     };
     let all_pairs: Vec<(usize, usize)> = (0..n)
         .flat_map(|i| (i + 1..n).map(move |j| (i, j)))

@@ -97,6 +97,7 @@ pub struct EstimateJob {
     settled: Vec<PairReport>,
     rivals: Vec<KnownRivals>,
     proven: Vec<ProvenLink>,
+    still: Vec<usize>,
     options: MergeOptions,
     pool: Option<PreparationPool>,
 }
@@ -114,6 +115,8 @@ pub struct PairKnowledge {
     /// Pairs whose placement passed on smaller maps: accepted there again, they are links;
     /// any other accepted pair is on probation (see [`Priors::proven`]).
     pub proven: Vec<ProvenLink>,
+    /// Inputs whose maps no longer change (see [`Priors::still`]).
+    pub still: Vec<usize>,
 }
 
 /// Rivals of a pair that a search found, with the maps' known cells at that search (for how
@@ -237,6 +240,7 @@ impl EstimateJob {
             settled,
             rivals,
             proven,
+            still,
         } = knowledge;
         let res = inputs
             .iter()
@@ -267,6 +271,7 @@ impl EstimateJob {
             settled,
             rivals,
             proven,
+            still,
             options,
             pool: None,
         }
@@ -375,6 +380,7 @@ impl EstimateJob {
                     .collect()
             };
             let hints = remap(&self.hints);
+            let still: Vec<usize> = self.still.iter().filter_map(|&k| index_of(k)).collect();
             let proven: Vec<ProvenLink> = self
                 .proven
                 .iter()
@@ -439,6 +445,7 @@ impl EstimateJob {
                 settled: &settled,
                 rivals: &rivals,
                 proven: Some(&proven),
+                still: &still,
                 ..Priors::default()
             };
             let key_of = |k: usize| {

@@ -256,6 +256,11 @@ struct MergeState {
     pool: Option<PreparationPool>,
     /// The revision of each map that estimates take; see [`Rung`].
     rungs: BTreeMap<MapKey, Rung>,
+    /// Each map's newest revision and when this node first saw it (see
+    /// [`schedule::STILL_FOR`]).
+    newest: BTreeMap<MapKey, (u64, Duration)>,
+    /// A map's rung moved to its newest revision since the last estimate started.
+    stood_still: bool,
 }
 
 /// The agent's core; see the [module docs](self).
@@ -1077,7 +1082,7 @@ fn same_links(a: &[Link], b: &[Link]) -> bool {
 #[cfg(test)]
 mod tests {
     use super::merger::EstimateOutcome;
-    use super::schedule::rung_step;
+    use super::schedule::{STILL_FOR, rung_step};
     use super::*;
     use engine::grid::{FREE, GridGeometry, UNKNOWN};
 
@@ -1123,6 +1128,44 @@ mod tests {
         assert!(node.recompose(Now::of(&*crate::clock::ManualClock::new(0))));
         let merged = node.merged().unwrap();
         assert_eq!(merged.census().known_cells(), 4405);
+    }
+
+    #[test]
+    fn a_map_that_stood_still_is_taken_at_its_newest_revision() {
+        let clock = crate::clock::ManualClock::new(0);
+        let mono = || Now::of(&*clock).mono;
+        let mut node = node();
+        node.set_local_grid(grid(4100));
+        // 2% more, on the same rung: estimates keep revision 1 while the map may grow on.
+        node.set_local_grid(grid(4180));
+        node.settle_rungs(mono());
+        clock.advance(STILL_FOR - Duration::from_millis(1));
+        node.settle_rungs(mono());
+        assert_eq!(node.inputs()[0].revision, 1);
+        assert!(!node.merge.stood_still);
+        // Still for STILL_FOR: estimates take the newest revision, and one is due.
+        clock.advance(Duration::from_millis(1));
+        node.settle_rungs(mono());
+        let inputs = node.inputs();
+        assert_eq!((inputs[0].revision, inputs[0].known_cells), (2, 4180));
+        assert!(node.merge.stood_still);
+        // Its pairs are judged as files are, without probation.
+        assert_eq!(node.still_inputs(&inputs, mono()), vec![0]);
+        // A revision that only adds a few cells, standing still as long, changes nothing.
+        node.merge.stood_still = false;
+        node.set_local_grid(grid(4190));
+        node.settle_rungs(mono());
+        clock.advance(STILL_FOR * 2);
+        node.settle_rungs(mono());
+        assert_eq!(node.inputs()[0].revision, 2);
+        assert!(!node.merge.stood_still);
+        // Kept at that rung, the map is still once its newest revision is.
+        let inputs = node.inputs();
+        assert_eq!(node.still_inputs(&inputs, mono()), vec![0]);
+        node.set_local_grid(grid(4195));
+        node.settle_rungs(mono());
+        let inputs = node.inputs();
+        assert!(node.still_inputs(&inputs, mono()).is_empty());
     }
 
     #[test]

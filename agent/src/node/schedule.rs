@@ -32,6 +32,17 @@ pub(super) struct Rung {
 /// Known cells grow by this factor from one rung to the next.
 pub(super) const RUNG_GROWTH: f64 = 1.05;
 
+/// A map whose newest revision has stood this long with no newer one is taken at that
+/// revision, whatever its rung: a robot that stopped mapping, or paused, would otherwise leave
+/// up to a rung's growth out of every estimate, and those last cells may be all the overlap it
+/// has with a peer. On the belgioioso log with 5 robots, r3 and r4 met in their last metres:
+/// at r4's rung their walls agreed at 0.78 (refused), on the final maps at 0.857, the verdict
+/// `swarm-agent merge` gives on those maps. The newest revision is the same for every agent
+/// that heard it, so preparations are still shared.
+pub(super) const STILL_FOR: Duration = Duration::from_secs(3);
+/// ...if it knows at least this factor of the rung's cells.
+const STILL_GROWTH: f64 = 1.01;
+
 /// The rung of a map that knows `known` cells.
 pub(super) fn rung_step(known: usize) -> i64 {
     if known == 0 {
@@ -175,6 +186,79 @@ impl Node {
         }
     }
 
+    /// Inputs whose newest revision has stood still for [`STILL_FOR`]: taken at it, or at a
+    /// rung that [`Node::settle_rungs`] kept because the newest adds next to nothing.
+    pub(super) fn still_inputs(&self, inputs: &[MergeInput], now: Duration) -> Vec<usize> {
+        inputs
+            .iter()
+            .enumerate()
+            .filter(|(_, input)| {
+                self.merge
+                    .newest
+                    .get(&input.key)
+                    .is_some_and(|&(revision, since)| {
+                        revision >= input.revision && now.saturating_sub(since) >= STILL_FOR
+                    })
+            })
+            .map(|(k, _)| k)
+            .collect()
+    }
+
+    /// Takes every map whose newest revision stood still for [`STILL_FOR`] at that revision
+    /// (see there); an estimate is then due.
+    pub(super) fn settle_rungs(&mut self, now: Duration) {
+        let mut newest = Vec::new();
+        if let Some(grid) = &self.local.grid {
+            newest.push((self.me.clone(), self.local.revision, Arc::clone(grid), None));
+        }
+        for (key, map) in self.peers.maps() {
+            if let (Some(grid), Some(revision)) = (map.grid(), map.revision()) {
+                newest.push((
+                    key.clone(),
+                    revision,
+                    Arc::clone(grid),
+                    map.features().cloned(),
+                ));
+            }
+        }
+        for (key, revision, grid, features) in newest {
+            let seen = self.merge.newest.get(&key).copied();
+            let Some((seen_revision, since)) = seen.filter(|(r, _)| *r == revision) else {
+                self.merge.newest.insert(key, (revision, now));
+                continue;
+            };
+            let Some(rung_known) = self
+                .merge
+                .rungs
+                .get(&key)
+                .filter(|r| r.revision < seen_revision)
+                .map(|r| r.known_cells)
+            else {
+                continue;
+            };
+            if now.saturating_sub(since) < STILL_FOR {
+                continue;
+            }
+            // Cells that only flicker are no reason to prepare the map again.
+            let known_cells = self.known_cells(&key, revision, &grid);
+            if (known_cells as f64) < rung_known as f64 * STILL_GROWTH {
+                continue;
+            }
+            tracing::debug!(robot = %key.robot, revision, known_cells, "map stood still; estimates take its newest revision");
+            let rung = Rung {
+                step: rung_step(known_cells),
+                revision,
+                grid,
+                features,
+                known_cells,
+            };
+            self.merge.rungs.insert(key, rung);
+            self.merge.stood_still = true;
+        }
+        let live: Vec<MapKey> = self.mergeable().map(|(k, _)| k.clone()).collect();
+        self.merge.newest.retain(|k, _| live.contains(k));
+    }
+
     /// A map moved in its own frame (see [`jumped`]): what this node placed through it holds no
     /// more. Its placements and pair records go (all of them when it is the own map, since
     /// every placement is into its frame), the merged map leaves it out until an estimate
@@ -219,6 +303,7 @@ impl Node {
     /// (placed as soon as possible), or some map changed or a peer published new links and
     /// the estimate interval has passed since the last start.
     pub fn start_estimate(&mut self, now: Now) -> Option<EstimateJob> {
+        self.settle_rungs(now.mono);
         if self.merge.in_flight {
             return None;
         }
@@ -261,6 +346,7 @@ impl Node {
         if revisions == self.merge.estimated && !new_hints && !probation {
             return None;
         }
+        let still = self.merge.stood_still;
         // Maps that changed only a little keep their placements (the merged map still shows
         // their new cells): an estimate is worth it for a new map, new links, a map that grew
         // by a fifth, or now and then.
@@ -269,10 +355,19 @@ impl Node {
             .started_at
             .is_none_or(|t| now.mono.saturating_sub(t) >= ESTIMATE_REFRESH);
         let grew = self.grew_since_estimate(&inputs);
-        if !(new_map || new_hints || refresh || grew || probation) {
+        if !(new_map || new_hints || refresh || grew || probation || still) {
             return None;
         }
-        tracing::debug!(new_map, new_hints, refresh, grew, probation, "estimate due");
+        tracing::debug!(
+            new_map,
+            new_hints,
+            refresh,
+            grew,
+            probation,
+            still,
+            "estimate due"
+        );
+        self.merge.stood_still = false;
         self.merge.in_flight = true;
         self.merge.started_at = Some(now.mono);
         self.merge.hints_seen = self.merge.hints_version;
@@ -292,6 +387,7 @@ impl Node {
                 .placements
                 .rivals(&inputs, &heard, |i, j| self.rivals_refresh(&inputs, i, j)),
             proven: self.merge.placements.proven(&inputs, now.mono),
+            still: self.still_inputs(&inputs, now.mono),
         };
         let placed = &self.merge.placed;
         Some(

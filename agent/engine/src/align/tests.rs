@@ -860,6 +860,21 @@ fn a_new_link_on_probation_places_nothing() {
     };
     let e = estimate(&refs, &demanding, &opts).unwrap();
     assert_eq!(e.placements[1].map0_from_map, None);
+    // Maps 0 and 1 no longer change: their pair is judged as files are, and places map 1;
+    // map 2, whose map may still grow, stays unplaced.
+    let still = [0, 1];
+    let final_maps = Priors {
+        proven: Some(&none),
+        still: &still,
+        ..Priors::default()
+    };
+    let e = estimate(&refs, &final_maps, &opts).unwrap();
+    check_placed(
+        &e.placements[1].map0_from_map.unwrap(),
+        &truths[1],
+        maps[1].grid(),
+    );
+    assert_eq!(e.placements[2].map0_from_map, None, "{:?}", e.pairs);
 }
 
 #[test]
