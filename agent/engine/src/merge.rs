@@ -17,7 +17,7 @@ use crate::matching;
 use crate::parallel;
 use crate::posegraph::{self, Link, PoseGraphError, PoseGraphOptions, Prior, Solution};
 use crate::warp::Warp;
-use nalgebra::Vector3;
+use nalgebra::{Matrix3, Vector3};
 use std::collections::{BTreeMap, BTreeSet};
 
 /// Every merge parameter.
@@ -285,6 +285,44 @@ pub struct Priors<'a> {
     pub still: &'a [usize],
 }
 
+/// A link's information is at least this share of the sigmas' diagonal, so that walls that
+/// all run one way leave the solve well posed.
+const LINK_INFORMATION_FLOOR: f64 = 0.01;
+
+/// The information of a link `a_map_from_b_map` in map B's frame at its origin (see
+/// [`Link::information`]), from its agreeing walls' `information` in A's cells: their shape,
+/// scaled so that the mean information across a wall is that of
+/// [`MergeOptions::link_sigma_cells`]. How many walls agree is the link's weight's business.
+fn link_information(
+    a: &OccupancyGrid,
+    a_map_from_b_map: &Se2,
+    information: &Matrix3<f64>,
+    options: &MergeOptions,
+) -> Option<Matrix3<f64>> {
+    let across = information[(0, 0)] + information[(1, 1)];
+    if !(across > 0.0 && information.iter().all(|v| v.is_finite())) {
+        return None;
+    }
+    let res = a.geometry().res_m_per_cell();
+    // A point p of B's map lands in A's cells at q = (R·p + t) / res: a motion (δp, δθ) of B
+    // in its own frame moves it by (R·δp - δθ·t⊥) / res, turning it by δθ about A's origin.
+    let m = a.geometry().map_from_grid().inverse() * a_map_from_b_map;
+    let t = m.translation.vector;
+    let mut k = Matrix3::zeros();
+    k.fixed_view_mut::<2, 2>(0, 0)
+        .copy_from(&(m.rotation.to_rotation_matrix().into_inner() / res));
+    k[(0, 2)] = t.y / res;
+    k[(1, 2)] = -t.x / res;
+    k[(2, 2)] = 1.0;
+    let scale = 2.0 / (across * options.link_sigma_cells.powi(2));
+    let ixy = 1.0 / (options.link_sigma_cells * res).powi(2);
+    let floor = Vector3::new(ixy, ixy, 1.0 / options.link_sigma_theta_rad.powi(2));
+    Some(
+        k.transpose() * information * k * scale
+            + Matrix3::from_diagonal(&(floor * LINK_INFORMATION_FLOOR)),
+    )
+}
+
 /// Aligns every pair and solves for every map's pose in map 0's frame, from `priors`.
 pub fn estimate(
     maps: &[&PreparedMap],
@@ -527,6 +565,12 @@ pub fn estimate(
                 weight: p.alignment.confidence.max(1e-3),
                 sigma_xy_m: options.link_sigma_cells * res,
                 sigma_theta_rad: options.link_sigma_theta_rad,
+                information: link_information(
+                    maps[p.i].grid(),
+                    &t,
+                    &p.alignment.agreement.information,
+                    options,
+                ),
             })
         })
         .collect();
@@ -876,6 +920,44 @@ mod tests {
         let p = g.cell_centre_m(3, 4);
         assert_eq!(fine.value_at(p), Some(100));
         assert_eq!(finest_resolution(&[&grid, &fine]), Some(0.05));
+    }
+
+    #[test]
+    fn link_information_is_the_walls_information_seen_from_b() {
+        use nalgebra::{Point2, Vector2};
+        let res = 0.05;
+        let g = GridGeometry::new(100, 100, res, se2(1.0, -2.0, 0.3)).unwrap();
+        let a = OccupancyGrid::filled(g, 0);
+        let a_from_b = se2(4.0, 1.0, -0.7);
+        // Walls in A's cells: position, normal's direction, straightness.
+        let walls = [
+            ((10.0, 20.0), 0.0, 1.0),
+            ((60.0, 25.0), 1.2, 0.7),
+            ((30.0, 80.0), 2.5, 0.9),
+            ((75.0, 70.0), -0.4, 1.0),
+        ];
+        let b_from_cells = a_from_b.inverse() * g.map_from_grid();
+        let (mut in_a, mut in_b) = (Matrix3::zeros(), Matrix3::zeros());
+        for ((x, y), angle, w) in walls {
+            let (ux, uy) = (f64::cos(angle), f64::sin(angle));
+            let j = Vector3::new(ux, uy, uy * x - ux * y);
+            in_a += w * j * j.transpose();
+            // The same wall in B's map frame, and how far a motion of B moves it across
+            // itself, in A's cells.
+            let p = b_from_cells * Point2::new(x * res, y * res);
+            let n = b_from_cells.rotation * Vector2::new(ux, uy);
+            let jb = Vector3::new(n.x, n.y, n.y * p.x - n.x * p.y) / res;
+            in_b += w * jb * jb.transpose();
+        }
+        let o = MergeOptions::default();
+        let got = link_information(&a, &a_from_b, &in_a, &o).unwrap();
+        let scale = 2.0 / (in_a[(0, 0)] + in_a[(1, 1)]);
+        let ixy = 1.0 / (o.link_sigma_cells * res).powi(2);
+        let floor = Vector3::new(ixy, ixy, 1.0 / o.link_sigma_theta_rad.powi(2));
+        let want = in_b * scale + Matrix3::from_diagonal(&(floor * LINK_INFORMATION_FLOOR));
+        assert!((got - want).norm() < 1e-9 * want.norm(), "{got} {want}");
+        // No agreeing wall, no information of its own: the sigmas serve.
+        assert!(link_information(&a, &a_from_b, &Matrix3::zeros(), &o).is_none());
     }
 
     #[test]

@@ -22,7 +22,9 @@
 //!    inconsistent. When no link has an excess, the worst inconsistent cycle's links are the
 //!    suspects. When several links are equally suspect (a lone inconsistent triangle: every link
 //!    is in one bad cycle and nothing else), cycles cannot tell which is wrong, and the **least
-//!    confident** suspect is dropped (lowest weight, then highest index): a guess, reported as
+//!    confident** suspect is dropped (lowest weight times the heading information its walls
+//!    give, if it has any, then highest index: a link fitted on a small patch of walls carries
+//!    a heading error furthest and is likelier to be off): a guess, reported as
 //!    [`RejectReason::LeastConfidentOfSuspects`] so callers can tell it from a clear vote.
 //! 2. **Initial poses** compose links along the most confident chains from the anchor
 //!    (Dijkstra on `-ln(weight)`). Maps not reached are seeded from their tightest prior and
@@ -56,6 +58,12 @@ pub struct Link {
     pub sigma_xy_m: f64,
     /// Standard deviation of the rotation, radians.
     pub sigma_theta_rad: f64,
+    /// The link's information on `(δx, δy, δθ)`, a small motion of map j in its own frame
+    /// (metres and radians at its origin), if its evidence says more than the sigmas: walls
+    /// that agree over a small area pin the heading less than walls far apart. The refinement
+    /// takes it, times `weight`, in place of the sigmas' diagonal; the sigmas still seed the
+    /// initial poses and gates.
+    pub information: Option<Matrix3<f64>>,
 }
 
 /// A known pose of map `i` in the anchor's frame (e.g. `--known-pose`): a soft constraint.
@@ -313,6 +321,8 @@ fn link_valid(l: &Link, n: usize) -> bool {
         && l.weight <= 1.0
         && positive(l.sigma_xy_m)
         && positive(l.sigma_theta_rad)
+        && l.information
+            .is_none_or(|m| m.iter().all(|v| v.is_finite()) && (0..3).all(|k| m[(k, k)] > 0.0))
 }
 
 /// One traversal step of a cycle: the link and whether it is walked from `i` to `j`.
@@ -520,11 +530,13 @@ fn reject_inconsistent(
         let top = suspects.iter().map(|&k| excess(k)).max().unwrap_or(0);
         suspects.retain(|&k| excess(k) == top);
         suspects.sort_unstable();
-        // Least confident first; of equals, the highest index.
+        // Least confident first, as its weight says and as firmly as its walls pin its
+        // heading (the error a chain carries furthest); of equals, the highest index.
+        let trust = |k: usize| links[k].weight * heading_information(&links[k]);
         let Some(&k) = suspects
             .iter()
             .rev()
-            .min_by(|&&p, &&q| links[p].weight.total_cmp(&links[q].weight))
+            .min_by(|&&p, &&q| trust(p).total_cmp(&trust(q)))
         else {
             return;
         };
@@ -545,6 +557,21 @@ fn reject_inconsistent(
                 }
             },
         ));
+    }
+}
+
+/// How firmly a link pins its heading: the information on its heading that no shift of
+/// the map explains (the Schur complement of the translation block), or the sigmas' when the
+/// link brings no information of its own.
+fn heading_information(l: &Link) -> f64 {
+    let Some(m) = l.information else {
+        return 1.0 / l.sigma_theta_rad.powi(2);
+    };
+    let t = m.fixed_view::<2, 2>(0, 0).into_owned();
+    let b = m.fixed_view::<2, 1>(0, 2).into_owned();
+    match t.try_inverse() {
+        Some(inv) => (m[(2, 2)] - (b.transpose() * inv * b)[(0, 0)]).max(0.0),
+        None => m[(2, 2)],
     }
 }
 
@@ -678,10 +705,10 @@ struct Graph<'a> {
     options: &'a PoseGraphOptions,
 }
 
-/// One factor linearised: residual, information diagonal, and Jacobian blocks per pose.
+/// One factor linearised: residual, information, and Jacobian blocks per pose.
 struct Factor {
     e: Vector3<f64>,
-    info: Vector3<f64>,
+    info: Matrix3<f64>,
     blocks: [(usize, Matrix3<f64>); 2],
     count: usize,
 }
@@ -715,10 +742,12 @@ impl Graph<'_> {
             let mut b = Matrix3::zeros();
             b.fixed_view_mut::<2, 2>(0, 0).copy_from(&(rz_t * ri_t));
             b[(2, 2)] = 1.0;
-            let ixy = l.weight / l.sigma_xy_m.powi(2);
+            let ixy = 1.0 / l.sigma_xy_m.powi(2);
+            let diagonal =
+                || Matrix3::from_diagonal(&Vector3::new(ixy, ixy, 1.0 / l.sigma_theta_rad.powi(2)));
             out.push(Factor {
                 e: Vector3::new(et.x, et.y, etheta),
-                info: Vector3::new(ixy, ixy, l.weight / l.sigma_theta_rad.powi(2)),
+                info: l.information.unwrap_or_else(diagonal) * l.weight,
                 blocks: [(l.i, a), (l.j, b)],
                 count: 2,
             });
@@ -736,7 +765,11 @@ impl Graph<'_> {
                     x.y - t.y,
                     wrap_angle(x.z - p.anchor_from_i.rotation.angle()),
                 ),
-                info: Vector3::new(ixy, ixy, 1.0 / p.sigma_theta_rad.powi(2)),
+                info: Matrix3::from_diagonal(&Vector3::new(
+                    ixy,
+                    ixy,
+                    1.0 / p.sigma_theta_rad.powi(2),
+                )),
                 blocks: [(p.i, Matrix3::identity()), (p.i, Matrix3::zeros())],
                 count: 1,
             });
@@ -759,7 +792,7 @@ impl Graph<'_> {
         let factors = self.factors(state, placed);
         factors
             .iter()
-            .map(|f| self.robust(f.e.component_mul(&f.info).dot(&f.e)).0)
+            .map(|f| self.robust(f.e.dot(&(f.info * f.e))).0)
             .sum()
     }
 
@@ -774,8 +807,8 @@ impl Graph<'_> {
         let mut h = DMatrix::zeros(dim, dim);
         let mut g = DVector::zeros(dim);
         for f in self.factors(state, placed) {
-            let w = self.robust(f.e.component_mul(&f.info).dot(&f.e)).1;
-            let info = Matrix3::from_diagonal(&(f.info * w));
+            let w = self.robust(f.e.dot(&(f.info * f.e))).1;
+            let info = f.info * w;
             for &(p, jp) in &f.blocks[..f.count] {
                 let Some(vp) = var[p] else { continue };
                 let gp = jp.transpose() * info * f.e;
@@ -887,6 +920,7 @@ mod tests {
             weight,
             sigma_xy_m: 0.05,
             sigma_theta_rad: 0.01,
+            information: None,
         }
     }
 
@@ -921,6 +955,31 @@ mod tests {
             se2(10.5, 9.0, -3.0),
             se2(-0.5, 10.0, 1.2),
         ]
+    }
+
+    #[test]
+    fn a_link_whose_walls_pin_its_heading_weakly_gives_way_on_heading() {
+        // A loop of three maps; link 0-2 is 0.4 degrees off in heading. With the sigmas'
+        // diagonal every link pulls alike and the error is shared; when that link's
+        // information says its heading is weakly known (walls close together), the loop
+        // keeps the heading the other two links give.
+        let truth = vec![Se2::identity(), se2(8.0, 0.0, 0.5), se2(8.0, 8.0, 1.0)];
+        let off = se2(0.0, 0.0, 0.4f64.to_radians());
+        let mut links = vec![
+            true_link(&truth, 0, 1, 0.9, Se2::identity()),
+            true_link(&truth, 1, 2, 0.9, Se2::identity()),
+            true_link(&truth, 0, 2, 0.9, off),
+        ];
+        let heading_error = |links: &[Link]| error(&solve_default(3, links, &[]), &truth, 2).1;
+        let shared = heading_error(&links);
+        let (ixy, ith) = (1.0 / 0.05f64.powi(2), 1.0 / 0.01f64.powi(2));
+        links[2].information = Some(Matrix3::from_diagonal(&Vector3::new(ixy, ixy, ith / 100.0)));
+        let weak = heading_error(&links);
+        assert!(shared > 0.1f64.to_radians(), "{shared}");
+        assert!(weak < 0.3 * shared, "{weak} against {shared}");
+        // Information that is not finite or not positive makes the link unusable.
+        links[2].information = Some(Matrix3::zeros());
+        assert!(!solve_default(3, &links, &[]).accepted[2]);
     }
 
     #[test]
@@ -1009,6 +1068,32 @@ mod tests {
             )]
         ));
         assert_matches_truth(&sol, &truth, 1e-6, 1e-6);
+    }
+
+    #[test]
+    fn of_equal_suspects_the_one_its_walls_pin_least_goes() {
+        // The same lone bad triangle, the bad link now the most confident by weight but
+        // fitted on walls that pin its heading a tenth as well as the others': it goes.
+        let truth = vec![Se2::identity(), se2(5.0, 1.0, 0.7), se2(2.0, 6.0, -2.0)];
+        let bad = se2(-1.5, 1.4, -30f64.to_radians());
+        let (ixy, ith) = (1.0 / 0.05f64.powi(2), 1.0 / 0.01f64.powi(2));
+        let pinned = |heading: f64| Some(Matrix3::from_diagonal(&Vector3::new(ixy, ixy, heading)));
+        let mut links = vec![
+            true_link(&truth, 0, 1, 0.8, Se2::identity()),
+            true_link(&truth, 1, 2, 0.9, bad),
+            true_link(&truth, 2, 0, 0.8, Se2::identity()),
+        ];
+        links[0].information = pinned(ith);
+        links[1].information = pinned(ith / 10.0);
+        links[2].information = pinned(ith);
+        let sol = solve_default(3, &links, &[]);
+        assert_eq!(sol.accepted, vec![true, false, true], "{:?}", sol.rejected);
+        assert_matches_truth(&sol, &truth, 1e-6, 1e-6);
+        // With no information of their own, the weight alone decides: a good link goes.
+        for l in &mut links {
+            l.information = None;
+        }
+        assert!(solve_default(3, &links, &[]).accepted[1]);
     }
 
     #[test]

@@ -11,10 +11,13 @@
 //! wall but nothing about where along it: a hallway matches itself shifted by any amount. So
 //! each agreeing wall cell also contributes its wall's normal to a direction tensor, whose
 //! smaller eigenvalue is how much agreeing wall constrains the least constrained direction.
+//! The same walls give the placement's information matrix ([`Agreement::information`]): how
+//! well they pin B's pose across each wall, and its heading by how far apart they lie, so a
+//! small overlap says little about the heading and a corridor little about its length.
 
 use crate::fields::{CellKind, Fields};
 use crate::geometry::{SymTensor2, floor_i64};
-use nalgebra::{Isometry2, Point2};
+use nalgebra::{Isometry2, Matrix3, Point2, Vector3};
 use std::borrow::Cow;
 
 /// Verification thresholds.
@@ -72,6 +75,11 @@ pub struct Agreement {
     /// Cells where both maps are known: the area the two maps can be checked against each
     /// other on (the mean of the two directions' estimates).
     pub overlap_cells: f64,
+    /// Information of the agreeing walls on a small motion of B, `(δx, δy)` in A's cells and
+    /// `δθ` about A's cell origin: each agreeing wall cell adds `w·JᵀJ` with `J = [n, n·q⊥]`,
+    /// its normal `n` and position `q` in A's cells, `w` its wall's straightness (point to
+    /// line: it pins B across its wall only). Its shape, not its scale, is what it says.
+    pub information: Matrix3<f64>,
 }
 
 impl Agreement {
@@ -119,6 +127,8 @@ struct Tally {
     checked: usize,
     /// Direction tensor of the agreeing walls' normals, in the common frame.
     tensor: SymTensor2,
+    /// See [`Agreement::information`], in the common frame.
+    information: Matrix3<f64>,
 }
 
 /// The unit normal of the wall through wall cell `(c, r)` of `fields`, weighted by the wall's
@@ -171,13 +181,13 @@ fn wall_normals(fields: &Fields, radius: i64) -> Cow<'_, [[f64; 2]]> {
     }
 }
 
-/// Counts `from`'s walls landing on `onto`; normals are turned by `to_common` (radians) into
-/// the frame the two directions' tensors are summed in.
+/// Counts `from`'s walls landing on `onto`; `common_from_walls` takes `from`'s cells into the
+/// frame the two directions' tensors are summed in.
 fn count(
     from: &Fields,
     onto: &Fields,
     onto_from_walls: &Isometry2<f64>,
-    to_common: f64,
+    common_from_walls: &Isometry2<f64>,
     within: &Within<'_>,
     options: &VerifyOptions,
 ) -> Tally {
@@ -187,8 +197,9 @@ fn count(
         overlap: 0,
         checked: 0,
         tensor: SymTensor2::default(),
+        information: Matrix3::zeros(),
     };
-    let (sin, cos) = to_common.sin_cos();
+    let (sin, cos) = common_from_walls.rotation.angle().sin_cos();
     let walls = &from.walls;
     // A region is small: every wall of it counts.
     let stride = match within {
@@ -228,6 +239,9 @@ fn count(
             let w = (x * x + y * y).sqrt();
             if w > 0.0 {
                 out.tensor.add_outer(x, y, 1.0 / w);
+                let c = common_from_walls * p;
+                let j = Vector3::new(x, y, y * c.x - x * c.y) / w;
+                out.information += w * j * j.transpose();
             }
         } else if kind == CellKind::Free && d > options.conflict_cells {
             out.conflict += 1;
@@ -318,8 +332,8 @@ fn measure(
     options: &VerifyOptions,
 ) -> Agreement {
     let b_from_a = a_from_b.inverse();
-    let ab = count(b, a, a_from_b, a_from_b.rotation.angle(), b_part, options);
-    let ba = count(a, b, &b_from_a, 0.0, a_part, options);
+    let ab = count(b, a, a_from_b, a_from_b, b_part, options);
+    let ba = count(a, b, &b_from_a, &Isometry2::identity(), a_part, options);
     let tensor = ab.tensor.plus(&ba.tensor);
     let known_overlap_source = known_overlap(b, a, a_from_b, b_part);
     let known_overlap_target = known_overlap(a, b, &b_from_a, a_part);
@@ -332,6 +346,7 @@ fn measure(
         checked_target: ba.checked,
         known_overlap_source,
         known_overlap_target,
+        information: ab.information + ba.information,
         cross_agree: tensor.min_eigenvalue().max(0.0),
         weak_axis: tensor.major_axis() + std::f64::consts::FRAC_PI_2,
         overlap_cells: 0.5
@@ -425,6 +440,38 @@ mod tests {
         let room = Fields::new(&room(), &FieldOptions::default()).unwrap();
         let r = agreement(&room, &room, &se2(0.0, 0.0, 0.0), &o);
         assert!(r.cross_agree > 100.0, "{r:?}");
+    }
+
+    /// Heading information that no shift explains: the Schur complement of the translation
+    /// block, per unit of information across the walls.
+    fn heading_information(m: &Matrix3<f64>) -> f64 {
+        let t = m.fixed_view::<2, 2>(0, 0).into_owned();
+        let b = m.fixed_view::<2, 1>(0, 2).into_owned();
+        let inv = t.try_inverse().unwrap();
+        (m[(2, 2)] - (b.transpose() * inv * b)[(0, 0)]) / t.trace()
+    }
+
+    #[test]
+    fn information_pins_heading_by_how_far_apart_the_walls_lie() {
+        let o = VerifyOptions::default();
+        let info = |g: &OccupancyGrid| {
+            let f = Fields::new(g, &FieldOptions::default()).unwrap();
+            agreement(&f, &f, &se2(0.0, 0.0, 0.0), &o).information
+        };
+        // A hallway says nothing along itself.
+        let g = GridGeometry::new(80, 12, 0.05, se2(0.0, 0.0, 0.0)).unwrap();
+        let mut hall = OccupancyGrid::filled(g, FREE);
+        for c in 0..80 {
+            hall.set(c, 0, OCCUPIED);
+            hall.set(c, 11, OCCUPIED);
+        }
+        let h = info(&hall);
+        assert!(h[(0, 0)] < 0.05 * h[(1, 1)], "{h}");
+        // A room twice as wide and long: about four times the heading information per unit
+        // across the walls (a little more: corners, whose normals blur, weigh less in it).
+        let (small, large) = (info(&walled_room(60, 40)), info(&walled_room(120, 80)));
+        let ratio = heading_information(&large) / heading_information(&small);
+        assert!((3.5..5.0).contains(&ratio), "{ratio}");
     }
 
     #[test]
