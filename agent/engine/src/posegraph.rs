@@ -60,9 +60,11 @@ pub struct Link {
     pub sigma_theta_rad: f64,
     /// The link's information on `(δx, δy, δθ)`, a small motion of map j in its own frame
     /// (metres and radians at its origin), if its evidence says more than the sigmas: walls
-    /// that agree over a small area pin the heading less than walls far apart. The refinement
-    /// takes it, times `weight`, in place of the sigmas' diagonal; the sigmas still seed the
-    /// initial poses and gates.
+    /// that agree over a small area pin the heading less than walls far apart. The cycle
+    /// check takes it to tell equally suspect links apart. The refinement still pulls with
+    /// the sigmas: with this information in their place, the demo swarms' placements came
+    /// out up to three times further off (seed 8: 0.142 m and 0.91 degrees against 0.043 m),
+    /// though a replay's chain through a small link came out better.
     pub information: Option<Matrix3<f64>>,
 }
 
@@ -742,12 +744,14 @@ impl Graph<'_> {
             let mut b = Matrix3::zeros();
             b.fixed_view_mut::<2, 2>(0, 0).copy_from(&(rz_t * ri_t));
             b[(2, 2)] = 1.0;
-            let ixy = 1.0 / l.sigma_xy_m.powi(2);
-            let diagonal =
-                || Matrix3::from_diagonal(&Vector3::new(ixy, ixy, 1.0 / l.sigma_theta_rad.powi(2)));
+            let ixy = l.weight / l.sigma_xy_m.powi(2);
             out.push(Factor {
                 e: Vector3::new(et.x, et.y, etheta),
-                info: l.information.unwrap_or_else(diagonal) * l.weight,
+                info: Matrix3::from_diagonal(&Vector3::new(
+                    ixy,
+                    ixy,
+                    l.weight / l.sigma_theta_rad.powi(2),
+                )),
                 blocks: [(l.i, a), (l.j, b)],
                 count: 2,
             });
@@ -958,31 +962,6 @@ mod tests {
     }
 
     #[test]
-    fn a_link_whose_walls_pin_its_heading_weakly_gives_way_on_heading() {
-        // A loop of three maps; link 0-2 is 0.4 degrees off in heading. With the sigmas'
-        // diagonal every link pulls alike and the error is shared; when that link's
-        // information says its heading is weakly known (walls close together), the loop
-        // keeps the heading the other two links give.
-        let truth = vec![Se2::identity(), se2(8.0, 0.0, 0.5), se2(8.0, 8.0, 1.0)];
-        let off = se2(0.0, 0.0, 0.4f64.to_radians());
-        let mut links = vec![
-            true_link(&truth, 0, 1, 0.9, Se2::identity()),
-            true_link(&truth, 1, 2, 0.9, Se2::identity()),
-            true_link(&truth, 0, 2, 0.9, off),
-        ];
-        let heading_error = |links: &[Link]| error(&solve_default(3, links, &[]), &truth, 2).1;
-        let shared = heading_error(&links);
-        let (ixy, ith) = (1.0 / 0.05f64.powi(2), 1.0 / 0.01f64.powi(2));
-        links[2].information = Some(Matrix3::from_diagonal(&Vector3::new(ixy, ixy, ith / 100.0)));
-        let weak = heading_error(&links);
-        assert!(shared > 0.1f64.to_radians(), "{shared}");
-        assert!(weak < 0.3 * shared, "{weak} against {shared}");
-        // Information that is not finite or not positive makes the link unusable.
-        links[2].information = Some(Matrix3::zeros());
-        assert!(!solve_default(3, &links, &[]).accepted[2]);
-    }
-
-    #[test]
     fn noisy_consistent_loop_recovers_truth() {
         let truth = square();
         let noise = [
@@ -1094,6 +1073,9 @@ mod tests {
             l.information = None;
         }
         assert!(solve_default(3, &links, &[]).accepted[1]);
+        // Information that is not finite or not positive makes a link unusable.
+        links[1].information = Some(Matrix3::zeros());
+        assert!(!solve_default(3, &links, &[]).accepted[1]);
     }
 
     #[test]
