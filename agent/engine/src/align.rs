@@ -515,12 +515,22 @@ pub(crate) fn refine(
     // A shift by whole cells moves every point's cell by the same whole cells: one transform
     // of the points per angle, then integer lookups for the window.
     let mut cells = Vec::with_capacity(points.len());
+    let mut sums = Vec::new();
     for a in -angle_steps..=angle_steps {
         let turned = around(start, f64::from(a) * angle_step, 0.0, 0.0);
         cells_under(points, &turned, &mut cells);
+        // Every offset's score at once where the window stays on the field; the same sums,
+        // visited in the same order, as one offset at a time.
+        let whole = field.window_sums(&cells, window_cells, &mut sums);
+        let mut at = 0;
         for dy in -window_cells..=window_cells {
             for dx in -window_cells..=window_cells {
-                let s = score_shifted(field, &cells, dx, dy);
+                let s = if whole {
+                    sums[at]
+                } else {
+                    score_shifted(field, &cells, dx, dy)
+                };
+                at += 1;
                 if s > best_score {
                     best_score = s;
                     best = Isometry2::translation(f64::from(dx), f64::from(dy)) * turned;
@@ -531,27 +541,30 @@ pub(crate) fn refine(
     let mut current = smooth_score(field, points, &best);
     let (mut step, mut astep) = (0.5, angle_step * 0.5);
     for _ in 0..4 {
-        loop {
-            let mut improved = false;
-            for (dth, dx, dy) in [
-                (astep, 0.0, 0.0),
-                (-astep, 0.0, 0.0),
-                (0.0, step, 0.0),
-                (0.0, -step, 0.0),
-                (0.0, 0.0, step),
-                (0.0, 0.0, -step),
-            ] {
-                let t = around(&best, dth, dx, dy);
-                let s = smooth_score(field, points, &t);
-                if s > current + 1e-9 {
-                    current = s;
-                    best = t;
-                    improved = true;
-                }
+        let moves = [
+            (astep, 0.0, 0.0),
+            (-astep, 0.0, 0.0),
+            (0.0, step, 0.0),
+            (0.0, -step, 0.0),
+            (0.0, 0.0, step),
+            (0.0, 0.0, -step),
+        ];
+        // The moves in turn, round and round, until all six in a row failed from where the
+        // climb stands: a move tried again from the same place scores the same and fails
+        // again, so passes that end in a full pass without a gain accept exactly these moves.
+        let (mut k, mut failed) = (0, 0);
+        while failed < moves.len() {
+            let (dth, dx, dy) = moves[k];
+            let t = around(&best, dth, dx, dy);
+            let s = smooth_score(field, points, &t);
+            if s > current + 1e-9 {
+                current = s;
+                best = t;
+                failed = 0;
+            } else {
+                failed += 1;
             }
-            if !improved {
-                break;
-            }
+            k = (k + 1) % moves.len();
         }
         step *= 0.5;
         astep *= 0.5;

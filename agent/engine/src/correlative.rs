@@ -57,9 +57,66 @@ impl ScoreField {
         )
     }
 
-    /// Score at a fractional cell position, interpolated bilinearly between cell centres.
+    /// Score at a fractional cell position, interpolated bilinearly between cell centres
+    /// (inlined: refinement's hill climb reads it for every point of every step).
+    #[inline]
     pub fn interpolate(&self, p: Point2<f64>) -> f64 {
-        grid::bilinear(&self.scores, self.width as usize, p.x, p.y)
+        grid::bilinear_sized(
+            &self.scores,
+            self.width as usize,
+            self.height as usize,
+            p.x,
+            p.y,
+        )
+    }
+
+    /// The sums of the scores under `cells` shifted by every whole-cell offset `(dx, dy)` of
+    /// `-window..=window` each way, row by row (`dy` outer, `dx` inner) into `sums`; `false`
+    /// (and `sums` untouched) when some shifted cell would leave the field, where the caller
+    /// scores each offset cell by cell. Every cell's row of `2 * window + 1` offsets is one
+    /// contiguous slice, so a window costs a pass over slices rather than a checked read per
+    /// cell and offset; the sums are exact integers, the same in any order.
+    pub(crate) fn window_sums(
+        &self,
+        cells: &[(i32, i32)],
+        window: i32,
+        sums: &mut Vec<i64>,
+    ) -> bool {
+        if window < 0 {
+            return false;
+        }
+        let Some((c0, r0, c1, r1)) = cells.iter().fold(None, |b, &(c, r)| {
+            Some(
+                b.map_or((c, r, c, r), |(c0, r0, c1, r1): (i32, i32, i32, i32)| {
+                    (c0.min(c), r0.min(r), c1.max(c), r1.max(r))
+                }),
+            )
+        }) else {
+            return false;
+        };
+        let fits = |lo: i32, hi: i32, n: i32| {
+            i64::from(lo) - i64::from(window) >= 0
+                && i64::from(hi) + i64::from(window) < i64::from(n)
+        };
+        if !fits(c0, c1, self.width) || !fits(r0, r1, self.height) {
+            return false;
+        }
+        let (w, span) = (self.width as usize, 2 * window as usize + 1);
+        sums.clear();
+        sums.resize(span * span, 0);
+        for (k, row) in sums.chunks_exact_mut(span).enumerate() {
+            // Row `dy = k - window`; its first offset `dx = -window`.
+            for &(c, r) in cells {
+                let at = (r - window) as usize + k;
+                let first = at * w + (c - window) as usize;
+                if let Some(values) = self.scores.get(first..first + span) {
+                    for (sum, &v) in row.iter_mut().zip(values) {
+                        *sum += i64::from(v);
+                    }
+                }
+            }
+        }
+        true
     }
 }
 

@@ -532,6 +532,21 @@ pub fn cell_or_zero<T: Copy + Default>(
 /// of alignment and of scan matching are both read this way.
 pub fn bilinear<T: Copy + Default + Into<f64>>(values: &[T], width: usize, x: f64, y: f64) -> f64 {
     let height = values.len().checked_div(width).unwrap_or(0);
+    bilinear_sized(values, width, height, x, y)
+}
+
+/// [`bilinear`] of a field `width` x `height` cells, for callers that know the height: small
+/// enough to inline into a loop over points (refinement's and scan matching's hill climbs
+/// read it millions of times), the usual point, whose four cells are all on the field, taking
+/// one branch.
+#[inline]
+pub fn bilinear_sized<T: Copy + Default + Into<f64>>(
+    values: &[T],
+    width: usize,
+    height: usize,
+    x: f64,
+    y: f64,
+) -> f64 {
     let (x, y) = (x - 0.5, y - 0.5);
     let (c, r) = (floor_i64(x), floor_i64(y));
     let (fx, fy) = (x - c as f64, y - r as f64);
@@ -546,19 +561,33 @@ pub fn bilinear<T: Copy + Default + Into<f64>>(values: &[T], width: usize, x: f6
             _ => [0.0; 4],
         }
     } else {
-        let at = |dc: i64, dr: i64| -> f64 {
-            cell_or_zero(
-                values,
-                width,
-                height,
-                c.saturating_add(dc),
-                r.saturating_add(dr),
-            )
-            .into()
-        };
-        [at(0, 0), at(1, 0), at(0, 1), at(1, 1)]
+        corners_or_zero(values, width, height, c, r)
     };
     (1.0 - fy) * ((1.0 - fx) * v00 + fx * v10) + fy * ((1.0 - fx) * v01 + fx * v11)
+}
+
+/// The four cells from `(c, r)` to `(c + 1, r + 1)`, zero off the field: [`bilinear_sized`]'s
+/// rare case, kept out of line.
+#[cold]
+#[inline(never)]
+fn corners_or_zero<T: Copy + Default + Into<f64>>(
+    values: &[T],
+    width: usize,
+    height: usize,
+    c: i64,
+    r: i64,
+) -> [f64; 4] {
+    let at = |dc: i64, dr: i64| -> f64 {
+        cell_or_zero(
+            values,
+            width,
+            height,
+            c.saturating_add(dc),
+            r.saturating_add(dr),
+        )
+        .into()
+    };
+    [at(0, 0), at(1, 0), at(0, 1), at(1, 1)]
 }
 
 /// A fully known free room of `w` x `h` cells at 0.05 m, with one-cell walls all round: what

@@ -166,9 +166,11 @@ impl Field {
         engine::grid::cell_or_zero(&self.values, self.width, self.height, c, r)
     }
 
-    /// Bilinear between cell centres.
+    /// Bilinear between cell centres (inlined: the refinement reads it for every point of
+    /// every step).
+    #[inline]
     fn interpolate(&self, x: f64, y: f64) -> f64 {
-        engine::grid::bilinear(&self.values, self.width, x, y)
+        engine::grid::bilinear_sized(&self.values, self.width, self.height, x, y)
     }
 }
 
