@@ -72,22 +72,34 @@ pub(super) fn jumped(old: &OccupancyGrid, new: &OccupancyGrid) -> bool {
         return true;
     }
     let (dx, dy) = (offset.x.round() as i64, offset.y.round() as i64);
-    let wall = |v: Option<i8>| v.is_some_and(|v| v >= WALL_THRESHOLD);
+    let wall = |v: i8| v >= WALL_THRESHOLD;
+    let (wo, wn, hn) = (
+        go.width() as usize,
+        i64::from(gn.width()),
+        i64::from(gn.height()),
+    );
     let (mut walls, mut gone) = (0u64, 0u64);
     // Every second cell of every second row: walls are two or three cells thick, and this
-    // runs on every revision a peer sends.
-    for row in (0..go.height()).step_by(2) {
-        for col in (0..go.width()).step_by(2) {
-            if !wall(old.get(col, row)) {
+    // runs on every revision a peer sends. A row at a time, as slices: the cell of `new` a
+    // wall of `old` lands on is the same row of `new` for the whole row.
+    for (row, cells) in old.cells().chunks_exact(wo.max(1)).enumerate().step_by(2) {
+        let r = row as i64 + dy;
+        let landed = if (0..hn).contains(&r) {
+            let start = r as usize * wn as usize;
+            new.cells().get(start..start + wn as usize)
+        } else {
+            None
+        };
+        for (col, &v) in cells.iter().enumerate().step_by(2) {
+            if !wall(v) {
                 continue;
             }
             walls += 1;
-            let (c, r) = (i64::from(col) + dx, i64::from(row) + dy);
-            let now = u32::try_from(c)
-                .ok()
-                .zip(u32::try_from(r).ok())
-                .and_then(|(c, r)| new.get(c, r));
-            if !wall(now) {
+            let c = col as i64 + dx;
+            let now = landed
+                .filter(|_| (0..wn).contains(&c))
+                .and_then(|l| l.get(c as usize).copied());
+            if !now.is_some_and(wall) {
                 gone += 1;
             }
         }
