@@ -205,8 +205,15 @@ impl Plan {
         let (w, h) = (geo.width() as usize, geo.height() as usize);
         let n = w * h;
         let start = sr as usize * w + sc as usize;
-        // This search's passable cells: the map's, plus unknown ones near the robot.
-        let mut pass = trav.passable.clone();
+        // This search's step cost factor per cell, zero where it may not go: the map's
+        // passable cells, plus unknown ones near the robot. One array for both, so a
+        // neighbour costs one read (factors are at least 100, never zero).
+        let mut step: Vec<u16> = trav
+            .passable
+            .iter()
+            .zip(&trav.factor_pct)
+            .map(|(&p, &f)| if p { f } else { 0 })
+            .collect();
         let unknown_r = (options.unknown_near_robot_m / geo.res_m_per_cell()).max(0.0);
         let k = unknown_r.floor() as i64;
         for dr in -k..=k {
@@ -220,10 +227,11 @@ impl Plan {
                 if trav.classes[j] == CellClass::Unknown
                     && trav.clearance_sq[j] > trav.inflation_sq_cells
                 {
-                    pass[j] = true;
+                    step[j] = trav.factor_pct[j];
                 }
             }
         }
+        let pass = |i: usize| step[i] != 0;
         let mut cost = vec![NONE; n];
         let mut parent = vec![NONE; n];
         // Dial's algorithm: integer costs, every step at most `max_step`, so a ring of
@@ -237,6 +245,28 @@ impl Plan {
         let mut pending = 1usize;
         cost[start] = 0;
         buckets[0].push(start as u32);
+        // Each neighbour as linear offsets: of the cell itself, and of the two cells a
+        // diagonal step passes (the cell beside along the row, and along the column).
+        let wi = w as isize;
+        let moves = NEIGHBOURS_8.map(|(dc, dr)| {
+            let diagonal = dc != 0 && dr != 0;
+            let base = if diagonal {
+                STEP_DIAGONAL
+            } else {
+                STEP_STRAIGHT
+            };
+            (
+                dc,
+                dr,
+                dr as isize * wi + dc as isize,
+                dc as isize,
+                dr as isize * wi,
+                diagonal,
+                base,
+            )
+        });
+        // Cell indices fit u32 (the buckets hold them so): a 32-bit division per cell.
+        let (wu, hu) = (w as u32, h as u32);
         let mut d = 0u32;
         while pending > 0 && d != NONE {
             let slot = d as usize & mask;
@@ -246,39 +276,34 @@ impl Plan {
                 if cost[u] != d {
                     continue; // Superseded by a cheaper way in.
                 }
-                let (c, r) = ((u % w) as i64, (u / w) as i64);
+                let (c, r) = (i64::from(u as u32 % wu), i64::from(u as u32 / wu));
                 // Away from the edges no neighbour can be off the grid.
-                let interior = c > 0 && r > 0 && c + 1 < w as i64 && r + 1 < h as i64;
-                let escaping = !pass[u];
-                for (dc, dr) in NEIGHBOURS_8 {
-                    let (nc, nr) = (c + dc, r + dr);
-                    if !interior && (nc < 0 || nr < 0 || nc >= w as i64 || nr >= h as i64) {
-                        continue;
+                let interior = c > 0 && r > 0 && c + 1 < i64::from(wu) && r + 1 < i64::from(hu);
+                let escaping = !pass(u);
+                for &(dc, dr, off, beside, above, diagonal, base) in &moves {
+                    if !interior {
+                        let (nc, nr) = (c + dc, r + dr);
+                        if nc < 0 || nr < 0 || nc >= i64::from(wu) || nr >= i64::from(hu) {
+                            continue;
+                        }
                     }
-                    let v = nr as usize * w + nc as usize;
-                    let diagonal = dc != 0 && dr != 0;
+                    let at = |o: isize| (u as isize + o) as usize;
+                    let v = at(off);
                     let factor = if escaping {
                         // Only uphill in clearance, never into a wall.
                         let uphill = trav.classes[v] != CellClass::Occupied
                             && trav.clearance_sq[v] > trav.clearance_sq[u];
-                        if !(pass[v] || uphill) {
+                        if !(pass(v) || uphill) {
                             continue;
                         }
                         trav.max_factor_pct
                     } else {
+                        let f = step[v];
                         // No diagonal step past an impassable corner.
-                        let corner_clear = !diagonal
-                            || (pass[r as usize * w + nc as usize]
-                                && pass[nr as usize * w + c as usize]);
-                        if !(pass[v] && corner_clear) {
+                        if f == 0 || (diagonal && !(pass(at(beside)) && pass(at(above)))) {
                             continue;
                         }
-                        trav.factor_pct[v]
-                    };
-                    let base = if diagonal {
-                        STEP_DIAGONAL
-                    } else {
-                        STEP_STRAIGHT
+                        f
                     };
                     let nd = d.saturating_add(base * u32::from(factor) / 100);
                     if nd < cost[v] {
