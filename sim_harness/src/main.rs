@@ -245,7 +245,7 @@ fn run(cli: Cli) -> Result<()> {
             let p = outcome.profile;
             writeln!(
                 stdout,
-                "wall time in:     steps {:.1} s, metrics {:.1} s, waiting for estimates {:.1} s",
+                "wall time in:     steps {:.1} s, metrics {:.1} s; waiting for estimates {:.1} s (summed over threads)",
                 p.steps_s, p.metrics_s, p.estimate_wait_s
             )?;
             writeln!(

@@ -119,8 +119,9 @@ struct SimAgent<M> {
     pending: Option<PendingEstimate>,
 }
 
-/// What an agent's mesh endpoint delivered this step, and its estimate due back, if any.
-type Inbox = (Vec<MeshEvent>, Option<EstimateOutcome>);
+/// What an agent's mesh endpoint delivered this step, and its estimate due back, if any
+/// (joined where the agent takes it, inside the parallel phase).
+type Inbox = (Vec<MeshEvent>, Option<PendingEstimate>);
 
 /// What a robot's and its agent's step produced: messages to publish, an estimate to start on
 /// a worker thread, the time an estimate run inline took, and where the time went.
@@ -129,6 +130,8 @@ struct Stepped {
     out: Vec<Outgoing>,
     job: Option<EstimateJob>,
     inline_s: f64,
+    /// The estimate taken back this step: seconds it ran, and seconds this item waited for it.
+    finished: Option<(f64, f64)>,
     /// Seconds spent by the robot, the agent and the explorer.
     times: [f64; 3],
 }
@@ -227,7 +230,8 @@ pub struct FalseMergeEvidence {
 /// Where the wall-clock time of a run went, seconds.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Profile {
-    /// Wall time of the steps: robots, agents and explorers, in parallel (estimates aside).
+    /// Wall time of the steps: robots, agents and explorers, in parallel (estimates aside,
+    /// except where an agent waited for its own, see `estimate_wait_s`).
     pub steps_s: f64,
     /// Driving, odometry, lidar and each robot's own mapping (summed over threads).
     pub robots_s: f64,
@@ -237,7 +241,8 @@ pub struct Profile {
     /// The merge engine's estimates (on worker threads when they take simulated time, so
     /// partly in parallel with the rest).
     pub estimates_s: f64,
-    /// The main loop waiting for an estimate due back before it had finished.
+    /// Waiting for an estimate due back before it had finished (summed over threads: an
+    /// agent waits for its own while the other robots and agents step on).
     pub estimate_wait_s: f64,
     /// Exploration planning (summed over threads).
     pub explore_s: f64,
@@ -576,11 +581,10 @@ impl<'w, M: Mesh> Sim<'w, M> {
             let t_s = steps as f64 * dt;
             hook(t_s);
             self.clock.advance(Duration::from_secs_f64(dt));
-            let (t0, waited) = (Instant::now(), self.profile.estimate_wait_s);
+            let t0 = Instant::now();
             self.step(steps, t_s, dt);
             let t1 = Instant::now();
-            self.profile.steps_s +=
-                (t1 - t0).as_secs_f64() - (self.profile.estimate_wait_s - waited);
+            self.profile.steps_s += (t1 - t0).as_secs_f64();
             if steps % sample_every == 0 {
                 self.sample(t_s);
                 self.profile.metrics_s += t1.elapsed().as_secs_f64();
@@ -756,17 +760,8 @@ impl<'w, M: Mesh> Sim<'w, M> {
             while let Some(event) = mesh.try_recv() {
                 events.push(event);
             }
-            let finished = agent
-                .pending
-                .take_if(|p| step >= p.due_step)
-                .map(|pending| {
-                    let started = Instant::now();
-                    let outcome = pending.join();
-                    self.profile.estimate_wait_s += started.elapsed().as_secs_f64();
-                    self.profile.estimates_s += outcome.elapsed.as_secs_f64();
-                    outcome
-                });
-            inboxes.push(Some((events, finished)));
+            let due = agent.pending.take_if(|p| step >= p.due_step);
+            inboxes.push(Some((events, due)));
         }
         let (world, scenario) = (self.world, self.scenario);
         let inline = latency_steps == 0;
@@ -789,7 +784,16 @@ impl<'w, M: Mesh> Sim<'w, M> {
                     node.handle(event, now);
                 }
                 stepped.out = node.poll(now);
-                if let Some(outcome) = finished {
+                if let Some(pending) = finished {
+                    // Joined here rather than before the phase: while this agent waits for
+                    // its estimate, the other threads step the other robots and agents. It
+                    // lands at the same point of the node's step either way.
+                    let started = Instant::now();
+                    let outcome = pending.join();
+                    stepped.finished = Some((
+                        outcome.elapsed.as_secs_f64(),
+                        started.elapsed().as_secs_f64(),
+                    ));
                     node.finish_estimate(outcome);
                 }
                 // While one runs, the node starts no other.
@@ -816,10 +820,12 @@ impl<'w, M: Mesh> Sim<'w, M> {
         // In agent order again: what each published, and the estimates it started.
         for (agent, stepped) in self.agents.iter_mut().zip(stepped) {
             let [robots_s, agents_s, explore_s] = stepped.times;
+            let (ran_s, waited_s) = stepped.finished.unwrap_or_default();
             self.profile.robots_s += robots_s;
-            self.profile.agents_s += agents_s - stepped.inline_s;
+            self.profile.agents_s += agents_s - stepped.inline_s - waited_s;
             self.profile.explore_s += explore_s;
-            self.profile.estimates_s += stepped.inline_s;
+            self.profile.estimates_s += stepped.inline_s + ran_s;
+            self.profile.estimate_wait_s += waited_s;
             let Some(mesh) = agent.mesh.as_mut() else {
                 continue;
             };
