@@ -516,25 +516,19 @@ pub(crate) fn refine(
     // of the points per angle, then integer lookups for the window.
     let mut cells = Vec::with_capacity(points.len());
     let mut sums = Vec::new();
+    let w = window_cells.max(0);
+    let side = 2 * w + 1;
     for a in -angle_steps..=angle_steps {
         let turned = around(start, f64::from(a) * angle_step, 0.0, 0.0);
         cells_under(points, &turned, &mut cells);
-        // Every offset's score at once where the window stays on the field; the same sums,
-        // visited in the same order, as one offset at a time.
-        let whole = field.window_sums(&cells, window_cells, &mut sums);
-        let mut at = 0;
-        for dy in -window_cells..=window_cells {
-            for dx in -window_cells..=window_cells {
-                let s = if whole {
-                    sums[at]
-                } else {
-                    score_shifted(field, &cells, dx, dy)
-                };
-                at += 1;
-                if s > best_score {
-                    best_score = s;
-                    best = Isometry2::translation(f64::from(dx), f64::from(dy)) * turned;
-                }
+        // Every shift's score, row-major by (dy, dx): the first best in that order wins.
+        field.shifted_sums(&cells, w, &mut sums);
+        for (k, &s) in sums.iter().enumerate() {
+            if s > best_score {
+                best_score = s;
+                let k = k as i32;
+                let (dx, dy) = (k % side - w, k / side - w);
+                best = Isometry2::translation(f64::from(dx), f64::from(dy)) * turned;
             }
         }
     }

@@ -70,54 +70,88 @@ impl ScoreField {
         )
     }
 
-    /// The sums of the scores under `cells` shifted by every whole-cell offset `(dx, dy)` of
-    /// `-window..=window` each way, row by row (`dy` outer, `dx` inner) into `sums`; `false`
-    /// (and `sums` untouched) when some shifted cell would leave the field, where the caller
-    /// scores each offset cell by cell. Every cell's row of `2 * window + 1` offsets is one
-    /// contiguous slice, so a window costs a pass over slices rather than a checked read per
-    /// cell and offset; the sums are exact integers, the same in any order.
-    pub(crate) fn window_sums(
-        &self,
-        cells: &[(i32, i32)],
-        window: i32,
-        sums: &mut Vec<i64>,
-    ) -> bool {
-        if window < 0 {
-            return false;
-        }
-        let Some((c0, r0, c1, r1)) = cells.iter().fold(None, |b, &(c, r)| {
-            Some(
-                b.map_or((c, r, c, r), |(c0, r0, c1, r1): (i32, i32, i32, i32)| {
-                    (c0.min(c), r0.min(r), c1.max(c), r1.max(r))
-                }),
-            )
-        }) else {
-            return false;
+    /// The score of `cells` shifted by every whole-cell shift up to `window` cells each way,
+    /// into `out` row-major by shift (dy, then dx, each from `-window`): for each shift, the
+    /// sum of [`ScoreField::get`] over the shifted cells (saturating), exactly.
+    ///
+    /// A local refinement scores a few thousand points at every shift of a window; read one
+    /// shift at a time, that is a bounds-checked gather per point and shift. Here the field
+    /// under the points' box (zero outside) is copied once, and each point adds a row of
+    /// shifts at a time from contiguous memory.
+    pub fn shifted_sums(&self, cells: &[(i32, i32)], window: i32, out: &mut Vec<i64>) {
+        let w = window.max(0);
+        let side = 2 * w as usize + 1;
+        out.clear();
+        out.resize(side * side, 0);
+        let Some(bounds) = cells_bounds(cells) else {
+            return;
         };
-        let fits = |lo: i32, hi: i32, n: i32| {
-            i64::from(lo) - i64::from(window) >= 0
-                && i64::from(hi) + i64::from(window) < i64::from(n)
-        };
-        if !fits(c0, c1, self.width) || !fits(r0, r1, self.height) {
-            return false;
+        let (c0, c1, r0, r1) = bounds;
+        let (w64, side64) = (i64::from(w), side as i64);
+        let block_w = i64::from(c1) - i64::from(c0) + 2 * w64 + 1;
+        let block_h = i64::from(r1) - i64::from(r0) + 2 * w64 + 1;
+        let n = cells.len() as i64;
+        // The copy must cost less than the sums, and i32 sums of i16 scores must not overflow
+        // (fewer than 2^16 points); else one shift at a time, as `get` reads it.
+        let block_cells = block_w.saturating_mul(block_h);
+        if n >= 1 << 16 || block_cells > n.saturating_mul(side64 * side64).min(1 << 24) {
+            for (k, sum) in out.iter_mut().enumerate() {
+                let (dx, dy) = ((k % side) as i32 - w, (k / side) as i32 - w);
+                *sum = cells
+                    .iter()
+                    .map(|&(c, r)| i64::from(self.get(c.saturating_add(dx), r.saturating_add(dy))))
+                    .sum();
+            }
+            return;
         }
-        let (w, span) = (self.width as usize, 2 * window as usize + 1);
-        sums.clear();
-        sums.resize(span * span, 0);
-        for (k, row) in sums.chunks_exact_mut(span).enumerate() {
-            // Row `dy = k - window`; its first offset `dx = -window`.
-            for &(c, r) in cells {
-                let at = (r - window) as usize + k;
-                let first = at * w + (c - window) as usize;
-                if let Some(values) = self.scores.get(first..first + span) {
-                    for (sum, &v) in row.iter_mut().zip(values) {
-                        *sum += i64::from(v);
-                    }
+        let (bw, bh) = (block_w as usize, block_h as usize);
+        let (col0, row0) = (i64::from(c0) - w64, i64::from(r0) - w64);
+        let mut block = vec![0i32; bw * bh];
+        for (y, row) in block.chunks_exact_mut(bw).enumerate() {
+            let fr = row0 + y as i64;
+            if fr < 0 || fr >= i64::from(self.height) {
+                continue;
+            }
+            // Field columns in the block: [max(col0, 0), min(col0 + bw, width)).
+            let lo = col0.max(0);
+            let hi = (col0 + block_w).min(i64::from(self.width));
+            if lo >= hi {
+                continue;
+            }
+            let start = (fr * i64::from(self.width) + lo) as usize;
+            let src = &self.scores[start..start + (hi - lo) as usize];
+            let dst = &mut row[(lo - col0) as usize..(hi - col0) as usize];
+            for (d, s) in dst.iter_mut().zip(src) {
+                *d = i32::from(*s);
+            }
+        }
+        let mut acc = vec![0i32; side * side];
+        for &(c, r) in cells {
+            // Block column of the cell shifted by -w, and its row likewise.
+            let (bc, br) = (
+                (i64::from(c) - i64::from(c0)) as usize,
+                (i64::from(r) - i64::from(r0)) as usize,
+            );
+            for (j, sums) in acc.chunks_exact_mut(side).enumerate() {
+                let at = (br + j) * bw + bc;
+                for (s, v) in sums.iter_mut().zip(&block[at..at + side]) {
+                    *s += *v;
                 }
             }
         }
-        true
+        for (o, a) in out.iter_mut().zip(&acc) {
+            *o = i64::from(*a);
+        }
     }
+}
+
+/// The smallest and largest column and row of `cells`: `(c0, c1, r0, r1)`.
+fn cells_bounds(cells: &[(i32, i32)]) -> Option<(i32, i32, i32, i32)> {
+    let first = cells.first()?;
+    Some(cells.iter().fold(
+        (first.0, first.0, first.1, first.1),
+        |(c0, c1, r0, r1), &(c, r)| (c0.min(c), c1.max(c), r0.min(r), r1.max(r)),
+    ))
 }
 
 /// Maxima of a field over `2^k` windows: `level(k)[c] = max field[c .. c + 2^k]` in x and y,
@@ -605,6 +639,40 @@ const SEARCH_PARTS: usize = 2;
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Every shift's sum read one at a time, as `shifted_sums` must give it.
+    fn sums_one_by_one(field: &ScoreField, cells: &[(i32, i32)], w: i32) -> Vec<i64> {
+        (-w..=w)
+            .flat_map(|dy| (-w..=w).map(move |dx| (dx, dy)))
+            .map(|(dx, dy)| {
+                cells
+                    .iter()
+                    .map(|&(c, r)| i64::from(field.get(c.saturating_add(dx), r.saturating_add(dy))))
+                    .sum()
+            })
+            .collect()
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn shifted_sums_are_each_shift_read_one_at_a_time(
+            scores in proptest::collection::vec(-300i16..300, 30 * 20),
+            cells in proptest::collection::vec((-12i32..45, -12i32..35), 0..40),
+            w in 0i32..6,
+            wild in proptest::bool::ANY,
+        ) {
+            let field = ScoreField::new(30, 20, scores).unwrap();
+            let mut cells = cells;
+            // A wild prior's cells saturate: they must read as off the field.
+            if wild {
+                cells.push((i32::MAX, 3));
+                cells.push((4, i32::MIN));
+            }
+            let mut out = Vec::new();
+            field.shifted_sums(&cells, w, &mut out);
+            proptest::prop_assert_eq!(out, sums_one_by_one(&field, &cells, w));
+        }
+    }
 
     /// A field with an L-shaped wall and a few posts; 100 on walls, 50 next to them.
     fn field() -> (ScoreField, Vec<Point2<f64>>) {
