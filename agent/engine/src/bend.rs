@@ -253,6 +253,19 @@ impl Lattice {
             .unwrap_or_else(|_| Warp::rigid(*rigid))
     }
 
+    /// The square of node `k`'s piece, the map-frame points nearest to it within the
+    /// lattice (every known cell of the map is within), as corners in the map's cells
+    /// (`map_from_grid`, `res`).
+    fn square_cells(&self, k: usize, map_from_grid: &Se2, res: f64) -> [Point2<f64>; 4] {
+        let centre = self.point(k);
+        let half = 0.5 * self.spacing;
+        let grid_from_map = map_from_grid.inverse();
+        [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)].map(|(sx, sy)| {
+            let corner = grid_from_map * (centre + Vector2::new(sx * half, sy * half));
+            Point2::from(corner.coords / res)
+        })
+    }
+
     /// The nodes around map-frame point `p` and their bilinear weights, as the warp blends.
     fn corners(&self, p: Point2<f64>) -> [(usize, f64); 4] {
         warp::bilinear(self.origin, self.spacing, (self.cols, self.rows), p)
@@ -572,13 +585,11 @@ fn piece_agreement(
         res,
     );
     let in_piece = |p: &Point2<f64>| lattice.nearest(g.map_from_grid() * (p * res)) == piece.node;
-    verify::agreement_in(
-        partner.map.fine(),
-        map.fine(),
-        &t,
-        &in_piece,
-        &options.verify,
-    )
+    let region = verify::Region {
+        corners: lattice.square_cells(piece.node, &g.map_from_grid(), res),
+        contains: &in_piece,
+    };
+    verify::agreement_in(partner.map.fine(), map.fine(), &t, &region, &options.verify)
 }
 
 /// Refines one piece against one partner and measures it; `None` when the piece does not

@@ -207,12 +207,17 @@ fn count(
         _ => 1,
     };
     let normals = wall_normals(from, options.normal_radius);
-    for ((p, side), normal) in walls
+    let screen = within.screen(walls, onto_from_walls);
+    let rows = screen.rows.clone();
+    for ((p, side), normal) in walls[rows.clone()]
         .iter()
-        .zip(&from.free_sides)
-        .zip(normals.iter())
+        .zip(&from.free_sides[rows.clone()])
+        .zip(&normals[rows])
         .step_by(stride)
     {
+        if !screen.inside(p) {
+            continue;
+        }
         let q = onto_from_walls * p;
         if !within.keeps(p, &q) {
             continue;
@@ -257,7 +262,11 @@ fn known_overlap(
     within: &Within<'_>,
 ) -> f64 {
     let (mut hits, mut seen) = (0usize, 0usize);
-    for p in &from.known_samples {
+    let screen = within.screen(&from.known_samples, onto_from);
+    for p in from.known_samples[screen.rows.clone()]
+        .iter()
+        .filter(|p| screen.inside(p))
+    {
         let q = onto_from * *p;
         if !within.keeps(p, &q) {
             continue;
@@ -279,18 +288,63 @@ fn known_overlap(
 enum Within<'a> {
     All,
     /// B's own points, by where they are.
-    SourceIn(&'a dyn Fn(&Point2<f64>) -> bool),
+    SourceIn(&'a Region<'a>),
     /// A's points, by where they land in B.
-    LandingIn(&'a dyn Fn(&Point2<f64>) -> bool),
+    LandingIn(&'a Region<'a>),
 }
 
 impl Within<'_> {
     fn keeps(&self, p: &Point2<f64>, q: &Point2<f64>) -> bool {
         match self {
             Self::All => true,
-            Self::SourceIn(f) => f(p),
-            Self::LandingIn(f) => f(q),
+            Self::SourceIn(region) => (region.contains)(p),
+            Self::LandingIn(region) => (region.contains)(q),
         }
+    }
+
+    /// The run of `points` (row-major, in the counting map's cells) that can take part, and
+    /// the columns of the region's box there: every point that `keeps` keeps is in both.
+    /// `onto_from` carries the counting map's cells into the other's.
+    fn screen(&self, points: &[Point2<f64>], onto_from: &Isometry2<f64>) -> Screen {
+        let corners = match self {
+            Self::All => return Screen::all(points.len()),
+            Self::SourceIn(region) => region.corners,
+            Self::LandingIn(region) => {
+                let from_onto = onto_from.inverse();
+                region.corners.map(|c| from_onto * c)
+            }
+        };
+        // The box's bounds, a cell wider each way for rounding.
+        let (mut lo, mut hi) = (corners[0], corners[0]);
+        for c in &corners[1..] {
+            lo = Point2::new(lo.x.min(c.x), lo.y.min(c.y));
+            hi = Point2::new(hi.x.max(c.x), hi.y.max(c.y));
+        }
+        let start = points.partition_point(|p| p.y < lo.y - 1.0);
+        let end = start + points[start..].partition_point(|p| p.y <= hi.y + 1.0);
+        Screen {
+            rows: start..end,
+            cols: (lo.x - 1.0, hi.x + 1.0),
+        }
+    }
+}
+
+/// What [`Within::screen`] leaves to check: a run of points, and a range of columns.
+struct Screen {
+    rows: std::ops::Range<usize>,
+    cols: (f64, f64),
+}
+
+impl Screen {
+    fn all(n: usize) -> Self {
+        Self {
+            rows: 0..n,
+            cols: (f64::NEG_INFINITY, f64::INFINITY),
+        }
+    }
+
+    fn inside(&self, p: &Point2<f64>) -> bool {
+        p.x >= self.cols.0 && p.x <= self.cols.1
     }
 }
 
@@ -304,22 +358,38 @@ pub fn agreement(
     measure(a, b, a_from_b, (&Within::All, &Within::All), options)
 }
 
-/// [`agreement`] of the part of B whose cells `in_b` (a point in B's cells) keeps, and of the
-/// part of A that lands there: how one piece of a map that bends fits under its own transform.
-/// Every wall of the region is checked (no subsampling). The overlap shares are of the region's
-/// known cells.
+/// A part of map B for [`agreement_in`]: the points of B's cells that `contains` keeps,
+/// within the convex quadrilateral `corners` (B's cells), which must hold every point of the
+/// part that lies in B's known cells.
+pub struct Region<'a> {
+    /// Corners of a convex box around the part, B's cells.
+    pub corners: [Point2<f64>; 4],
+    /// Whether a point of B's cells in the box is in the part.
+    pub contains: &'a dyn Fn(&Point2<f64>) -> bool,
+}
+
+/// [`agreement`] of `region` of B, and of the part of A that lands there: how one piece of a
+/// map that bends fits under its own transform. Every wall of the region is checked (no
+/// subsampling). The overlap shares are of the region's known cells. Points of A that land
+/// beyond the region's box are left out: they would land on B's unknown cells, so only the
+/// counts of A's points checked (`checked_target`, and what `known_overlap_target` is a
+/// share of) can tell.
+///
+/// Walls and known samples are in row-major order, so the points a box can hold are one run
+/// of rows of them, screened by column: a piece is a small part of a map, and testing every
+/// point of both maps against it was a third of bending's work.
 pub fn agreement_in(
     a: &Fields,
     b: &Fields,
     a_from_b: &Isometry2<f64>,
-    in_b: &dyn Fn(&Point2<f64>) -> bool,
+    region: &Region<'_>,
     options: &VerifyOptions,
 ) -> Agreement {
     measure(
         a,
         b,
         a_from_b,
-        (&Within::SourceIn(in_b), &Within::LandingIn(in_b)),
+        (&Within::SourceIn(region), &Within::LandingIn(region)),
         options,
     )
 }
@@ -497,6 +567,40 @@ mod tests {
         assert!(agr.agree > 300 && agr.conflict == 0, "{agr:?}");
         assert!(agr.cross_agree < 5.0, "{agr:?}");
         assert!(agr.weak_axis.sin().abs() < 0.05, "{agr:?}");
+    }
+
+    #[test]
+    fn a_region_counts_what_its_box_screens_as_if_every_point_were_tested() {
+        // The room against itself turned and shifted a little; the region is the lower left
+        // part of B, where the middle wall begins (unbounded below and left, as a piece at a
+        // lattice's corner is; the box ends at the grid).
+        let g = room();
+        let (a, b) = (
+            Fields::new(&g, &FieldOptions::default()).unwrap(),
+            Fields::new(&g, &FieldOptions::default()).unwrap(),
+        );
+        let o = VerifyOptions::default();
+        let inside = |p: &Point2<f64>| p.x < 32.0 && p.y < 21.0;
+        let square =
+            [(0.0, 0.0), (32.0, 0.0), (32.0, 21.0), (0.0, 21.0)].map(|(x, y)| Point2::new(x, y));
+        let far =
+            [(-1e6, -1e6), (1e6, -1e6), (1e6, 1e6), (-1e6, 1e6)].map(|(x, y)| Point2::new(x, y));
+        for t in [
+            se2(0.0, 0.0, 0.0),
+            se2(1.3, -0.7, 0.02),
+            se2(-2.0, 1.5, -0.05),
+        ] {
+            let region = |corners| Region {
+                corners,
+                contains: &inside,
+            };
+            let screened = agreement_in(&a, &b, &t, &region(square), &o);
+            let every = agreement_in(&a, &b, &t, &region(far), &o);
+            assert!(screened.agree > 50, "{screened:?}");
+            // The box holds the whole region, so nothing it keeps is lost (A's points land
+            // inside it or not at all: the room's known cells are all in the grid).
+            assert_eq!(screened, every);
+        }
     }
 
     #[test]
