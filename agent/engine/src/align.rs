@@ -204,6 +204,7 @@ pub struct PreparedMap {
     coarse: OnceLock<Option<Fields>>,
     features: OnceLock<Option<FeatureSet>>,
     directions: OnceLock<Option<OrientationHistogram>>,
+    digest: OnceLock<u64>,
 }
 
 impl PreparedMap {
@@ -226,6 +227,7 @@ impl PreparedMap {
             coarse: OnceLock::new(),
             features: OnceLock::new(),
             directions: OnceLock::new(),
+            digest: OnceLock::new(),
         })
     }
 
@@ -290,6 +292,28 @@ impl PreparedMap {
     /// Number of wall cells.
     pub fn wall_cells(&self) -> usize {
         self.fine.walls.len()
+    }
+
+    /// A digest of the grid (its geometry and every cell), computed on first use: how a
+    /// caller that keeps results across rounds tells the same grid from another without
+    /// keeping the old one (see [`crate::bend`]).
+    pub fn digest(&self) -> u64 {
+        *self.digest.get_or_init(|| {
+            use std::hash::{Hash, Hasher};
+            let mut h = std::hash::DefaultHasher::new();
+            let g = self.grid.geometry();
+            (g.width(), g.height(), g.res_m_per_cell().to_bits()).hash(&mut h);
+            let origin = g.map_from_grid();
+            for v in [
+                origin.translation.x,
+                origin.translation.y,
+                origin.rotation.angle(),
+            ] {
+                v.to_bits().hash(&mut h);
+            }
+            self.grid.cells().hash(&mut h);
+            h.finish()
+        })
     }
 }
 

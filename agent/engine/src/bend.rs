@@ -139,7 +139,33 @@ pub struct Bend {
     pub turn_rad: f64,
     /// `None` when bent; else why not.
     pub left_rigid: Option<Rigid>,
+    /// Taken as it stood from an earlier round (see [`Basis`]), not bent again.
+    pub kept: bool,
+    /// What it was bent from.
+    pub basis: Basis,
 }
+
+/// What a bend was computed from: the map, its rigid placement, and its partners as they
+/// stood. A live caller estimates the same maps again and again; a map whose grid and whose
+/// partners' grids are the ones it was bent against, its partners where they were relative
+/// to it (within [`KEPT_CELLS`] wherever they have known cells), would bend to where it did,
+/// so its bend is kept, carried with its rigid placement, as a pair verified on nearly the
+/// same maps is taken as settled. Anything else is bent again, and judged again.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Basis {
+    /// [`PreparedMap::digest`] of the map.
+    map: u64,
+    /// Its `merged_from_map` then.
+    rigid: Se2,
+    /// The warp then, when it bent.
+    warp: Option<Warp>,
+    /// Each partner's digest and warp then.
+    partners: Vec<(u64, Warp)>,
+}
+
+/// How far a map's partners may have moved relative to it for its bend to be kept, cells: a
+/// bend's passes count as settled once the warp moves by less than this.
+pub const KEPT_CELLS: f64 = 0.25;
 
 /// A placed map that another is bent against, as it stands (rigid or already bent).
 #[derive(Clone, Copy, Debug)]
@@ -325,15 +351,82 @@ struct Job<'a> {
     piece: &'a Piece,
 }
 
-/// Where a map was bent before: its rigid placement then and its warp. A live caller bends
-/// the same maps again and again as they grow; starting from the last warp (moved with the
-/// rigid placement) the passes start near where they end, and most settle in one.
+/// Where a map was bent before: its rigid placement then and what bending did. A live caller
+/// bends the same maps again and again as they grow; starting from the last warp (moved with
+/// the rigid placement) the passes start near where they end, and most settle in one; and a
+/// bend whose maps did not change is kept (see [`Basis`]).
 #[derive(Clone, Copy, Debug)]
 pub struct BentBefore<'a> {
     /// `merged_from_map` then.
     pub rigid: Se2,
-    /// The warp then.
-    pub warp: &'a Warp,
+    /// The bend then (bent or left rigid).
+    pub bend: &'a Bend,
+}
+
+/// `before` carried to the map's rigid placement now, if it still stands: the same map and
+/// the same partners, each where it was relative to the map (see [`Basis`]).
+fn kept(
+    before: &Bend,
+    map: &PreparedMap,
+    merged_from_map: &Se2,
+    partners: &[Partner<'_>],
+) -> Option<Bend> {
+    let basis = &before.basis;
+    if basis.map != map.digest() || basis.partners.len() != partners.len() {
+        return None;
+    }
+    let moved = merged_from_map * basis.rigid.inverse();
+    let tolerance = KEPT_CELLS * map.grid().geometry().res_m_per_cell();
+    let stand = partners.iter().all(|p| {
+        let digest = p.map.digest();
+        basis
+            .partners
+            .iter()
+            .any(|(d, then)| *d == digest && moved_with(p, then, &moved, tolerance))
+    });
+    stand.then(|| Bend {
+        warp: basis
+            .warp
+            .as_ref()
+            .map_or_else(|| Warp::rigid(*merged_from_map), |w| w.carried(&moved)),
+        kept: true,
+        ..before.clone()
+    })
+}
+
+/// Whether `partner` now lies where warp `then` put it, carried by `moved`, within
+/// `tolerance` metres: at the corners and the centre of its known cells and at every node of
+/// either warp.
+fn moved_with(partner: &Partner<'_>, then: &Warp, moved: &Se2, tolerance: f64) -> bool {
+    let g = partner.map.grid().geometry();
+    // The box of its known cells (their samples: a scan of every cell would cost more than
+    // the check), in its map frame.
+    let samples = &partner.map.fine().known_samples;
+    let Some(first) = samples.first() else {
+        // Nothing known: nothing of it to lie anywhere.
+        return true;
+    };
+    let (lo, hi) = samples
+        .iter()
+        .fold((*first, *first), |(lo, hi), p| (lo.inf(p), hi.sup(p)));
+    let (res, map_from_grid) = (g.res_m_per_cell(), g.map_from_grid());
+    let mut points: Vec<Point2<f64>> = [
+        (lo.x, lo.y),
+        (hi.x, lo.y),
+        (hi.x, hi.y),
+        (lo.x, hi.y),
+        (0.5 * (lo.x + hi.x), 0.5 * (lo.y + hi.y)),
+    ]
+    .into_iter()
+    .map(|(x, y)| map_from_grid * Point2::new(x * res, y * res))
+    .collect();
+    for warp in [partner.warp, then] {
+        let (cols, rows) = warp.shape();
+        points.extend((0..rows).flat_map(|r| (0..cols).map(move |c| warp.node_point(c, r))));
+    }
+    points
+        .iter()
+        .all(|&p| (partner.warp.apply(p) - moved * then.apply(p)).norm() <= tolerance)
 }
 
 /// Bends `map`, placed rigidly at `merged_from_map`, against `partners` (see the module docs),
@@ -348,7 +441,18 @@ pub fn bend_map(
     align_options: &AlignOptions,
     threads: usize,
 ) -> Bend {
+    let basis = Basis {
+        map: map.digest(),
+        rigid: *merged_from_map,
+        warp: None,
+        partners: partners
+            .iter()
+            .map(|p| (p.map.digest(), p.warp.clone()))
+            .collect(),
+    };
     let rigid_bend = |nodes, links, refused, tally: (usize, usize), why| Bend {
+        kept: false,
+        basis: basis.clone(),
         warp: Warp::rigid(*merged_from_map),
         nodes,
         links,
@@ -412,10 +516,12 @@ pub fn bend_map(
     // Passes: each fits the pieces from where the last one's warp puts them, so a piece the
     // rigid placement left beyond its window is reached once its neighbours have bent. The
     // first starts from the earlier bend, if any, carried along with the rigid placement.
-    let start = before.and_then(|b| {
-        let moved = *merged_from_map * b.rigid.inverse();
-        lattice.resample(|p| moved * b.warp.local(p), merged_from_map, options)
-    });
+    let start = before
+        .filter(|b| b.bend.left_rigid.is_none())
+        .and_then(|b| {
+            let moved = *merged_from_map * b.rigid.inverse();
+            lattice.resample(|p| moved * b.bend.warp.local(p), merged_from_map, options)
+        });
     let warm = start.is_some();
     let mut warp = start.unwrap_or_else(|| Warp::rigid(*merged_from_map));
     // Against the rigid placement: from the first pass's starts when that is where it
@@ -548,6 +654,11 @@ pub fn bend_map(
             .max(wrap_angle(local.rotation.angle() - merged_from_map.rotation.angle()).abs());
     }
     Bend {
+        basis: Basis {
+            warp: Some(warp.clone()),
+            ..basis
+        },
+        kept: false,
         warp,
         nodes: lattice.len(),
         links: used,
@@ -922,15 +1033,20 @@ pub fn bend_estimate(
                     })
                 })
                 .collect();
-            let bend = bend_map(
-                maps[j],
-                &rigid,
-                before.get(j).copied().flatten(),
-                &partners,
-                options,
-                align_options,
-                threads,
-            );
+            let before = before.get(j).copied().flatten();
+            let bend = before
+                .and_then(|b| kept(b.bend, maps[j], &rigid, &partners))
+                .unwrap_or_else(|| {
+                    bend_map(
+                        maps[j],
+                        &rigid,
+                        before,
+                        &partners,
+                        options,
+                        align_options,
+                        threads,
+                    )
+                });
             tracing::debug!(
                 map = j,
                 nodes = bend.nodes,
@@ -941,6 +1057,7 @@ pub fn bend_estimate(
                 shift_m = format_args!("{:.3}", bend.shift_m),
                 turn_deg = format_args!("{:.2}", bend.turn_rad.to_degrees()),
                 left_rigid = ?bend.left_rigid,
+                kept = bend.kept,
                 "map bent"
             );
             warps[j] = Some(bend.warp.clone());

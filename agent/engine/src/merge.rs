@@ -251,9 +251,10 @@ pub struct Priors<'a> {
     pub known: &'a [Option<Se2>],
     /// `previous[i]`: the last round's `map0_from_mapi` (re-verified instead of searched).
     pub previous: &'a [Option<Se2>],
-    /// `previous_bends[i]`: the last round's warp of map i, placed at `previous[i]`: with
-    /// [`MergeOptions::bend`], the map bends again from there (the verdict is unchanged).
-    pub previous_bends: &'a [Option<&'a Warp>],
+    /// `previous_bends[i]`: what bending did to map i last round, placed at `previous[i]`:
+    /// with [`MergeOptions::bend`], the map bends again from there, or keeps that bend when
+    /// neither it nor its partners changed (see [`bend::Basis`]); the verdict is unchanged.
+    pub previous_bends: &'a [Option<&'a Bend>],
     /// Pairs verified elsewhere (re-verified instead of searched, like `previous`).
     pub pair_hints: &'a [PairHint],
     /// Pairs `(i, j)`, `i < j`, not to search now: their search failed lately on nearly the
@@ -643,8 +644,8 @@ pub fn estimate(
         let before: Vec<Option<bend::BentBefore<'_>>> = (0..n)
             .map(|i| {
                 let rigid = previous.get(i).copied().flatten()?;
-                let warp = previous_bends.get(i).copied().flatten()?;
-                Some(bend::BentBefore { rigid, warp })
+                let bend = previous_bends.get(i).copied().flatten()?;
+                Some(bend::BentBefore { rigid, bend })
             })
             .collect();
         estimate.bends = bend::bend_estimate(

@@ -120,6 +120,16 @@ impl Warp {
         &self.nodes
     }
 
+    /// The same warp followed by the rigid `then_from_merged`: every node moved with it.
+    pub fn carried(&self, then_from_merged: &Se2) -> Self {
+        let nodes: Vec<Se2> = self.nodes.iter().map(|t| then_from_merged * t).collect();
+        Self {
+            angles: nodes.iter().map(|t| t.rotation.angle()).collect(),
+            nodes,
+            ..*self
+        }
+    }
+
     /// Whether every node is the same transform: the warp is rigid.
     pub fn is_rigid(&self) -> bool {
         self.nodes.windows(2).all(|w| w[0] == w[1])

@@ -3,6 +3,7 @@
 
 use super::peers::MapKey;
 use engine::align::{AlignOptions, PairAlignment, PreparedMap, Rejection};
+use engine::bend::Bend;
 use engine::features::FeatureSet;
 use engine::geometry::Se2;
 use engine::grid::OccupancyGrid;
@@ -90,8 +91,9 @@ pub struct EstimateJob {
     inputs: Vec<MergeInput>,
     cached: Vec<Option<Prepared>>,
     previous: Vec<Option<Se2>>,
-    /// The warps of maps that bent in the last round (at `previous`), to bend again from.
-    previous_bends: Vec<Option<Arc<Warp>>>,
+    /// What bending did to each map in the round that placed it at `previous`: to bend
+    /// again from, or to keep when nothing changed.
+    previous_bends: Vec<Option<Arc<Bend>>>,
     hints: Vec<PairHint>,
     skip: Vec<(usize, usize)>,
     settled: Vec<PairReport>,
@@ -167,6 +169,10 @@ pub struct Placed {
     /// How far the warp departs from `my_from_map` where the map has walls: metres, and
     /// radians (zero when rigid).
     pub bend: (f64, f64),
+    /// What bending did to the map in the estimate that placed it (bent or left rigid), for
+    /// the next estimate to bend it from, or keep; `None` with bending off, and for a
+    /// placement restored from the state file.
+    pub last_bend: Option<Arc<Bend>>,
     /// Confidence of its best link, 0..=1.
     pub confidence: f64,
     /// Standard deviations of (x, y, theta) from the global correction.
@@ -225,12 +231,12 @@ impl Placed {
 
 impl EstimateJob {
     /// A job over `inputs` (own map first), reusing `cache` where revisions match, with the
-    /// last round's placement of each map (its rigid `my_from_map`, and its warp if it bent)
-    /// and what the node knows of the pairs (see [`PairKnowledge`]).
+    /// last round's placement of each map (its rigid `my_from_map`, and what bending did to
+    /// it then) and what the node knows of the pairs (see [`PairKnowledge`]).
     pub fn new(
         inputs: Vec<MergeInput>,
         cache: &BTreeMap<MapKey, Prepared>,
-        previous_of: impl Fn(&MapKey) -> Option<(Se2, Option<Arc<Warp>>)>,
+        previous_of: impl Fn(&MapKey) -> Option<(Se2, Option<Arc<Bend>>)>,
         hints: Vec<PairHint>,
         knowledge: PairKnowledge,
         options: MergeOptions,
@@ -362,7 +368,7 @@ impl EstimateJob {
                 .iter()
                 .map(|&k| self.previous.get(k).copied().flatten())
                 .collect();
-            let previous_bends: Vec<Option<&Warp>> = slots
+            let previous_bends: Vec<Option<&Bend>> = slots
                 .iter()
                 .map(|&k| self.previous_bends.get(k).and_then(|w| w.as_deref()))
                 .collect();
@@ -540,17 +546,15 @@ fn placements(
                 .iter()
                 .filter(|r| (r.i == k || r.j == k) && r.usable())
                 .max_by(|a, b| a.alignment.confidence.total_cmp(&b.alignment.confidence));
-            let bent = estimate
-                .bends
-                .get(k)
-                .and_then(Option::as_ref)
-                .filter(|b| b.left_rigid.is_none());
+            let last_bend = estimate.bends.get(k).and_then(Option::as_ref);
+            let bent = last_bend.filter(|b| b.left_rigid.is_none());
             Some((
                 key,
                 Placed {
                     my_from_map: p.map0_from_map?,
                     warp: bent.map(|b| Arc::new(b.warp.clone())),
                     bend: bent.map_or((0.0, 0.0), |b| (b.shift_m, b.turn_rad)),
+                    last_bend: last_bend.map(|b| Arc::new(b.clone())),
                     confidence: p.confidence,
                     sigma: p.sigma,
                     acceptance: best.map_or(0.0, |r| r.alignment.agreement.acceptance()),

@@ -1494,6 +1494,7 @@ mod tests {
             my_from_map: Se2::identity(),
             warp: None,
             bend: (0.0, 0.0),
+            last_bend: None,
             confidence: 0.9,
             sigma: None,
             acceptance: 0.9,

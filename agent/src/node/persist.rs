@@ -344,6 +344,7 @@ impl Node {
                     // A warp is not kept: the map is placed rigidly until an estimate bends it.
                     placed.warp = None;
                     placed.bend = (0.0, 0.0);
+                    placed.last_bend = None;
                     self.merge.placed.insert(key, placed);
                 }
             }

@@ -406,7 +406,7 @@ impl Node {
             EstimateJob::new(
                 inputs,
                 &self.merge.cache,
-                |k| placed.get(k).map(|p| (p.my_from_map, p.warp.clone())),
+                |k| placed.get(k).map(|p| (p.my_from_map, p.last_bend.clone())),
                 hints,
                 knowledge,
                 self.config.merge,

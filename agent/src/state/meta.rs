@@ -220,6 +220,7 @@ impl MetaJson {
                         my_from_map: se2_of(0, p.my_from_map)?,
                         warp: None,
                         bend: (0.0, 0.0),
+                        last_bend: None,
                         confidence: unit(p.confidence)?,
                         sigma,
                         acceptance: unit(p.acceptance)?,

@@ -106,6 +106,7 @@ fn sample_state() -> (NodeState, MapKey) {
             my_from_map: se2(1.5, -0.25, 0.3),
             warp: None,
             bend: (0.0, 0.0),
+            last_bend: None,
             confidence: 0.8,
             sigma: Some(nalgebra::Vector3::new(0.01, 0.02, 0.003)),
             acceptance: 0.9,

@@ -171,10 +171,7 @@ fn a_bend_started_from_the_last_one_lands_where_it_did() {
     let rigid = rigid_fit(&known_points(c.map.grid(), 37), &c.truth);
     let cold = bend_case(&c, &rigid);
     let moved = Se2::translation(0.03, -0.02) * Se2::rotation(0.002) * rigid;
-    let before = BentBefore {
-        rigid,
-        warp: &cold.warp,
-    };
+    let before = BentBefore { rigid, bend: &cold };
     let warm = bend_case_from(&c, &moved, Some(before));
     assert_eq!(warm.left_rigid, None, "{warm:?}");
     let rms = |b: &Bend| rms_cells(&c.walls, |p| b.warp.apply(p), &c.truth, 0.05);
@@ -199,11 +196,55 @@ fn a_start_beyond_what_a_bend_reaches_is_not_taken() {
     let wrong = Se2::translation(2.0, 0.0) * right;
     let before = BentBefore {
         rigid: wrong,
-        warp: &good.warp,
+        bend: &good,
     };
     let bend = bend_case_from(&c, &wrong, Some(before));
     assert!(bend.left_rigid.is_some(), "{bend:?}");
     assert_eq!(bend.warp, Warp::rigid(wrong));
+}
+
+#[test]
+fn a_bend_is_kept_only_while_its_maps_and_their_arrangement_stand() {
+    let c = case(2f64.to_radians() / 10.0);
+    let rigid = rigid_fit(&known_points(c.map.grid(), 37), &c.truth);
+    let bend = bend_case(&c, &rigid);
+    assert_eq!(bend.left_rigid, None, "{bend:?}");
+    let reference = Warp::rigid(Se2::identity());
+    let partner = |warp| Partner {
+        map: &c.world,
+        warp,
+    };
+    // The same maps where they were: kept as it was.
+    let carries = |a: &Bend, by: &Se2| {
+        known_points(c.map.grid(), 101)
+            .into_iter()
+            .all(|p| (a.warp.apply(p) - by * bend.warp.apply(p)).norm() < 1e-9)
+    };
+    let same = kept(&bend, &c.map, &rigid, &[partner(&reference)]).expect("kept");
+    assert!(same.kept && same.left_rigid.is_none());
+    assert!(carries(&same, &Se2::identity()));
+    // Everything moved together (the merged frame's own map was placed anew): kept, carried.
+    let all = Se2::translation(1.5, -0.4) * Se2::rotation(0.3);
+    let moved_partner = Warp::rigid(all);
+    let carried = kept(&bend, &c.map, &(all * rigid), &[partner(&moved_partner)]).expect("kept");
+    assert!(carries(&carried, &all));
+    // The map moved against its partner, by a third of a cell or by a thousandth of a
+    // radian: bent again.
+    for nudge in [Se2::translation(0.017, 0.0), Se2::rotation(0.001)] {
+        assert!(kept(&bend, &c.map, &(nudge * rigid), &[partner(&reference)]).is_none());
+    }
+    // Another grid, or other partners: bent again.
+    let other = case(1f64.to_radians() / 10.0);
+    assert!(kept(&bend, &other.map, &rigid, &[partner(&reference)]).is_none());
+    assert!(kept(&bend, &c.map, &rigid, &[]).is_none());
+    let stranger = Partner {
+        map: &other.map,
+        warp: &reference,
+    };
+    assert!(kept(&bend, &c.map, &rigid, &[stranger]).is_none());
+    // A wrong placement takes nothing from a bend made at the right one.
+    let wrong = Se2::translation(2.0, 0.0) * rigid;
+    assert!(kept(&bend, &c.map, &wrong, &[partner(&reference)]).is_none());
 }
 
 #[test]
