@@ -500,15 +500,6 @@ fn cells_under(points: &[Point2<f64>], t: &Se2, out: &mut Vec<(i32, i32)>) {
     }));
 }
 
-/// Score of cells shifted by whole cells.
-fn score_shifted(field: &ScoreField, cells: &[(i32, i32)], dx: i32, dy: i32) -> i64 {
-    cells
-        .iter()
-        // Saturating: a wild prior's cells saturate, and must read as off the field.
-        .map(|&(c, r)| i64::from(field.get(c.saturating_add(dx), r.saturating_add(dy))))
-        .sum()
-}
-
 fn smooth_score(field: &ScoreField, points: &[Point2<f64>], t: &Se2) -> f64 {
     points.iter().map(|p| field.interpolate(t * p)).sum()
 }
@@ -1296,7 +1287,7 @@ impl Refiner<'_> {
                     let shift = along * dir + f64::from(k) * across;
                     let (dx, dy) = (shift.x.round() as i32, shift.y.round() as i32);
                     (
-                        score_shifted(field, &cells, dx, dy),
+                        field.shifted_sum(&cells, dx, dy),
                         Vector2::new(f64::from(dx), f64::from(dy)),
                     )
                 })

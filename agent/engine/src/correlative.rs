@@ -70,6 +70,15 @@ impl ScoreField {
         )
     }
 
+    /// The sum of [`ScoreField::get`] over `cells` shifted by `(dx, dy)` whole cells.
+    /// Saturating: a wild prior's cells saturate, and must read as off the field.
+    pub fn shifted_sum(&self, cells: &[(i32, i32)], dx: i32, dy: i32) -> i64 {
+        cells
+            .iter()
+            .map(|&(c, r)| i64::from(self.get(c.saturating_add(dx), r.saturating_add(dy))))
+            .sum()
+    }
+
     /// The score of `cells` shifted by every whole-cell shift up to `window` cells each way,
     /// into `out` row-major by shift (dy, then dx, each from `-window`): for each shift, the
     /// sum of [`ScoreField::get`] over the shifted cells (saturating), exactly.
@@ -97,10 +106,7 @@ impl ScoreField {
         if n >= 1 << 16 || block_cells > n.saturating_mul(side64 * side64).min(1 << 24) {
             for (k, sum) in out.iter_mut().enumerate() {
                 let (dx, dy) = ((k % side) as i32 - w, (k / side) as i32 - w);
-                *sum = cells
-                    .iter()
-                    .map(|&(c, r)| i64::from(self.get(c.saturating_add(dx), r.saturating_add(dy))))
-                    .sum();
+                *sum = self.shifted_sum(cells, dx, dy);
             }
             return;
         }
