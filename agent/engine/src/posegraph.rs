@@ -707,10 +707,10 @@ struct Graph<'a> {
     options: &'a PoseGraphOptions,
 }
 
-/// One factor linearised: residual, information, and Jacobian blocks per pose.
+/// One factor linearised: residual, information diagonal, and Jacobian blocks per pose.
 struct Factor {
     e: Vector3<f64>,
-    info: Matrix3<f64>,
+    info: Vector3<f64>,
     blocks: [(usize, Matrix3<f64>); 2],
     count: usize,
 }
@@ -747,11 +747,7 @@ impl Graph<'_> {
             let ixy = l.weight / l.sigma_xy_m.powi(2);
             out.push(Factor {
                 e: Vector3::new(et.x, et.y, etheta),
-                info: Matrix3::from_diagonal(&Vector3::new(
-                    ixy,
-                    ixy,
-                    l.weight / l.sigma_theta_rad.powi(2),
-                )),
+                info: Vector3::new(ixy, ixy, l.weight / l.sigma_theta_rad.powi(2)),
                 blocks: [(l.i, a), (l.j, b)],
                 count: 2,
             });
@@ -769,11 +765,7 @@ impl Graph<'_> {
                     x.y - t.y,
                     wrap_angle(x.z - p.anchor_from_i.rotation.angle()),
                 ),
-                info: Matrix3::from_diagonal(&Vector3::new(
-                    ixy,
-                    ixy,
-                    1.0 / p.sigma_theta_rad.powi(2),
-                )),
+                info: Vector3::new(ixy, ixy, 1.0 / p.sigma_theta_rad.powi(2)),
                 blocks: [(p.i, Matrix3::identity()), (p.i, Matrix3::zeros())],
                 count: 1,
             });
@@ -796,7 +788,7 @@ impl Graph<'_> {
         let factors = self.factors(state, placed);
         factors
             .iter()
-            .map(|f| self.robust(f.e.dot(&(f.info * f.e))).0)
+            .map(|f| self.robust(f.e.dot(&f.info.component_mul(&f.e))).0)
             .sum()
     }
 
@@ -811,8 +803,8 @@ impl Graph<'_> {
         let mut h = DMatrix::zeros(dim, dim);
         let mut g = DVector::zeros(dim);
         for f in self.factors(state, placed) {
-            let w = self.robust(f.e.dot(&(f.info * f.e))).1;
-            let info = f.info * w;
+            let w = self.robust(f.e.dot(&f.info.component_mul(&f.e))).1;
+            let info = Matrix3::from_diagonal(&(f.info * w));
             for &(p, jp) in &f.blocks[..f.count] {
                 let Some(vp) = var[p] else { continue };
                 let gp = jp.transpose() * info * f.e;
