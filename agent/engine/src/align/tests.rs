@@ -837,13 +837,17 @@ fn a_new_link_on_probation_places_nothing() {
         proven: Some(&proven),
         ..Priors::default()
     };
-    let e = estimate(&refs, &some, &opts).unwrap();
-    check_placed(
-        &e.placements[1].map0_from_map.unwrap(),
-        &truths[1],
-        maps[1].grid(),
-    );
-    assert_eq!(e.placements[2].map0_from_map, None, "{:?}", e.pairs);
+    // Map 1 placed at its truth, map 2 not placed.
+    let places_map_1_only = |priors: &Priors| {
+        let e = estimate(&refs, priors, &opts).unwrap();
+        check_placed(
+            &e.placements[1].map0_from_map.unwrap(),
+            &truths[1],
+            maps[1].grid(),
+        );
+        assert_eq!(e.placements[2].map0_from_map, None, "{:?}", e.pairs);
+    };
+    places_map_1_only(&some);
     // Proven at another placement, the pair is new again.
     let elsewhere = [at(se2(3.0, 0.0, 0.0) * truths[1], 0)];
     let moved = Priors {
@@ -868,13 +872,7 @@ fn a_new_link_on_probation_places_nothing() {
         still: &still,
         ..Priors::default()
     };
-    let e = estimate(&refs, &final_maps, &opts).unwrap();
-    check_placed(
-        &e.placements[1].map0_from_map.unwrap(),
-        &truths[1],
-        maps[1].grid(),
-    );
-    assert_eq!(e.placements[2].map0_from_map, None, "{:?}", e.pairs);
+    places_map_1_only(&final_maps);
 }
 
 #[test]
