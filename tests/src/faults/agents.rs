@@ -227,10 +227,10 @@ pub fn http_get(socket: &Path, path: &str) -> Result<Vec<u8>> {
         .with_context(|| format!("connecting to {}", socket.display()))?;
     s.set_read_timeout(Some(Duration::from_secs(5)))?;
     s.set_write_timeout(Some(Duration::from_secs(5)))?;
-    write!(
-        s,
-        "GET {path} HTTP/1.0\r\nHost: agent\r\nConnection: close\r\n\r\n"
-    )?;
+    // One write: `write!` on the bare stream sends the request in pieces, and a server that
+    // answers after its first read and closes leaves the rest to a broken pipe.
+    let request = format!("GET {path} HTTP/1.0\r\nHost: agent\r\nConnection: close\r\n\r\n");
+    s.write_all(request.as_bytes())?;
     let mut reply = Vec::new();
     s.take(64 * 1024 * 1024).read_to_end(&mut reply)?;
     let split = reply
@@ -303,8 +303,15 @@ mod tests {
         let listener = std::os::unix::net::UnixListener::bind(&sock).unwrap();
         std::thread::spawn(move || {
             let (mut c, _) = listener.accept().unwrap();
+            // The whole request, up to the blank line that ends its headers.
+            let mut request = Vec::new();
             let mut buf = [0u8; 1024];
-            let _ = c.read(&mut buf).unwrap();
+            while !request.windows(4).any(|w| w == b"\r\n\r\n") {
+                let n = c.read(&mut buf).unwrap();
+                assert!(n > 0, "the request ended before its headers did");
+                request.extend_from_slice(&buf[..n]);
+            }
+            assert!(request.starts_with(b"GET /status.json HTTP/1.0\r\n"));
             c.write_all(b"HTTP/1.0 200 OK\r\ncontent-length: 2\r\n\r\n{}")
                 .unwrap();
         });
