@@ -90,6 +90,10 @@ enum Command {
         /// The agents bend peers' maps that drifted (`swarm-agent run --bend`).
         #[arg(long)]
         bend: bool,
+        /// Each robot's mapping closes loops, as a real robot's SLAM does (with
+        /// `--raw-odometry`; the corrected poses have no drift to close).
+        #[arg(long)]
+        loop_closure: bool,
         /// Where the report, maps and charts go.
         #[arg(long, default_value = "sim-out/replay")]
         out: PathBuf,
@@ -153,6 +157,9 @@ struct RunArgs {
     /// The agents bend peers' maps that drifted (`swarm-agent run --bend`).
     #[arg(long)]
     bend: bool,
+    /// Each robot's mapping closes loops, as a real robot's SLAM does.
+    #[arg(long)]
+    loop_closure: bool,
     /// Simulated seconds a merge estimate takes (it runs beside the robots, as on a robot's
     /// spare core); 0 runs it inline, at once.
     #[arg(long, default_value_t = 0.5)]
@@ -283,6 +290,7 @@ fn run(cli: Cli) -> Result<()> {
             seconds,
             raw_odometry,
             bend,
+            loop_closure,
             out,
         } => {
             let scans = sim_harness::carmen::read_log(&log)?;
@@ -294,6 +302,7 @@ fn run(cli: Cli) -> Result<()> {
             let scenario = Scenario {
                 replay: Some(replay),
                 scan_matching: raw_odometry,
+                loop_closure,
                 bend,
                 ..Scenario::new(robots, seconds, 0)
             };
@@ -376,6 +385,7 @@ fn scenario_of(args: &RunArgs) -> Result<Scenario> {
         mesh,
         partition,
         scan_matching: !args.no_scan_matching,
+        loop_closure: args.loop_closure,
         bend: args.bend,
         estimate_latency_s: args.estimate_latency,
         ..Scenario::new(args.robots, args.seconds, args.seed)
@@ -449,6 +459,13 @@ fn simulate(
             100.0 * a.own_local_wall_accuracy,
             100.0 * a.own_doubled_wall_share
         )?;
+        if let Some(l) = &a.loops {
+            writeln!(
+                stdout,
+                "      loops: {} tried, {} closed, {} moved the map, {} refused, {} slid",
+                l.attempts, l.loops, l.corrections, l.refused, l.ambiguous
+            )?;
+        }
     }
     writeln!(stdout, "report, maps and charts in {}", out.display())?;
     Ok(report)

@@ -10,18 +10,24 @@
 //!   prediction, so the pose (and the map) drift only while exploring new ground, not with
 //!   every metre driven;
 //! - [`Mapper`]: keeps `map_from_odom`, the correction that makes
-//!   `map_from_robot = map_from_odom · odom_from_robot`, as ROS's `map → odom` transform does.
+//!   `map_from_robot = map_from_odom · odom_from_robot`, as ROS's `map → odom` transform does;
+//! - [`LoopCloser`] (optional, [`MapperOptions::loop_closure`]): keyframes, loops found by
+//!   matching against old places, a pose graph over the keyframes, and the map rebuilt when
+//!   a loop moves it, as a real robot's SLAM does. Without it, a robot's map doubles the
+//!   walls it comes back to after drifting: the stress test of the merge.
 //!
 //! Like the rest of the harness it may use `engine` types but no agent state; it is pure,
 //! synchronous and deterministic (no randomness, no threads).
 
 mod local_map;
+mod loops;
 mod matcher;
 
 pub use local_map::{
     LOGODDS_SCALE, LocalMap, MAX_ABS_SENSOR_CELLS, MAX_SIDE_CELLS, MapStats, MappingOptions,
     TILE_SIDE_CELLS,
 };
+pub use loops::{Anchor, Closure, LoopCloser, LoopOptions, LoopStats};
 pub use matcher::{MatchOptions, MatchResult, MatchVerdict, ScanMatcher};
 
 use crate::lidar::Scan;
@@ -54,6 +60,8 @@ pub struct MapperOptions {
     pub insert_after_m: f64,
     /// ... or turned this much (the first scan is always inserted).
     pub insert_after_rad: f64,
+    /// Close loops (off: the map keeps what drift did to it).
+    pub loop_closure: Option<LoopOptions>,
 }
 
 impl Default for MapperOptions {
@@ -69,6 +77,7 @@ impl Default for MapperOptions {
             match_every_scan: false,
             insert_after_m: 0.2,
             insert_after_rad: 6f64.to_radians(),
+            loop_closure: None,
         }
     }
 }
@@ -90,11 +99,16 @@ pub struct Mapper {
     last_match: Option<MatchResult>,
     scans_matched: u64,
     updates_rejected: u64,
+    loops: Option<LoopCloser>,
 }
 
 impl Mapper {
     /// A mapper with an empty map; fails on bad options.
     pub fn new(options: MapperOptions) -> Result<Self, MappingError> {
+        let loops = options
+            .loop_closure
+            .map(|o| LoopCloser::new(o, options.mapping.clone()))
+            .transpose()?;
         Ok(Self {
             map: LocalMap::new(options.mapping)?,
             matcher: ScanMatcher::new(options.matching)?,
@@ -108,6 +122,7 @@ impl Mapper {
             last_match: None,
             scans_matched: 0,
             updates_rejected: 0,
+            loops,
         })
     }
 
@@ -149,8 +164,41 @@ impl Mapper {
             self.map
                 .insert_scan(&(map_from_robot * robot_from_sensor), scan);
             self.last_insert = Some(map_from_robot);
+            let closed = self.loops.as_mut().and_then(|l| {
+                let closure = l.inserted(&map_from_robot, robot_from_sensor, scan)?;
+                Some((closure, l.rebuild(self.map.revision())))
+            });
+            if let Some((closure, Ok(map))) = closed {
+                self.map = map;
+                self.correct(&closure.correction);
+            }
         }
-        map_from_robot
+        self.map_from_robot
+    }
+
+    /// Moves the current pose, its odometry correction and the last insertion by a loop's
+    /// correction (`new · old⁻¹` in the map frame).
+    fn correct(&mut self, correction: &Se2) {
+        self.map_from_robot = correction * self.map_from_robot;
+        self.map_from_odom = self.map_from_odom.map(|m| correction * m);
+        self.last_insert = self.last_insert.map(|p| correction * p);
+    }
+
+    /// Where the current pose lies on the loop closer's keyframes (`None` without loop
+    /// closure, or before the first keyframe): [`Self::pose_at`] gives its estimate after
+    /// loops moved the map.
+    pub fn anchor(&self) -> Option<Anchor> {
+        self.loops.as_ref()?.anchor(&self.map_from_robot)
+    }
+
+    /// The current estimate of an anchored pose.
+    pub fn pose_at(&self, anchor: &Anchor) -> Option<Se2> {
+        self.loops.as_ref()?.pose_at(anchor)
+    }
+
+    /// What loop closure did (`None` when off).
+    pub fn loop_stats(&self) -> Option<LoopStats> {
+        self.loops.as_ref().map(LoopCloser::stats)
     }
 
     /// The current pose estimate (identity before the first scan).

@@ -2,6 +2,7 @@
 //! a PNG with the robots it knows of), a picture of the world with the true trajectories, and
 //! charts of coverage and transform error over time.
 
+use crate::mapping::LoopStats;
 use crate::metrics;
 use crate::picture;
 use crate::plot::{self, Chart, Series};
@@ -112,6 +113,9 @@ pub struct ScenarioJson {
     pub start: String,
     /// Scan matching on.
     pub scan_matching: bool,
+    /// The robots' mapping closed loops.
+    #[serde(default)]
+    pub loop_closure: bool,
     /// The agents bent peers' maps.
     #[serde(default)]
     pub bend: bool,
@@ -196,6 +200,9 @@ pub struct AgentJson {
     pub pose_error_deg: f64,
     /// Its explorer found nothing left to explore.
     pub explored: bool,
+    /// What its robot's loop closure did (`None` when off).
+    #[serde(default)]
+    pub loops: Option<LoopStats>,
     /// Its view of each peer.
     pub peers: Vec<PeerJson>,
 }
@@ -350,6 +357,7 @@ pub fn report(world: &World, world_name: &str, scenario: &Scenario, outcome: &Ou
                 pose_error_m: a.pose_error.0,
                 pose_error_deg: a.pose_error.1,
                 explored: a.explored,
+                loops: a.loops,
                 peers,
             }
         })
@@ -370,6 +378,7 @@ pub fn report(world: &World, world_name: &str, scenario: &Scenario, outcome: &Ou
                 StartMode::Scattered => "scattered".into(),
             },
             scan_matching: scenario.scan_matching,
+            loop_closure: scenario.loop_closure,
             bend: scenario.bend,
         },
         world: WorldJson {

@@ -135,6 +135,9 @@ pub struct Scenario {
     pub odometry: OdometryNoise,
     /// Match each scan against the robot's own map to bound odometry drift.
     pub scan_matching: bool,
+    /// Each robot's mapping closes loops (`mapping::LoopCloser`), as a real robot's SLAM
+    /// does; off, its map keeps the drift (the merge's stress test).
+    pub loop_closure: bool,
     /// The agents bend peers' maps (`engine::bend`) instead of placing each rigidly.
     pub bend: bool,
     /// The agents' rates (the merge loop's 20 Hz among them).
@@ -174,6 +177,7 @@ impl Scenario {
             drive: DiffDrive::default(),
             odometry: OdometryNoise::typical(),
             scan_matching: true,
+            loop_closure: false,
             bend: false,
             timing: Timing::default(),
             control_hz: 20.0,

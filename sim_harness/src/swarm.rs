@@ -16,7 +16,7 @@
 use crate::carmen::LaserScan;
 use crate::explore::{Explorer, ExplorerOptions, Thresholds};
 use crate::lidar;
-use crate::mapping::{Mapper, MapperOptions};
+use crate::mapping::{Anchor, LoopOptions, LoopStats, Mapper, MapperOptions};
 use crate::metrics::{self, PairTrack, Tolerance};
 use crate::robot::Odometry;
 use crate::scenario::{MeshKind, Scenario, StartMode};
@@ -82,6 +82,11 @@ struct SimRobot {
     /// samples a quarter metre or 5 degrees apart: where its own map really lies
     /// (`metrics::Drift`).
     path: Vec<(Se2, Se2)>,
+    /// Where each pose of `path` lies on the mapper's keyframes, with loop closure: a loop
+    /// moves the map, and the path's poses move with it.
+    anchors: Vec<Option<Anchor>>,
+    /// Loop corrections `path` has followed.
+    corrections_seen: u64,
     distance_m: f64,
     blocked_steps: u64,
     replay: Option<ReplayTrack>,
@@ -202,6 +207,8 @@ pub struct AgentOutcome {
     pub explored: bool,
     /// Steps at which a wall stopped the robot.
     pub blocked_steps: u64,
+    /// What its mapping's loop closure did (`None` when off).
+    pub loops: Option<LoopStats>,
 }
 
 /// What an agent held when it first placed a peer wrongly: the two maps it merged and the
@@ -494,6 +501,7 @@ impl<'w, M: Mesh> Sim<'w, M> {
             tracing::debug!(robot = i, start = ?engine::geometry::xytheta(start), "robot starts");
             let mapper = Mapper::new(MapperOptions {
                 scan_matching: scenario.scan_matching,
+                loop_closure: scenario.loop_closure.then(LoopOptions::default),
                 ..MapperOptions::default()
             })
             .map_err(|e| SimError::Mapping(e.to_string()))?;
@@ -511,6 +519,8 @@ impl<'w, M: Mesh> Sim<'w, M> {
                 ),
                 trajectory: vec![start.translation.vector.into()],
                 path: Vec::new(),
+                anchors: Vec::new(),
+                corrections_seen: 0,
                 distance_m: 0.0,
                 blocked_steps: 0,
                 replay: scenario.replay.as_ref().and_then(|r| {
@@ -870,6 +880,16 @@ impl<'w, M: Mesh> Sim<'w, M> {
             });
             if moved {
                 robot.path.push(now);
+                robot.anchors.push(robot.mapper.anchor());
+            }
+            let corrections = robot.mapper.loop_stats().map_or(0, |l| l.corrections);
+            if corrections != robot.corrections_seen {
+                robot.corrections_seen = corrections;
+                for ((pose, _), anchor) in robot.path.iter_mut().zip(&robot.anchors) {
+                    if let Some(moved) = anchor.and_then(|a| robot.mapper.pose_at(&a)) {
+                        *pose = moved;
+                    }
+                }
             }
         }
         let drifts: Vec<metrics::Drift> = self
@@ -1051,6 +1071,7 @@ impl<'w, M: Mesh> Sim<'w, M> {
                 pose_error,
                 explored: robot.explorer.done(),
                 blocked_steps: robot.blocked_steps,
+                loops: robot.mapper.loop_stats(),
             });
             meshes.extend(agent.mesh);
         }

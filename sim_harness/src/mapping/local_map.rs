@@ -306,6 +306,12 @@ impl LocalMap {
         self.revision
     }
 
+    /// Makes the revision later than `before`: a map rebuilt in place of another (a loop
+    /// closed) must not look older than it to whoever watches the revision.
+    pub fn set_revision_after(&mut self, before: u64) {
+        self.revision = self.revision.max(before.saturating_add(1));
+    }
+
     /// Cells observed at least once.
     pub fn known_cells(&self) -> usize {
         self.known_cells

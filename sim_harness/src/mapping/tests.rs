@@ -668,3 +668,137 @@ fn matching_only_the_scans_due_for_insertion_keeps_the_map_as_good() {
         every.2
     );
 }
+
+/// Poses every 5 cm along the closed polyline `corners` (world frame), heading along it,
+/// `laps` times round.
+fn laps_round(corners: &[(f64, f64)], laps: usize) -> Vec<Se2> {
+    let mut poses = Vec::new();
+    for _ in 0..laps {
+        for (k, &(x0, y0)) in corners.iter().enumerate() {
+            let (x1, y1) = corners[(k + 1) % corners.len()];
+            let (dx, dy) = (x1 - x0, y1 - y0);
+            let len = dx.hypot(dy);
+            let heading = dy.atan2(dx);
+            let steps = (len / 0.05).round() as usize;
+            for s in 0..steps {
+                let f = s as f64 / steps as f64;
+                poses.push(se2(x0 + f * dx, y0 + f * dy, heading));
+            }
+        }
+    }
+    poses
+}
+
+/// Maps `world` along `truth` (world poses) with odometry that turns `turn_gain` times as far
+/// as the robot does, trusting odometry (no scan matching) so that the drift stays in the
+/// map unless loops take it out; a scan at each pose.
+fn map_with_turn_bias(
+    world: &World,
+    truth: &[Se2],
+    turn_gain: f64,
+    loop_closure: Option<LoopOptions>,
+) -> (Mapper, Se2) {
+    let mut mapper = Mapper::new(MapperOptions {
+        scan_matching: false,
+        loop_closure,
+        ..MapperOptions::default()
+    })
+    .unwrap();
+    let spec = LidarSpec::ydlidar_x4();
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let mut odom = Se2::identity();
+    let mut last = truth[0];
+    let mut estimate = Se2::identity();
+    for pose in truth {
+        let step = last.inverse() * pose;
+        odom *= Se2::new(step.translation.vector, step.rotation.angle() * turn_gain);
+        last = *pose;
+        let scan = lidar::scan(world, pose, &spec, &mut rng);
+        estimate = mapper.update(&odom, &scan, &Se2::identity());
+    }
+    let truth_in_map = truth[0].inverse() * truth[truth.len() - 1];
+    (mapper, truth_in_map.inverse() * estimate)
+}
+
+/// 10 m x 8 m with a 6 m x 4 m block in the middle, a box in one corridor and a post in
+/// another, so that places along the ring look different.
+fn ring() -> World {
+    room(206, 166, 3, |g| {
+        for r in 43..123 {
+            for c in 43..163 {
+                g.set(c, r, WALL);
+            }
+        }
+        for r in 8..18 {
+            for c in 90..100 {
+                g.set(c, r, WALL);
+            }
+        }
+        for r in 140..146 {
+            for c in 150..156 {
+                g.set(c, r, WALL);
+            }
+        }
+    })
+}
+
+#[test]
+fn a_loop_closed_takes_the_drift_out_of_the_map() {
+    let world = ring();
+    let corners = [(1.0, 1.2), (9.1, 1.2), (9.1, 7.1), (1.0, 7.1)];
+    let truth = laps_round(&corners, 2);
+    let start = truth[0];
+    // Odometry turns 1.5% too far: 5.4 degrees and about half a metre off after a lap.
+    let (open, open_error) = map_with_turn_bias(&world, &truth, 1.015, None);
+    let (closed, closed_error) =
+        map_with_turn_bias(&world, &truth, 1.015, Some(LoopOptions::default()));
+    let stats = closed.loop_stats().unwrap();
+    assert!(stats.corrections >= 1, "{stats:?}");
+    let (_, open_walls, _) = agreement(&open.map().to_grid(), &world, &start);
+    let (_, closed_walls, _) = agreement(&closed.map().to_grid(), &world, &start);
+    let (e_open, e_closed) = (
+        open_error.translation.vector.norm(),
+        closed_error.translation.vector.norm(),
+    );
+    assert!(e_open > 0.3, "the drift to take out: {e_open} m");
+    assert!(
+        e_closed < 0.3 * e_open,
+        "end pose {e_closed} m with loops, {e_open} m without"
+    );
+    assert!(
+        closed_walls > open_walls + 0.1 && closed_walls > 0.8,
+        "walls within a cell: {closed_walls} with loops, {open_walls} without"
+    );
+    // The map frame stays the first scan's.
+    assert!(closed.map().revision() > 0);
+}
+
+#[test]
+fn a_featureless_corridor_slides_and_closes_no_loop_along_it() {
+    // 32 m x 1.6 m: in its middle, every place looks alike within the lidar's 10 m.
+    let world = room(646, 38, 3, |_| {});
+    let corners = [(0.8, 0.95), (31.5, 0.95)];
+    // There and back, twice: places revisited after far more than a loop's travel.
+    let truth = laps_round(&corners, 2);
+    let (mapper, error) = map_with_turn_bias(&world, &truth, 1.0, Some(LoopOptions::default()));
+    let stats = mapper.loop_stats().unwrap();
+    assert!(stats.attempts > 10, "{stats:?}");
+    assert!(stats.ambiguous > 0, "the middle slides: {stats:?}");
+    // Exact odometry: whatever loops it closed near the ends moved nothing far.
+    assert!(error.translation.vector.norm() < 0.1, "{error:?}");
+    let (_, walls, _) = agreement(&mapper.map().to_grid(), &world, &truth[0]);
+    assert!(walls > 0.95, "walls within a cell: {walls}");
+}
+
+#[test]
+fn bad_loop_options_are_refused() {
+    let bad = LoopOptions {
+        distinct_ratio: 1.5,
+        ..LoopOptions::default()
+    };
+    let mapper = Mapper::new(MapperOptions {
+        loop_closure: Some(bad),
+        ..MapperOptions::default()
+    });
+    assert!(matches!(mapper, Err(MappingError::BadOption(_))));
+}
