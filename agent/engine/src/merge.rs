@@ -525,7 +525,13 @@ pub fn estimate(
     // Contrary evidence counts: a pair of placed maps that is no link and whose walls
     // contradict the relation the links imply between them drops the weakest link of the
     // chain that implies it.
-    drop_contradicted(maps, &mut reports, &checked_at, &options.align)?;
+    drop_contradicted(
+        maps,
+        &mut reports,
+        &checked_at,
+        &options.align,
+        &options.posegraph,
+    )?;
     let mut pairs = Vec::with_capacity(reports.len());
     for report in reports {
         let (i, j) = (report.i, report.j);
@@ -756,12 +762,14 @@ fn tree_path(reports: &[PairReport], by: &[Option<usize>], i: usize, j: usize) -
 /// cannot test; a direct check of the pair it implies can. The contradiction must outweigh
 /// the link (see [`AlignOptions::contradiction_weight`]). `checked_at` holds the relation each
 /// pair's prior was re-verified at: a relation near it that was not contradicted there is
-/// not checked again.
+/// not checked again. Nor is a relation within drift of where the pair's own walls fit best
+/// (see [`near_own_best`]).
 fn drop_contradicted(
     maps: &[&PreparedMap],
     reports: &mut [PairReport],
     checked_at: &BTreeMap<(usize, usize), Se2>,
     options: &AlignOptions,
+    cycles: &PoseGraphOptions,
 ) -> Result<(), MergeError> {
     let n = maps.len();
     // Relations checked here: (pair, relation, conflicting walls if contradicted).
@@ -794,6 +802,20 @@ fn drop_contradicted(
                         && report.is_some_and(|r| !r.alignment.contradicted)
                 });
                 if held_at_prior {
+                    continue;
+                }
+                if report.is_some_and(|r| {
+                    near_own_best(
+                        r,
+                        &relation,
+                        &pose,
+                        &tree_path(reports, &by, i, j),
+                        reports,
+                        options,
+                        cycles,
+                    )
+                }) {
+                    tracing::trace!(i, j, "a chain within drift of where the pair fits best");
                     continue;
                 }
                 let conflicts = match checked.iter().find(|(p, t, _)| near((p, t))) {
@@ -859,6 +881,42 @@ fn drop_contradicted(
     Ok(())
 }
 
+/// Whether the `relation` a chain (`path`, links by report index, over maps posed at `pose`)
+/// implies between the maps of `report` lies within drift of where the pair's own walls fit
+/// best: its own accepted placement, or the best a search of it found, if that agreed on at
+/// least [`AlignOptions::elastic_min_acceptance`]. Drift is the pose graph's cycle tolerance
+/// (`cycles`) over the cycle the chain and that placement close. Maps that bend make every
+/// such chain conflict with the pair's walls by the drift between them; a wrong link makes
+/// it miss the pair's best by metres or by a turn, or the pair fits nowhere.
+fn near_own_best(
+    report: &PairReport,
+    relation: &Se2,
+    pose: &[Option<Se2>],
+    path: &[usize],
+    reports: &[PairReport],
+    options: &AlignOptions,
+    cycles: &PoseGraphOptions,
+) -> bool {
+    let a = &report.alignment;
+    let fits =
+        a.accepted() || (a.searched && a.agreement.acceptance() >= options.elastic_min_acceptance);
+    let (Some(best), Some(pi), true) = (a.a_map_from_b_map, pose[report.i], fits) else {
+        return false;
+    };
+    let nodes: BTreeSet<usize> = path
+        .iter()
+        .flat_map(|&k| [reports[k].i, reports[k].j])
+        .filter(|&m| m != report.i)
+        .collect();
+    let lever_sq: f64 = nodes
+        .iter()
+        .filter_map(|&m| pose[m])
+        .map(|pm| (pi.inverse() * pm).translation.vector.norm_squared())
+        .sum();
+    let closure = best.inverse() * relation;
+    posegraph::closure_score(&closure, path.len() + 1, lever_sq, cycles) <= 1.0
+}
+
 /// A pair with its lower index first.
 fn ordered(a: usize, b: usize) -> (usize, usize) {
     (a.min(b), a.max(b))
@@ -902,6 +960,78 @@ pub fn compose_placed(
 mod tests {
     use super::*;
     use crate::geometry::se2;
+
+    /// A pair's report: its best placement, the walls there, searched or not, accepted or not.
+    fn report(
+        i: usize,
+        j: usize,
+        best: Se2,
+        agree: usize,
+        conflict: usize,
+        searched: bool,
+    ) -> PairReport {
+        let agreement = crate::verify::Agreement {
+            agree,
+            conflict,
+            ..crate::verify::Agreement::default()
+        };
+        PairReport {
+            i,
+            j,
+            alignment: PairAlignment {
+                verdict: Err(align::Rejection::LowAcceptance),
+                a_map_from_b_map: Some(best),
+                agreement,
+                runner_up_ratio: 0.0,
+                confidence: 0.0,
+                keypoints: (0, 0),
+                matches: 0,
+                orb_inliers: 0,
+                candidates: 1,
+                rivals: Vec::new(),
+                contradicted: false,
+                searched,
+            },
+            on_probation: false,
+            dropped: false,
+        }
+    }
+
+    #[test]
+    fn a_chain_within_drift_of_where_a_pair_fits_best_is_no_contradiction() {
+        // Map 2 reached from map 3 through map 0, 57 m away: as belgioioso's maps from raw
+        // odometry, the pair's own best is 0.85 m and 1.1 degrees from the chain's relation.
+        let links = [
+            report(0, 2, se2(4.03, -12.34, 1.882), 2626, 244, true),
+            report(0, 3, se2(-5.84, 44.49, 1.861), 1179, 91, true),
+        ];
+        let pose = [
+            Some(Se2::identity()),
+            None,
+            links[0].alignment.a_map_from_b_map,
+            links[1].alignment.a_map_from_b_map,
+        ];
+        let chain = se2(57.13, -8.02, -0.021);
+        let (align, cycles) = (AlignOptions::default(), PoseGraphOptions::default());
+        let near = |r: &PairReport, relation: &Se2| {
+            near_own_best(r, relation, &pose, &[0, 1], &links, &align, &cycles)
+        };
+        let best = report(2, 3, se2(57.29, -7.18, -0.002), 828, 470, true);
+        assert!(near(&best, &chain));
+        // Metres off, or turned: a wrong link's chain, whatever the pair's walls say.
+        assert!(!near(&best, &se2(52.0, -8.0, -0.02)));
+        assert!(!near(&best, &se2(57.13, -8.02, 0.2)));
+        // A best that hardly agrees says nothing of where the pair fits.
+        assert!(!near(
+            &report(2, 3, se2(57.29, -7.18, -0.002), 300, 700, true),
+            &chain
+        ));
+        // Nor does a re-verification at a relation given to it, without a search.
+        assert!(!near(
+            &report(2, 3, se2(57.29, -7.18, -0.002), 828, 470, false),
+            &chain
+        ));
+    }
 
     #[test]
     fn bending_sets_bend_and_bent_verdict_together() {

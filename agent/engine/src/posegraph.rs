@@ -479,13 +479,20 @@ fn cycle_score(links: &[Link], cycle: &[Step], options: &PoseGraphOptions) -> f6
             lever_sq += start_from_node.translation.vector.norm_squared();
         }
     }
-    let len = cycle.len() as f64;
+    closure_score(&start_from_node, cycle.len(), lever_sq, options)
+}
+
+/// How far a cycle of `len` links is from the identity, in units of its tolerance (<= 1 is
+/// consistent; see the module docs): `closure` is the cycle's composed transform and
+/// `lever_sq` the sum of the squared distances of its intermediate nodes from its start.
+pub fn closure_score(closure: &Se2, len: usize, lever_sq: f64, options: &PoseGraphOptions) -> f64 {
+    let len = len as f64;
     let per_xy = options.cycle_tol_xy_m / 3f64.sqrt();
     let per_theta = options.cycle_tol_theta_rad / 3f64.sqrt();
     let tol_theta = per_theta * len.sqrt();
     let tol_xy = (len * per_xy * per_xy + per_theta * per_theta * lever_sq).sqrt();
-    let dxy = start_from_node.translation.vector.norm();
-    let dtheta = start_from_node.rotation.angle().abs();
+    let dxy = closure.translation.vector.norm();
+    let dtheta = closure.rotation.angle().abs();
     (dxy / tol_xy).max(dtheta / tol_theta)
 }
 
