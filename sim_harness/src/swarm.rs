@@ -948,6 +948,18 @@ impl<'w, M: Mesh> Sim<'w, M> {
                             OVERLAP_SAMPLES,
                         )
                     });
+                if let Some((m, deg)) = overlap.filter(|_| estimate.is_some()) {
+                    if m > 0.5 * self.tolerance.false_m || deg > 0.5 * self.tolerance.false_deg {
+                        tracing::debug!(
+                            t_s,
+                            agent = k,
+                            peer = j,
+                            overlap_error_m = m,
+                            overlap_error_deg = deg,
+                            "placement far off where the maps overlap"
+                        );
+                    }
+                }
                 track.sample_overlap(t_s, estimate.is_some(), overlap, &self.tolerance);
                 if track.ever_false() && !was_false {
                     // The maps as the estimate that placed the peer saw them, so that a rerun
