@@ -13,8 +13,9 @@
 //!   `map_from_robot = map_from_odom · odom_from_robot`, as ROS's `map → odom` transform does;
 //! - [`LoopCloser`] (optional, [`MapperOptions::loop_closure`]): keyframes, loops found by
 //!   matching against old places, a pose graph over the keyframes, and the map rebuilt when
-//!   a loop moves it, as a real robot's SLAM does. Without it, a robot's map doubles the
-//!   walls it comes back to after drifting: the stress test of the merge.
+//!   a loop moves it, as a real robot's SLAM does. Without it, a robot that comes back
+//!   further off than the matcher's window maps the walls there twice: the stress test of the
+//!   merge. It keeps every inserted scan, so it is for simulated runs, not for hours.
 //!
 //! Like the rest of the harness it may use `engine` types but no agent state; it is pure,
 //! synchronous and deterministic (no randomness, no threads).
