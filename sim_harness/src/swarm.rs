@@ -961,6 +961,30 @@ impl<'w, M: Mesh> Sim<'w, M> {
             },
             || team_coverage(world, &starts, &locals, stride),
         );
+        // Each placement judged where the maps overlap, each map through its drift, the peer's
+        // map carried as the agent carries it (bent or rigid); every agent's on its own thread.
+        let nodes: Vec<&Node> = self.agents.iter().map(|a| &a.node).collect();
+        let overlaps: Vec<Vec<Option<(f64, f64)>>> = in_parallel((0..n).collect(), &|k| {
+            (0..n)
+                .map(|j| {
+                    if j == k {
+                        return None;
+                    }
+                    let node = nodes[k];
+                    let placed = node.placement(&current_map(node, j)?)?;
+                    let own = locals[k].as_deref()?;
+                    let peer = peer_grid(node, j)?;
+                    metrics::overlap_error(
+                        &|p| placed.local(p),
+                        own,
+                        &drifts[k],
+                        &peer,
+                        &drifts[j],
+                        OVERLAP_SAMPLES,
+                    )
+                })
+                .collect()
+        });
         for (k, (robot, agent)) in self.robots.iter_mut().zip(&self.agents).enumerate() {
             robot.trajectory.push(robot.truth.translation.vector.into());
             let truth_in_map = robot.world_from_start.inverse() * robot.truth;
@@ -977,22 +1001,7 @@ impl<'w, M: Mesh> Sim<'w, M> {
                 let estimate = placement(&agent.node, j);
                 let was_false = track.ever_false();
                 track.sample(t_s, estimate.as_ref(), &truth, &self.tolerance);
-                // The same placement judged where the maps overlap, each through its drift, the
-                // peer's map carried as the agent carries it (bent or rigid).
-                let overlap = current_map(&agent.node, j)
-                    .and_then(|key| agent.node.placement(&key).cloned())
-                    .and_then(|placed| {
-                        let own = locals[k].as_deref()?;
-                        let peer = peer_grid(&agent.node, j)?;
-                        metrics::overlap_error(
-                            &|p| placed.local(p),
-                            own,
-                            &drifts[k],
-                            &peer,
-                            &drifts[j],
-                            OVERLAP_SAMPLES,
-                        )
-                    });
+                let overlap = overlaps[k][j];
                 if let Some((m, deg)) = overlap.filter(|_| estimate.is_some()) {
                     if m > 0.5 * self.tolerance.false_m || deg > 0.5 * self.tolerance.false_deg {
                         tracing::debug!(
