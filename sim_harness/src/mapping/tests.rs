@@ -44,20 +44,21 @@ fn room(w: u32, h: u32, wall: u32, edit: impl Fn(&mut OccupancyGrid)) -> World {
     World::from_map(grid).unwrap()
 }
 
+/// Walls over the cells `cols` x `rows`.
+fn block(g: &mut OccupancyGrid, cols: std::ops::Range<u32>, rows: std::ops::Range<u32>) {
+    for r in rows {
+        for c in cols.clone() {
+            g.set(c, r, WALL);
+        }
+    }
+}
+
 /// 8 m x 6 m inside 0.15 m walls, an inner wall from the bottom (x 4.0..4.15, y up to 3.5) and
 /// a 0.5 m box at (1.5..2.0, 4.0..4.5).
 fn furnished_room() -> World {
     room(166, 126, 3, |g| {
-        for r in 0..70 {
-            for c in 80..83 {
-                g.set(c, r, WALL);
-            }
-        }
-        for r in 80..90 {
-            for c in 30..40 {
-                g.set(c, r, WALL);
-            }
-        }
+        block(g, 80..83, 0..70);
+        block(g, 30..40, 80..90);
     })
 }
 
@@ -724,21 +725,9 @@ fn map_with_turn_bias(
 /// another, so that places along the ring look different.
 fn ring() -> World {
     room(206, 166, 3, |g| {
-        for r in 43..123 {
-            for c in 43..163 {
-                g.set(c, r, WALL);
-            }
-        }
-        for r in 8..18 {
-            for c in 90..100 {
-                g.set(c, r, WALL);
-            }
-        }
-        for r in 140..146 {
-            for c in 150..156 {
-                g.set(c, r, WALL);
-            }
-        }
+        block(g, 43..163, 43..123);
+        block(g, 90..100, 8..18);
+        block(g, 150..156, 140..146);
     })
 }
 
