@@ -398,6 +398,30 @@ impl PairAlignment {
     pub fn accepted(&self) -> bool {
         self.verdict.is_ok()
     }
+
+    /// The pair judged at one relation, `a_map_from_b_map`, without a search: no keypoints,
+    /// matches or rivals, and one candidate.
+    pub(crate) fn at_relation(
+        verdict: Result<(), Rejection>,
+        a_map_from_b_map: Se2,
+        agreement: Agreement,
+        contradicted: bool,
+    ) -> Self {
+        Self {
+            verdict,
+            a_map_from_b_map: Some(a_map_from_b_map),
+            agreement,
+            runner_up_ratio: 0.0,
+            confidence: 0.0,
+            keypoints: (0, 0),
+            matches: 0,
+            orb_inliers: 0,
+            candidates: 1,
+            rivals: Vec::new(),
+            contradicted,
+            searched: false,
+        }
+    }
 }
 
 /// What the walls say of one given relation between two maps, re-verified near it without a
@@ -932,19 +956,9 @@ fn align_directed(
     if let Some(PairPrior::Previous(p) | PairPrior::Implied(p)) = prior {
         let ((t, agr, rank), check) = refiner.check(&to_cells(p), "prior");
         // The prior as checked, for a result without a search.
-        let checked = |verdict, contradicted| PairAlignment {
-            verdict,
-            a_map_from_b_map: Some(map_from_cells(&a.grid, &b.grid, &t, res)),
-            agreement: agr,
-            runner_up_ratio: 0.0,
-            confidence: 0.0,
-            keypoints: (0, 0),
-            matches: 0,
-            orb_inliers: 0,
-            candidates: 1,
-            rivals: Vec::new(),
-            contradicted,
-            searched: false,
+        let checked = |verdict, contradicted| {
+            let relation = map_from_cells(&a.grid, &b.grid, &t, res);
+            PairAlignment::at_relation(verdict, relation, agr, contradicted)
         };
         match (check, rivals) {
             (RelationCheck::Agrees, Rivals::Known(rivals)) => {

@@ -805,15 +805,7 @@ fn drop_contradicted(
                     continue;
                 }
                 if report.is_some_and(|r| {
-                    near_own_best(
-                        r,
-                        &relation,
-                        &pose,
-                        &tree_path(reports, &by, i, j),
-                        reports,
-                        options,
-                        cycles,
-                    )
+                    near_own_best(r, &relation, &pose, &by, reports, options, cycles)
                 }) {
                     tracing::trace!(i, j, "a chain within drift of where the pair fits best");
                     continue;
@@ -881,8 +873,9 @@ fn drop_contradicted(
     Ok(())
 }
 
-/// Whether the `relation` a chain (`path`, links by report index, over maps posed at `pose`)
-/// implies between the maps of `report` lies within drift of where the pair's own walls fit
+/// Whether the `relation` a chain of links (the link tree `by` over maps posed at `pose`, as
+/// [`link_tree`] gives them) implies between the maps of `report` lies within drift of where
+/// the pair's own walls fit
 /// best: its own accepted placement, or the best a search of it found, if that agreed on at
 /// least [`AlignOptions::elastic_min_acceptance`]. Drift is the pose graph's cycle tolerance
 /// (`cycles`) over the cycle the chain and that placement close. Maps that bend make every
@@ -892,7 +885,7 @@ fn near_own_best(
     report: &PairReport,
     relation: &Se2,
     pose: &[Option<Se2>],
-    path: &[usize],
+    by: &[Option<usize>],
     reports: &[PairReport],
     options: &AlignOptions,
     cycles: &PoseGraphOptions,
@@ -903,6 +896,7 @@ fn near_own_best(
     let (Some(best), Some(pi), true) = (a.a_map_from_b_map, pose[report.i], fits) else {
         return false;
     };
+    let path = tree_path(reports, by, report.i, report.j);
     let nodes: BTreeSet<usize> = path
         .iter()
         .flat_map(|&k| [reports[k].i, reports[k].j])
@@ -975,22 +969,13 @@ mod tests {
             conflict,
             ..crate::verify::Agreement::default()
         };
+        let rejected = Err(align::Rejection::LowAcceptance);
         PairReport {
             i,
             j,
             alignment: PairAlignment {
-                verdict: Err(align::Rejection::LowAcceptance),
-                a_map_from_b_map: Some(best),
-                agreement,
-                runner_up_ratio: 0.0,
-                confidence: 0.0,
-                keypoints: (0, 0),
-                matches: 0,
-                orb_inliers: 0,
-                candidates: 1,
-                rivals: Vec::new(),
-                contradicted: false,
                 searched,
+                ..PairAlignment::at_relation(rejected, best, agreement, false)
             },
             on_probation: false,
             dropped: false,
@@ -1011,10 +996,12 @@ mod tests {
             links[0].alignment.a_map_from_b_map,
             links[1].alignment.a_map_from_b_map,
         ];
+        // Maps 2 and 3 hang from map 0 by links 0 and 1.
+        let by = [None, None, Some(0), Some(1)];
         let chain = se2(57.13, -8.02, -0.021);
         let (align, cycles) = (AlignOptions::default(), PoseGraphOptions::default());
         let near = |r: &PairReport, relation: &Se2| {
-            near_own_best(r, relation, &pose, &[0, 1], &links, &align, &cycles)
+            near_own_best(r, relation, &pose, &by, &links, &align, &cycles)
         };
         let best = report(2, 3, se2(57.29, -7.18, -0.002), 828, 470, true);
         assert!(near(&best, &chain));
