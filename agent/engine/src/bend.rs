@@ -29,8 +29,10 @@
 //!    map whose links agree with the rigid placement comes out rigid to well under a cell.
 //!
 //! A map is bent only against maps already final: map 0 is the reference and stays rigid, and
-//! the others are bent in the order the verified links reach them from map 0, each against its
-//! linked partners bent before it (so two maps never both move to meet each other).
+//! the others are bent in the order the verified links reach them from map 0, each against
+//! every map bent before it that it may overlap, linked to it or not (so two maps never both
+//! move to meet each other; two maps placed through others overlap where the merged map would
+//! show their walls doubled, and a piece link there is as local a fact as anywhere).
 
 use crate::align::{self, AlignOptions, PreparedMap};
 use crate::geometry::{Se2, wrap_angle};
@@ -1000,6 +1002,27 @@ pub fn bend_estimate(
             .filter(|&k| k < n && placed[k].is_some())
             .collect()
     };
+    // Each placed map's known box in the merged frame, widened by what bending can move it:
+    // a map is bent against every map already final whose box meets its own, linked or not
+    // (two maps placed through others overlap where the merged map would show their walls
+    // doubled; a piece link is a local fact, measured and verified the same either way).
+    let reach = PASSES as f64 * options.window_m;
+    let boxes: Vec<Option<(Point2<f64>, Point2<f64>)>> = (0..n)
+        .map(|k| {
+            let t = placed[k]?;
+            let g = maps[k].grid().geometry();
+            let known = maps[k].grid().known_bounds()?;
+            let (lo, hi) = known.bounds_m(g.res_m_per_cell(), &(t * g.map_from_grid()));
+            let margin = Vector2::new(reach, reach);
+            Some((lo - margin, hi + margin))
+        })
+        .collect();
+    let meet = |j: usize, k: usize| match (boxes[j], boxes[k]) {
+        (Some((lo_j, hi_j)), Some((lo_k, hi_k))) => {
+            lo_j.x <= hi_k.x && lo_k.x <= hi_j.x && lo_j.y <= hi_k.y && lo_k.y <= hi_j.y
+        }
+        _ => false,
+    };
     let mut done = vec![false; n];
     let mut warps: Vec<Option<Warp>> = vec![None; n];
     if let Some(t) = placed[0] {
@@ -1023,9 +1046,8 @@ pub fn bend_estimate(
         next.sort_unstable();
         for &j in &next {
             let Some(rigid) = placed[j] else { continue };
-            let partners: Vec<Partner<'_>> = neighbours(j)
-                .into_iter()
-                .filter(|&k| done[k])
+            let partners: Vec<Partner<'_>> = (0..n)
+                .filter(|&k| k != j && done[k] && meet(j, k))
                 .filter_map(|k| {
                     warps[k].as_ref().map(|w| Partner {
                         map: maps[k],

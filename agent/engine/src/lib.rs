@@ -18,8 +18,8 @@
 //! - [`merge`]: every pair of a set of maps, probation, chains checked against direct
 //!   evidence, and the global solve (stages 7 and 8).
 //! - [`warp`], [`bend`]: maps that bend: a smooth warp over a lattice of pieces, and the
-//!   correction of each placed map's pieces against the maps it is linked to (stage 7 done
-//!   where the error is).
+//!   correction of each placed map's pieces against the placed maps it overlaps (stage 7
+//!   done where the error is).
 //! - [`compose`]: log-odds fusion into one grid (rigid or through a warp), and the
 //!   incremental `Compositor` (stage 9).
 //!

@@ -399,3 +399,68 @@ fn a_symmetric_floor_stays_ambiguous_however_its_pieces_bend() {
         found.a_map_from_b_map
     );
 }
+
+#[test]
+fn a_map_bends_against_a_placed_map_it_overlaps_without_a_link() {
+    use crate::align::PairAlignment;
+    use crate::merge::{PairReport, Placement};
+    use crate::posegraph::Solution;
+    // The bent strip (map 2) is placed through a small room 500 m off (map 1) and overlaps
+    // the floor (map 0) without a link of its own to it: where the two overlap, the merged
+    // map would show doubled walls, so the strip bends against the floor all the same.
+    let c = case(2f64.to_radians() / 10.0);
+    let rigid = rigid_fit(&known_points(c.map.grid(), 37), &c.truth);
+    let before = rms_cells(&c.walls, |p| rigid * p, &c.truth, 0.05);
+    let room =
+        PreparedMap::new(crate::grid::walled_room(80, 60), &AlignOptions::default()).unwrap();
+    let far = se2(500.0, 0.0, 0.0);
+    let link = |i, j, relation| PairReport {
+        i,
+        j,
+        alignment: PairAlignment::at_relation(
+            Ok(()),
+            relation,
+            crate::verify::Agreement::default(),
+            false,
+        ),
+        on_probation: false,
+        dropped: false,
+    };
+    let placed = |t: Se2| Placement {
+        map0_from_map: Some(t),
+        confidence: 1.0,
+        sigma: None,
+    };
+    let estimate = Estimate {
+        placements: vec![placed(Se2::identity()), placed(far), placed(rigid)],
+        pairs: vec![link(0, 1, far), link(1, 2, far.inverse() * rigid)],
+        solution: Solution {
+            anchor_from: vec![Some(Se2::identity()), Some(far), Some(rigid)],
+            covariance: vec![None; 3],
+            accepted: vec![true; 2],
+            rejected: Vec::new(),
+            prior_accepted: Vec::new(),
+            rejected_priors: Vec::new(),
+            iterations: 0,
+        },
+        bends: Vec::new(),
+    };
+    let maps = [&c.world, &room, &c.map];
+    let bends = bend_estimate(
+        &maps,
+        &estimate,
+        &[],
+        &BendOptions::default(),
+        &AlignOptions::default(),
+        2,
+    );
+    let strip = bends[2].as_ref().unwrap();
+    assert_eq!(strip.left_rigid, None, "{strip:?}");
+    let after = rms_cells(&c.walls, |p| strip.warp.apply(p), &c.truth, 0.05);
+    assert!(
+        after < 1.0 && before > 3.0,
+        "bent {after:.2} cells RMS (rigid {before:.2}): {strip:?}"
+    );
+    // The room, far from both, has nothing to bend against.
+    assert_eq!(bends[1].as_ref().unwrap().left_rigid, Some(Rigid::NoLinks));
+}
