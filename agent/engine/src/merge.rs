@@ -875,12 +875,13 @@ fn drop_contradicted(
 
 /// Whether the `relation` a chain of links (the link tree `by` over maps posed at `pose`, as
 /// [`link_tree`] gives them) implies between the maps of `report` lies within drift of where
-/// the pair's own walls fit
-/// best: its own accepted placement, or the best a search of it found, if that agreed on at
-/// least [`AlignOptions::elastic_min_acceptance`]. Drift is the pose graph's cycle tolerance
-/// (`cycles`) over the cycle the chain and that placement close. Maps that bend make every
-/// such chain conflict with the pair's walls by the drift between them; a wrong link makes
-/// it miss the pair's best by metres or by a turn, or the pair fits nowhere.
+/// the pair's own walls fit best: its own accepted placement, or the best a search of it
+/// found, if that agreed on at least [`AlignOptions::elastic_min_acceptance`]. Drift is the
+/// pose graph's cycle tolerance (`cycles`) over the cycle the chain and that placement close,
+/// its heading tolerance grown as headings drift over the cycle's lever arms
+/// ([`posegraph::drifting_closure_score`]). Maps that bend make every such chain conflict
+/// with the pair's walls by the drift between them; a wrong link makes it miss the pair's
+/// best by metres or by a turn, or the pair fits nowhere.
 fn near_own_best(
     report: &PairReport,
     relation: &Se2,
@@ -908,7 +909,7 @@ fn near_own_best(
         .map(|pm| (pi.inverse() * pm).translation.vector.norm_squared())
         .sum();
     let closure = best.inverse() * relation;
-    posegraph::closure_score(&closure, path.len() + 1, lever_sq, cycles) <= 1.0
+    posegraph::drifting_closure_score(&closure, path.len() + 1, lever_sq, cycles) <= 1.0
 }
 
 /// A pair with its lower index first.

@@ -119,6 +119,10 @@ pub struct PoseGraphOptions {
     pub step_tol: f64,
     /// Most maps accepted (the solve is dense, cubic in `n`). Default 256.
     pub max_maps: usize,
+    /// How a map's heading drifts with distance, radians per square root of a metre (a random
+    /// walk: 0.3 degrees per √m, one degree after 11 m, three after 100 m), for cycles through
+    /// maps that may bend (see [`drifting_closure_score`]).
+    pub drift_theta_rad_per_sqrt_m: f64,
 }
 
 impl Default for PoseGraphOptions {
@@ -134,6 +138,7 @@ impl Default for PoseGraphOptions {
             max_iterations: 100,
             step_tol: 1e-10,
             max_maps: 256,
+            drift_theta_rad_per_sqrt_m: 0.3f64.to_radians(),
         }
     }
 }
@@ -487,13 +492,44 @@ fn cycle_score(links: &[Link], cycle: &[Step], options: &PoseGraphOptions) -> f6
 /// `lever_sq` the sum of the squared distances of its intermediate nodes from its start.
 pub fn closure_score(closure: &Se2, len: usize, lever_sq: f64, options: &PoseGraphOptions) -> f64 {
     let len = len as f64;
-    let per_xy = options.cycle_tol_xy_m / 3f64.sqrt();
-    let per_theta = options.cycle_tol_theta_rad / 3f64.sqrt();
+    let (per_xy, per_theta) = per_link_tolerances(options);
     let tol_theta = per_theta * len.sqrt();
     let tol_xy = (len * per_xy * per_xy + per_theta * per_theta * lever_sq).sqrt();
+    in_tolerances(closure, tol_xy, tol_theta)
+}
+
+/// One link's share of a triangle's tolerances: translation (metres) and rotation (radians).
+fn per_link_tolerances(options: &PoseGraphOptions) -> (f64, f64) {
+    (
+        options.cycle_tol_xy_m / 3f64.sqrt(),
+        options.cycle_tol_theta_rad / 3f64.sqrt(),
+    )
+}
+
+/// How far `closure` is from the identity in units of the tolerances (the larger of the two).
+fn in_tolerances(closure: &Se2, tol_xy: f64, tol_theta: f64) -> f64 {
     let dxy = closure.translation.vector.norm();
     let dtheta = closure.rotation.angle().abs();
     (dxy / tol_xy).max(dtheta / tol_theta)
+}
+
+/// [`closure_score`] for a cycle through maps whose SLAM drifted: each map's heading drifts as
+/// a random walk over the distance between where the cycle enters and leaves it, which the
+/// cycle's lever arms bound, so the rotation tolerance grows with them
+/// ([`PoseGraphOptions::drift_theta_rad_per_sqrt_m`]); the translation tolerance follows the
+/// rotation's over the same levers.
+pub fn drifting_closure_score(
+    closure: &Se2,
+    len: usize,
+    lever_sq: f64,
+    options: &PoseGraphOptions,
+) -> f64 {
+    let len = len as f64;
+    let (per_xy, per_theta) = per_link_tolerances(options);
+    let drift = options.drift_theta_rad_per_sqrt_m.max(0.0);
+    let theta_sq = len * per_theta * per_theta + drift * drift * lever_sq.max(0.0).sqrt();
+    let tol_xy = (len * per_xy * per_xy + theta_sq / len * lever_sq).sqrt();
+    in_tolerances(closure, tol_xy, theta_sq.sqrt())
 }
 
 /// Drops links until every checked cycle is consistent (module docs, step 1).
@@ -1075,6 +1111,37 @@ mod tests {
         // Information that is not finite or not positive makes a link unusable.
         links[1].information = Some(Matrix3::zeros());
         assert!(!solve_default(3, &links, &[]).accepted[1]);
+    }
+
+    #[test]
+    fn headings_drift_over_the_length_of_a_cycle_not_only_its_links() {
+        let o = PoseGraphOptions::default();
+        // Belgioioso's maps from raw odometry, seen from the last robot's agent: the chain of
+        // four links to a pair's best fit closes 0.44 m and 3.7 degrees off, through maps
+        // whose starts lie 98 m (root of the summed squares) from the pair's first.
+        let closure = se2(-0.26, 0.35, 3.67f64.to_radians());
+        let lever_sq = 97.9f64 * 97.9;
+        assert!(closure_score(&closure, 4, lever_sq, &o) > 1.0);
+        assert!(drifting_closure_score(&closure, 4, lever_sq, &o) <= 1.0);
+        // Turned by 11 degrees, or 5 m off, it is no drift.
+        let turned = se2(-0.26, 0.35, 11f64.to_radians());
+        assert!(drifting_closure_score(&turned, 4, lever_sq, &o) > 1.0);
+        let slid = se2(5.0, 0.35, 1f64.to_radians());
+        assert!(drifting_closure_score(&slid, 4, lever_sq, &o) > 1.0);
+        // The same turn over a short cycle is no drift either.
+        assert!(drifting_closure_score(&closure, 4, 10.0 * 10.0, &o) > 1.0);
+        // Without drift the two scores are one.
+        let rigid = PoseGraphOptions {
+            drift_theta_rad_per_sqrt_m: 0.0,
+            ..o
+        };
+        for (c, l) in [(closure, lever_sq), (turned, 400.0), (slid, 0.0)] {
+            let (a, b) = (
+                closure_score(&c, 3, l, &rigid),
+                drifting_closure_score(&c, 3, l, &rigid),
+            );
+            assert!((a - b).abs() < 1e-12, "{a} {b}");
+        }
     }
 
     #[test]
