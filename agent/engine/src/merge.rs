@@ -772,8 +772,8 @@ fn drop_contradicted(
     cycles: &PoseGraphOptions,
 ) -> Result<(), MergeError> {
     let n = maps.len();
-    // Relations checked here: (pair, relation, conflicting walls if contradicted).
-    let mut checked: Vec<((usize, usize), Se2, Option<usize>)> = Vec::new();
+    // Relations checked here: (pair, relation, its walls if contradicted).
+    let mut checked: Vec<((usize, usize), Se2, Option<Contradiction>)> = Vec::new();
     // Contradictions the chain outweighed.
     let mut outweighed: Vec<((usize, usize), Se2)> = Vec::new();
     // Each round drops a link or sets a contradiction aside.
@@ -815,7 +815,10 @@ fn drop_contradicted(
                     None => {
                         let (check, agr) =
                             align::check_relation(maps[i], maps[j], &relation, options)?;
-                        let c = (check == RelationCheck::Contradicted).then_some(agr.conflict);
+                        let c = (check == RelationCheck::Contradicted).then_some(Contradiction {
+                            conflicts: agr.conflict,
+                            agree: agr.agree,
+                        });
                         checked.push(((i, j), relation, c));
                         c
                     }
@@ -833,7 +836,7 @@ fn drop_contradicted(
                 }
             }
         }
-        let Some((i, j, relation, conflicts)) = contradiction else {
+        let Some((i, j, relation, Contradiction { conflicts, agree })) = contradiction else {
             return Ok(());
         };
         let path = tree_path(reports, &by, i, j);
@@ -853,6 +856,7 @@ fn drop_contradicted(
                 i,
                 j,
                 conflicts,
+                agree,
                 support,
                 "a direct check contradicts a chain of links, which outweighs it"
             );
@@ -863,6 +867,7 @@ fn drop_contradicted(
             i,
             j,
             conflicts,
+            agree,
             support,
             link_i = reports[k].i,
             link_j = reports[k].j,
@@ -871,6 +876,15 @@ fn drop_contradicted(
         reports[k].dropped = true;
     }
     Ok(())
+}
+
+/// The walls of a direct check that contradicted a chain's relation.
+#[derive(Clone, Copy, Debug)]
+struct Contradiction {
+    /// Conflicting walls.
+    conflicts: usize,
+    /// Agreeing walls.
+    agree: usize,
 }
 
 /// Whether the `relation` a chain of links (the link tree `by` over maps posed at `pose`, as
