@@ -331,23 +331,24 @@ impl OccupancyGrid {
         census
     }
 
-    /// Smallest rectangle holding every known cell, `None` if all are unknown.
+    /// Smallest rectangle holding every known cell, `None` if all are unknown. Each row is
+    /// scanned from both ends only as far as its first known cell: on 1000x1000 maps a scan
+    /// that looks at every known cell cost as much as composing them.
     pub fn known_bounds(&self) -> Option<CellRect> {
         let w = self.width() as usize;
-        let (mut c0, mut r0, mut c1, mut r1) = (usize::MAX, usize::MAX, 0, 0);
-        for (i, _) in self
-            .cells
-            .iter()
-            .enumerate()
-            .filter(|(_, v)| **v != UNKNOWN)
-        {
-            let (c, r) = (i % w, i / w);
-            c0 = c0.min(c);
-            c1 = c1.max(c);
-            r0 = r0.min(r);
-            r1 = r1.max(r);
+        let (mut c0, mut c1, mut rows) = (usize::MAX, 0, None);
+        for (r, row) in self.cells.chunks_exact(w.max(1)).enumerate() {
+            let Some(first) = row.iter().position(|&v| v != UNKNOWN) else {
+                continue;
+            };
+            let last = row.iter().rposition(|&v| v != UNKNOWN).unwrap_or(first);
+            c0 = c0.min(first);
+            c1 = c1.max(last);
+            rows = Some(rows.map_or((r, r), |(r0, _)| (r0, r)));
         }
-        (c0 != usize::MAX).then(|| CellRect {
+        let (r0, r1) = rows?;
+        // Every index is below the grid's u32 width and height.
+        Some(CellRect {
             col: c0 as u32,
             row: r0 as u32,
             width: (c1 - c0 + 1) as u32,

@@ -18,7 +18,7 @@
 
 use super::sample::sample;
 use super::{
-    ComposeError, ComposeInput, ComposeOptions, LogOdds, check_size, extent, input_box, known_rect,
+    ComposeError, ComposeInput, ComposeOptions, LogOdds, check_size, extent, input_box,
     lattice_rect,
 };
 use crate::geometry::Se2;
@@ -438,7 +438,7 @@ impl Compositor {
             .iter()
             .map(|item| match self.layers.get(&item.id) {
                 Some(layer) if layer.holds(item) => layer.known,
-                _ => known_rect(item.input.grid),
+                _ => item.input.grid.known_bounds(),
             })
             .collect();
         let inputs = items.iter().map(|i| i.input).zip(known.iter().copied());

@@ -162,7 +162,7 @@ pub fn compose(
     let empty = || GridGeometry::new(0, 0, res, merged_from_lattice);
 
     // Scanning for known cells costs as much as sampling them: do it once per input.
-    let known: Vec<Option<CellRect>> = inputs.iter().map(|i| known_rect(i.grid)).collect();
+    let known: Vec<Option<CellRect>> = inputs.iter().map(|i| i.grid.known_bounds()).collect();
     let Some((c0, r0, c1, r1)) = extent(
         inputs.iter().copied().zip(known.iter().copied()),
         &merged_from_lattice,
@@ -314,31 +314,6 @@ fn lattice_rect(
 ) -> Result<GridGeometry, GridError> {
     let origin = merged_from_lattice * Se2::translation(c0 * res, r0 * res);
     GridGeometry::new(width, height, res, origin)
-}
-
-/// The same rectangle as [`OccupancyGrid::known_bounds`], found by scanning each row from both
-/// ends only as far as its first known cell; `known_bounds` divides at every known cell, which
-/// on 1000x1000 maps cost as much as sampling them.
-fn known_rect(grid: &OccupancyGrid) -> Option<CellRect> {
-    let w = grid.width() as usize;
-    let (mut c0, mut c1, mut rows) = (usize::MAX, 0, None);
-    for (r, row) in grid.cells().chunks_exact(w.max(1)).enumerate() {
-        let Some(first) = row.iter().position(|&v| v != UNKNOWN) else {
-            continue;
-        };
-        let last = row.iter().rposition(|&v| v != UNKNOWN).unwrap_or(first);
-        c0 = c0.min(first);
-        c1 = c1.max(last);
-        rows = Some(rows.map_or((r, r), |(r0, _)| (r0, r)));
-    }
-    let (r0, r1) = rows?;
-    // Every index is below the grid's u32 width and height.
-    Some(CellRect {
-        col: c0 as u32,
-        row: r0 as u32,
-        width: (c1 - c0 + 1) as u32,
-        height: (r1 - r0 + 1) as u32,
-    })
 }
 
 /// Marks, during fusion, a cell that more than one input knows (its value is in the sums).
