@@ -9,6 +9,7 @@ use crate::world::{FREE, WALL, World};
 use engine::geometry::{Se2, wrap_angle};
 use engine::grid::{OccupancyGrid, UNKNOWN};
 use nalgebra::{Point2, Vector2};
+use std::sync::Arc;
 
 /// A cell value at or above this is occupied in a map being scored (as the engine reads it).
 pub const OCCUPIED_FROM: i8 = 65;
@@ -45,6 +46,45 @@ pub fn coverage(world: &World, grid: &OccupancyGrid, world_from_map: &Se2, strid
             // Inside, the casts are floors (no call to `floor`).
             if q.x >= 0.0 && q.y >= 0.0 && q.x < gw as f64 && q.y < gh as f64 {
                 seen += usize::from(cells[q.y as usize * gw + q.x as usize] >= 0);
+            }
+        }
+    }
+    if total == 0 {
+        0.0
+    } else {
+        seen as f64 / total as f64
+    }
+}
+
+/// Share of the world's reachable cells (every `stride`-th) that some robot's own map knows,
+/// each map read in the world through its robot's start.
+pub fn team_coverage(
+    world: &World,
+    starts: &[Se2],
+    locals: &[Option<Arc<OccupancyGrid>>],
+    stride: usize,
+) -> f64 {
+    let geo = world.geometry();
+    let (w, h) = (geo.width() as usize, geo.height() as usize);
+    let mask = world.reachable_mask();
+    let frames: Vec<(Se2, &OccupancyGrid)> = starts
+        .iter()
+        .zip(locals)
+        .filter_map(|(start, g)| Some((start.inverse(), g.as_deref()?)))
+        .collect();
+    let (mut total, mut seen) = (0usize, 0usize);
+    for row in (0..h).step_by(stride.max(1)) {
+        for col in (0..w).step_by(stride.max(1)) {
+            if !mask[row * w + col] {
+                continue;
+            }
+            total += 1;
+            let p = geo.cell_centre_m(col as i64, row as i64);
+            if frames
+                .iter()
+                .any(|(map_from_world, g)| g.value_at(map_from_world * p).is_some_and(|v| v >= 0))
+            {
+                seen += 1;
             }
         }
     }

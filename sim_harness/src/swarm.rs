@@ -672,45 +672,6 @@ fn explore(robot: &mut SimRobot, node: &mut Node, now: Now, t_s: f64) {
     node.set_goal(command.goal);
 }
 
-/// Share of the world's reachable cells (every `stride`-th) that some robot's own map knows,
-/// each map read in the world through its robot's start.
-fn team_coverage(
-    world: &World,
-    starts: &[Se2],
-    locals: &[Option<Arc<OccupancyGrid>>],
-    stride: usize,
-) -> f64 {
-    let geo = world.geometry();
-    let (w, h) = (geo.width() as usize, geo.height() as usize);
-    let mask = world.reachable_mask();
-    let frames: Vec<(Se2, &OccupancyGrid)> = starts
-        .iter()
-        .zip(locals)
-        .filter_map(|(start, g)| Some((start.inverse(), g.as_deref()?)))
-        .collect();
-    let (mut total, mut seen) = (0usize, 0usize);
-    for row in (0..h).step_by(stride.max(1)) {
-        for col in (0..w).step_by(stride.max(1)) {
-            if !mask[row * w + col] {
-                continue;
-            }
-            total += 1;
-            let p = geo.cell_centre_m(col as i64, row as i64);
-            if frames
-                .iter()
-                .any(|(map_from_world, g)| g.value_at(map_from_world * p).is_some_and(|v| v >= 0))
-            {
-                seen += 1;
-            }
-        }
-    }
-    if total == 0 {
-        0.0
-    } else {
-        seen as f64 / total as f64
-    }
-}
-
 /// `f` over `items` on rayon's pool (one thread per core), results in item order. Each item
 /// is independent work (one robot, one agent), so the result is the same for any number of
 /// threads. Items are handed out one at a time as threads free up: a robot replanning or an
@@ -959,7 +920,7 @@ impl<'w, M: Mesh> Sim<'w, M> {
                     (cover(merged), cover(local))
                 })
             },
-            || team_coverage(world, &starts, &locals, stride),
+            || metrics::team_coverage(world, &starts, &locals, stride),
         );
         // Each placement judged where the maps overlap, each map through its drift, the peer's
         // map carried as the agent carries it (bent or rigid); every agent's on its own thread.
@@ -1051,7 +1012,6 @@ impl<'w, M: Mesh> Sim<'w, M> {
         });
     }
 
-    /// Coverage of the union of the local maps, each in its true frame.
     fn finish(mut self, sim_s: f64, wall_s: f64, steps: u64) -> (Outcome, Vec<M>) {
         let now = Now::of(&*self.clock);
         // Estimates still running are taken, as if the run ended once they had landed.
