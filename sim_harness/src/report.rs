@@ -243,6 +243,9 @@ pub struct PeerJson {
     /// Whether a placement wrong by the overlap measure was ever held.
     #[serde(default)]
     pub false_merge_overlap: bool,
+    /// Simulated time of the first placement wrong by the overlap measure, seconds.
+    #[serde(default)]
+    pub first_false_overlap_s: Option<f64>,
 }
 
 /// Two robots' maps overlap enough to be merged when they both know at least this area...
@@ -337,6 +340,7 @@ pub fn report(world: &World, world_name: &str, scenario: &Scenario, outcome: &Ou
                         overlap_error_deg: by_overlap.map(|e| e.1),
                         worst_overlap_error_m: p.worst_overlap_error.map(|e| e.0),
                         false_merge_overlap: p.ever_false_overlap(),
+                        first_false_overlap_s: p.first_false_overlap_s,
                     }
                 })
                 .collect();
