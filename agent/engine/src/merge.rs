@@ -108,7 +108,8 @@ pub struct PairReport {
     /// Accepted, but new (see [`Priors::proven`]): it places no map and is no link of the
     /// global correction until a later round on grown maps accepts it again.
     pub on_probation: bool,
-    /// Accepted, but dropped: the weakest link of a chain that a direct check contradicted.
+    /// Accepted, but dropped: the weakest link of a chain that a direct check contradicted
+    /// (see [`drop_contradicted`]).
     pub dropped: bool,
 }
 
@@ -524,7 +525,7 @@ pub fn estimate(
     reports.sort_by_key(|r| (r.i, r.j));
     // Contrary evidence counts: a pair of placed maps that is no link and whose walls
     // contradict the relation the links imply between them drops the weakest link of the
-    // chain that implies it.
+    // chain that implies it whose own walls do not refuse the others' relation more.
     drop_contradicted(
         maps,
         &mut reports,
@@ -695,6 +696,15 @@ fn connected(n: usize, links: &[(usize, usize)]) -> Vec<bool> {
 /// frame and the report that placed it (Prim's order: the most confident link that reaches
 /// a new map first, ties by index).
 fn link_tree(n: usize, reports: &[PairReport]) -> (Vec<Option<Se2>>, Vec<Option<usize>>) {
+    link_tree_without(n, reports, None)
+}
+
+/// [`link_tree`] without the link `reports[excluded]`.
+fn link_tree_without(
+    n: usize,
+    reports: &[PairReport],
+    excluded: Option<usize>,
+) -> (Vec<Option<Se2>>, Vec<Option<usize>>) {
     let mut pose: Vec<Option<Se2>> = vec![None; n];
     let mut by: Vec<Option<usize>> = vec![None; n];
     if n == 0 {
@@ -705,7 +715,9 @@ fn link_tree(n: usize, reports: &[PairReport]) -> (Vec<Option<Se2>>, Vec<Option<
         let next = reports
             .iter()
             .enumerate()
-            .filter(|(_, r)| r.usable() && (pose[r.i].is_some() != pose[r.j].is_some()))
+            .filter(|&(k, r)| {
+                Some(k) != excluded && r.usable() && (pose[r.i].is_some() != pose[r.j].is_some())
+            })
             .max_by(|(ka, a), (kb, b)| {
                 a.alignment
                     .confidence
@@ -763,7 +775,10 @@ fn tree_path(reports: &[PairReport], by: &[Option<usize>], i: usize, j: usize) -
 /// the link (see [`AlignOptions::contradiction_weight`]). `checked_at` holds the relation each
 /// pair's prior was re-verified at: a relation near it that was not contradicted there is
 /// not checked again. Nor is a relation within drift of where the pair's own walls fit best
-/// (see [`near_own_best`]).
+/// (see [`near_own_best`]). A link whose drop would leave its own maps, joined by the other
+/// links, in a worse contradiction is not dropped: the next weakest is; when that holds for
+/// every link of the chain, the chain closes cycles and the contradiction is the maps' drift
+/// around them (see [`link_to_drop`]).
 fn drop_contradicted(
     maps: &[&PreparedMap],
     reports: &mut [PairReport],
@@ -772,8 +787,7 @@ fn drop_contradicted(
     cycles: &PoseGraphOptions,
 ) -> Result<(), MergeError> {
     let n = maps.len();
-    // Relations checked here: (pair, relation, its walls if contradicted).
-    let mut checked: Vec<((usize, usize), Se2, Option<Contradiction>)> = Vec::new();
+    let mut checked: Checked = Vec::new();
     // Contradictions the chain outweighed.
     let mut outweighed: Vec<((usize, usize), Se2)> = Vec::new();
     // Each round drops a link or sets a contradiction aside.
@@ -810,19 +824,7 @@ fn drop_contradicted(
                     tracing::trace!(i, j, "a chain within drift of where the pair fits best");
                     continue;
                 }
-                let conflicts = match checked.iter().find(|(p, t, _)| near((p, t))) {
-                    Some((_, _, c)) => *c,
-                    None => {
-                        let (check, agr) =
-                            align::check_relation(maps[i], maps[j], &relation, options)?;
-                        let c = (check == RelationCheck::Contradicted).then_some(Contradiction {
-                            conflicts: agr.conflict,
-                            agree: agr.agree,
-                        });
-                        checked.push(((i, j), relation, c));
-                        c
-                    }
-                };
+                let conflicts = contradiction_at(maps, (i, j), &relation, &mut checked, options)?;
                 tracing::trace!(
                     i,
                     j,
@@ -840,15 +842,20 @@ fn drop_contradicted(
             return Ok(());
         };
         let path = tree_path(reports, &by, i, j);
-        let weakest = path.iter().copied().min_by(|&a, &b| {
-            reports[a]
-                .alignment
-                .confidence
-                .total_cmp(&reports[b].alignment.confidence)
-                .then(a.cmp(&b))
-        });
-        let Some(k) = weakest else {
+        if path.is_empty() {
             return Ok(());
+        }
+        let Some(k) = link_to_drop(maps, reports, &path, conflicts, &mut checked, options)? else {
+            tracing::debug!(
+                i,
+                j,
+                conflicts,
+                agree,
+                "a direct check contradicts a chain of links, each of which its own walls hold \
+                 against the rest"
+            );
+            outweighed.push(((i, j), relation));
+            continue;
         };
         let support = reports[k].alignment.agreement.agree as f64;
         if support >= options.contradiction_weight * conflicts as f64 {
@@ -876,6 +883,80 @@ fn drop_contradicted(
         reports[k].dropped = true;
     }
     Ok(())
+}
+
+/// The link of `path` (indices into `reports`) that a contradiction of the chain with
+/// `conflicts` conflicting walls drops: the least confident one whose own maps, joined again
+/// by the other links without it, do not contradict that new relation with more conflicting
+/// walls than that. Around a cycle of links between maps that drift, dropping a link moves
+/// the cycle's drift onto its own pair, at the far end of the longer chain that now joins
+/// them; a wrong link's maps, joined by true links instead, agree there. `None` when every
+/// link of the path would make a worse contradiction than it removes. `checked` caches the
+/// relations checked (see [`drop_contradicted`]).
+fn link_to_drop(
+    maps: &[&PreparedMap],
+    reports: &[PairReport],
+    path: &[usize],
+    conflicts: usize,
+    checked: &mut Checked,
+    options: &AlignOptions,
+) -> Result<Option<usize>, MergeError> {
+    let mut by_confidence = path.to_vec();
+    by_confidence.sort_by(|&a, &b| {
+        reports[a]
+            .alignment
+            .confidence
+            .total_cmp(&reports[b].alignment.confidence)
+            .then(a.cmp(&b))
+    });
+    for k in by_confidence {
+        let (pose, _) = link_tree_without(maps.len(), reports, Some(k));
+        let pair = (reports[k].i, reports[k].j);
+        let Some((pi, pj)) = pose[pair.0].zip(pose[pair.1]) else {
+            return Ok(Some(k));
+        };
+        let relation = pi.inverse() * pj;
+        let moved_onto_it = contradiction_at(maps, pair, &relation, checked, options)?;
+        tracing::trace!(
+            link_i = pair.0,
+            link_j = pair.1,
+            relation = ?crate::geometry::xytheta(&relation),
+            own = ?reports[k].alignment.a_map_from_b_map.map(|t| crate::geometry::xytheta(&t)),
+            moved = ?moved_onto_it,
+            "the relation the other links would give a link's maps"
+        );
+        if moved_onto_it.is_none_or(|c| c.conflicts <= conflicts) {
+            return Ok(Some(k));
+        }
+    }
+    Ok(None)
+}
+
+/// Relations checked directly: the pair, the relation, and its walls if they contradicted it.
+type Checked = Vec<((usize, usize), Se2, Option<Contradiction>)>;
+
+/// The direct check of `pair` at `relation`, taken from `checked` if a relation near it was
+/// checked already: the walls, if they contradict it.
+fn contradiction_at(
+    maps: &[&PreparedMap],
+    pair: (usize, usize),
+    relation: &Se2,
+    checked: &mut Checked,
+    options: &AlignOptions,
+) -> Result<Option<Contradiction>, MergeError> {
+    if let Some((_, _, c)) = checked
+        .iter()
+        .find(|(p, t, _)| *p == pair && same_placement(t, relation))
+    {
+        return Ok(*c);
+    }
+    let (check, agr) = align::check_relation(maps[pair.0], maps[pair.1], relation, options)?;
+    let c = (check == RelationCheck::Contradicted).then_some(Contradiction {
+        conflicts: agr.conflict,
+        agree: agr.agree,
+    });
+    checked.push((pair, *relation, c));
+    Ok(c)
 }
 
 /// The walls of a direct check that contradicted a chain's relation.

@@ -806,6 +806,83 @@ fn a_chain_that_a_direct_check_contradicts_loses_its_weakest_link() {
 }
 
 #[test]
+fn a_contradiction_drops_no_link_whose_own_walls_refuse_what_the_others_make_of_it() {
+    use crate::merge::{MergeOptions, PairReport, Priors, estimate};
+    // Four maps on the corners of a square floor, each overlapping its two neighbours widely
+    // and the one across a little, joined by a square of links of which one (0-1) slid by
+    // half a metre, as drift around a cycle makes some link do. The relation the tree of
+    // links implies across the square (0 to 2) is contradicted.
+    let world = floor(900, 900, 41);
+    let opts = AlignOptions::default();
+    let truths = [
+        se2(0.0, 0.0, 0.0),
+        se2(3.0, -1.0, 0.7),
+        se2(-2.0, 2.0, -1.9),
+        se2(1.0, 4.0, 2.6),
+    ];
+    let rects = [
+        rect(0, 0, 520, 520),
+        rect(380, 0, 520, 520),
+        rect(380, 380, 520, 520),
+        rect(0, 380, 520, 520),
+    ];
+    let maps: Vec<PreparedMap> = truths
+        .iter()
+        .zip(rects)
+        .enumerate()
+        .map(|(k, (t, r))| PreparedMap::new(piece(&world, r, t, k as u64), &opts).unwrap())
+        .collect();
+    let refs: Vec<&PreparedMap> = maps.iter().collect();
+    let link = |i: usize, j: usize, off: Se2, confidence: f64| {
+        let agreement = Agreement {
+            agree: 120,
+            conflict: 10,
+            ..Agreement::default()
+        };
+        let i_from_j = truths[i].inverse() * truths[j] * off;
+        PairReport {
+            i,
+            j,
+            alignment: PairAlignment {
+                confidence,
+                ..PairAlignment::at_relation(Ok(()), i_from_j, agreement, false)
+            },
+            on_probation: false,
+            dropped: false,
+        }
+    };
+    // Prim's tree from map 0 takes 0-1, 1-2 and 0-3, so 1-2 is the weakest link of the chain
+    // from 0 to 2; dropping it would join maps 1 and 2 through 0-3 and 2-3, the slide now
+    // between them, across their whole shared strip.
+    let id = Se2::identity();
+    let settled = [
+        link(0, 1, se2(0.8, 0.6, 0.0), 0.95),
+        link(1, 2, id, 0.92),
+        link(0, 3, id, 0.9),
+        link(2, 3, id, 0.8),
+    ];
+    let skip = [(0, 2), (1, 3)];
+    let priors = Priors {
+        settled: &settled,
+        skip_search: &skip,
+        ..Priors::default()
+    };
+    let e = estimate(&refs, &priors, &MergeOptions::default()).unwrap();
+    let dropped: Vec<(usize, usize)> = e
+        .pairs
+        .iter()
+        .filter(|p| p.dropped)
+        .map(|p| (p.i, p.j))
+        .collect();
+    // The slid link goes: without it, its maps are joined where they truly are.
+    assert_eq!(dropped, vec![(0, 1)], "{:?}", e.pairs);
+    for k in 1..4 {
+        let placed = e.placements[k].map0_from_map.unwrap();
+        check_placed(&placed, &truths[k], maps[k].grid());
+    }
+}
+
+#[test]
 fn a_new_link_on_probation_places_nothing() {
     use crate::merge::{MergeOptions, PairHint, Priors, ProvenLink, estimate};
     let (maps, truths) = three_in_a_row();
