@@ -525,7 +525,7 @@ pub fn estimate(
     reports.sort_by_key(|r| (r.i, r.j));
     // Contrary evidence counts: a pair of placed maps that is no link and whose walls
     // contradict the relation the links imply between them drops the weakest link of the
-    // chain that implies it whose own walls do not refuse the others' relation more.
+    // chain that implies it whose drop resolves it at a lesser cost.
     drop_contradicted(
         maps,
         &mut reports,
@@ -775,10 +775,9 @@ fn tree_path(reports: &[PairReport], by: &[Option<usize>], i: usize, j: usize) -
 /// the link (see [`AlignOptions::contradiction_weight`]). `checked_at` holds the relation each
 /// pair's prior was re-verified at: a relation near it that was not contradicted there is
 /// not checked again. Nor is a relation within drift of where the pair's own walls fit best
-/// (see [`near_own_best`]). A link whose drop would leave its own maps, joined by the other
-/// links, in a worse contradiction is not dropped: the next weakest is; when that holds for
-/// every link of the chain, the chain closes cycles and the contradiction is the maps' drift
-/// around them (see [`link_to_drop`]).
+/// (see [`near_own_best`]). A link whose drop would leave the contradiction standing, or its
+/// own maps, joined by the other links, in a worse one, is not dropped: the next weakest is;
+/// when no link of the chain may go, the contradiction is set aside (see [`link_to_drop`]).
 fn drop_contradicted(
     maps: &[&PreparedMap],
     reports: &mut [PairReport],
@@ -845,7 +844,12 @@ fn drop_contradicted(
         if path.is_empty() {
             return Ok(());
         }
-        let Some(k) = link_to_drop(maps, reports, &path, conflicts, &mut checked, options)? else {
+        let contradiction = Contradicted {
+            pair: (i, j),
+            conflicts,
+        };
+        let Some(k) = link_to_drop(maps, reports, &path, contradiction, &mut checked, options)?
+        else {
             tracing::debug!(
                 i,
                 j,
@@ -885,19 +889,31 @@ fn drop_contradicted(
     Ok(())
 }
 
-/// The link of `path` (indices into `reports`) that a contradiction of the chain with
-/// `conflicts` conflicting walls drops: the least confident one whose own maps, joined again
-/// by the other links without it, do not contradict that new relation with more conflicting
-/// walls than that. Around a cycle of links between maps that drift, dropping a link moves
-/// the cycle's drift onto its own pair, at the far end of the longer chain that now joins
-/// them; a wrong link's maps, joined by true links instead, agree there. `None` when every
-/// link of the path would make a worse contradiction than it removes. `checked` caches the
-/// relations checked (see [`drop_contradicted`]).
+/// A pair of maps whose walls contradict the relation a chain of links implies, and with how
+/// many conflicting walls.
+#[derive(Clone, Copy, Debug)]
+struct Contradicted {
+    pair: (usize, usize),
+    conflicts: usize,
+}
+
+/// The link of `path` (indices into `reports`) that `contradiction` of the chain drops: the
+/// least confident one whose drop resolves it and costs less than it. Without the link, the
+/// other links must put the contradicted pair apart or where its walls no longer contradict
+/// it: a link whose drop leaves the contradiction standing did not make it, and dropping it
+/// for it would drop every link of a well-joined swarm in turn (on the 8-robot floor with
+/// `--bend`, one pair's 785 conflicting walls dropped eight true links, one a round, and
+/// four agents lost half their peers). And the link's own maps, joined by the others
+/// without it, must not contradict that with more conflicting walls: around a cycle of links
+/// between maps that drift, dropping a link moves the drift onto its own pair, at the far end
+/// of a longer chain; a wrong link's maps, joined by true links instead, agree there. `None`
+/// when no link of the path may go. `checked` caches the relations checked (see
+/// [`drop_contradicted`]).
 fn link_to_drop(
     maps: &[&PreparedMap],
     reports: &[PairReport],
     path: &[usize],
-    conflicts: usize,
+    contradiction: Contradicted,
     checked: &mut Checked,
     options: &AlignOptions,
 ) -> Result<Option<usize>, MergeError> {
@@ -909,23 +925,29 @@ fn link_to_drop(
             .total_cmp(&reports[b].alignment.confidence)
             .then(a.cmp(&b))
     });
-    for k in by_confidence {
+    // What the walls of `pair` say where the links other than `k` put its maps: `None` if
+    // those links leave one of them out.
+    let without = |k: usize, pair: (usize, usize), checked: &mut Checked| {
         let (pose, _) = link_tree_without(maps.len(), reports, Some(k));
+        match pose[pair.0].zip(pose[pair.1]) {
+            Some((pi, pj)) => {
+                contradiction_at(maps, pair, &(pi.inverse() * pj), checked, options).map(Some)
+            }
+            None => Ok(None),
+        }
+    };
+    for k in by_confidence {
         let pair = (reports[k].i, reports[k].j);
-        let Some((pi, pj)) = pose[pair.0].zip(pose[pair.1]) else {
-            return Ok(Some(k));
-        };
-        let relation = pi.inverse() * pj;
-        let moved_onto_it = contradiction_at(maps, pair, &relation, checked, options)?;
+        let still = without(k, contradiction.pair, checked)?.flatten();
+        let moved_onto_it = without(k, pair, checked)?.flatten();
         tracing::trace!(
             link_i = pair.0,
             link_j = pair.1,
-            relation = ?crate::geometry::xytheta(&relation),
-            own = ?reports[k].alignment.a_map_from_b_map.map(|t| crate::geometry::xytheta(&t)),
-            moved = ?moved_onto_it,
-            "the relation the other links would give a link's maps"
+            ?still,
+            ?moved_onto_it,
+            "what the walls say without a link"
         );
-        if moved_onto_it.is_none_or(|c| c.conflicts <= conflicts) {
+        if still.is_none() && moved_onto_it.is_none_or(|c| c.conflicts <= contradiction.conflicts) {
             return Ok(Some(k));
         }
     }

@@ -805,14 +805,9 @@ fn a_chain_that_a_direct_check_contradicts_loses_its_weakest_link() {
     assert!(placed(&third, 2).is_some());
 }
 
-#[test]
-fn a_contradiction_drops_no_link_whose_own_walls_refuse_what_the_others_make_of_it() {
-    use crate::merge::{MergeOptions, PairReport, Priors, estimate};
-    // Four maps on the corners of a square floor, each overlapping its two neighbours widely
-    // and the one across a little, joined by a square of links of which one (0-1) slid by
-    // half a metre, as drift around a cycle makes some link do. The relation the tree of
-    // links implies across the square (0 to 2) is contradicted.
-    let world = floor(900, 900, 41);
+/// Four maps on the corners of a square floor, each overlapping its two neighbours widely
+/// and the one across a little (a 7 m square in the middle), map 2 cut from `world_2`.
+fn four_corners(world: &OccupancyGrid, world_2: &OccupancyGrid) -> (Vec<PreparedMap>, [Se2; 4]) {
     let opts = AlignOptions::default();
     let truths = [
         se2(0.0, 0.0, 0.0),
@@ -826,40 +821,62 @@ fn a_contradiction_drops_no_link_whose_own_walls_refuse_what_the_others_make_of_
         rect(380, 380, 520, 520),
         rect(0, 380, 520, 520),
     ];
-    let maps: Vec<PreparedMap> = truths
+    let maps = truths
         .iter()
         .zip(rects)
         .enumerate()
-        .map(|(k, (t, r))| PreparedMap::new(piece(&world, r, t, k as u64), &opts).unwrap())
+        .map(|(k, (t, r))| {
+            let source = if k == 2 { world_2 } else { world };
+            PreparedMap::new(piece(source, r, t, k as u64), &opts).unwrap()
+        })
         .collect();
-    let refs: Vec<&PreparedMap> = maps.iter().collect();
-    let link = |i: usize, j: usize, off: Se2, confidence: f64| {
-        let agreement = Agreement {
-            agree: 120,
-            conflict: 10,
-            ..Agreement::default()
-        };
-        let i_from_j = truths[i].inverse() * truths[j] * off;
-        PairReport {
-            i,
-            j,
-            alignment: PairAlignment {
-                confidence,
-                ..PairAlignment::at_relation(Ok(()), i_from_j, agreement, false)
-            },
-            on_probation: false,
-            dropped: false,
-        }
+    (maps, truths)
+}
+
+/// An accepted link of maps i and j (posed at `truths`) at their true relation moved by
+/// `off`, with this confidence, on thin margins, taken as it stands (a settled pair).
+fn settled_link(
+    truths: &[Se2],
+    i: usize,
+    j: usize,
+    off: Se2,
+    confidence: f64,
+) -> crate::merge::PairReport {
+    let agreement = Agreement {
+        agree: 120,
+        conflict: 10,
+        ..Agreement::default()
     };
-    // Prim's tree from map 0 takes 0-1, 1-2 and 0-3, so 1-2 is the weakest link of the chain
-    // from 0 to 2; dropping it would join maps 1 and 2 through 0-3 and 2-3, the slide now
-    // between them, across their whole shared strip.
+    let i_from_j = truths[i].inverse() * truths[j] * off;
+    crate::merge::PairReport {
+        i,
+        j,
+        alignment: PairAlignment {
+            confidence,
+            ..PairAlignment::at_relation(Ok(()), i_from_j, agreement, false)
+        },
+        on_probation: false,
+        dropped: false,
+    }
+}
+
+/// The square of links 0-1, 1-2, 0-3, 2-3 with 0-1 moved by `off_01`, the diagonal pairs
+/// not searched, estimated: the links dropped, and the estimate.
+fn estimate_square(
+    maps: &[PreparedMap],
+    truths: &[Se2],
+    off_01: Se2,
+) -> (Vec<(usize, usize)>, crate::merge::Estimate) {
+    use crate::merge::{MergeOptions, Priors, estimate};
+    let refs: Vec<&PreparedMap> = maps.iter().collect();
+    // Prim's tree from map 0 takes 0-1, 1-2 and 0-3: 1-2 is the weakest link of the chain
+    // from 0 to 2.
     let id = Se2::identity();
     let settled = [
-        link(0, 1, se2(0.8, 0.6, 0.0), 0.95),
-        link(1, 2, id, 0.92),
-        link(0, 3, id, 0.9),
-        link(2, 3, id, 0.8),
+        settled_link(truths, 0, 1, off_01, 0.95),
+        settled_link(truths, 1, 2, id, 0.92),
+        settled_link(truths, 0, 3, id, 0.9),
+        settled_link(truths, 2, 3, id, 0.8),
     ];
     let skip = [(0, 2), (1, 3)];
     let priors = Priors {
@@ -868,14 +885,46 @@ fn a_contradiction_drops_no_link_whose_own_walls_refuse_what_the_others_make_of_
         ..Priors::default()
     };
     let e = estimate(&refs, &priors, &MergeOptions::default()).unwrap();
-    let dropped: Vec<(usize, usize)> = e
+    let dropped = e
         .pairs
         .iter()
         .filter(|p| p.dropped)
         .map(|p| (p.i, p.j))
         .collect();
+    (dropped, e)
+}
+
+#[test]
+fn a_contradiction_drops_no_link_whose_own_walls_refuse_what_the_others_make_of_it() {
+    // Link 0-1 slid by a metre, as drift around a cycle makes some link do: the relation
+    // the tree implies across the square (0 to 2) is contradicted. Dropping its weakest link,
+    // 1-2, would join maps 1 and 2 through 0-3 and 2-3, the slide now between them across
+    // their whole shared strip.
+    let world = floor(900, 900, 41);
+    let (maps, truths) = four_corners(&world, &world);
+    let (dropped, e) = estimate_square(&maps, &truths, se2(0.8, 0.6, 0.0));
     // The slid link goes: without it, its maps are joined where they truly are.
     assert_eq!(dropped, vec![(0, 1)], "{:?}", e.pairs);
+    for k in 1..4 {
+        let placed = e.placements[k].map0_from_map.unwrap();
+        check_placed(&placed, &truths[k], maps[k].grid());
+    }
+}
+
+#[test]
+fn a_contradiction_that_no_single_link_made_drops_none() {
+    // Map 2 saw the middle of the floor 0.6 m off (its walls there bent), so its walls
+    // contradict map 0's at their true relation, whichever true links join them.
+    let world = floor(900, 900, 41);
+    let mut bent = world.clone();
+    for row in 380..520 {
+        for col in 380..520 {
+            bent.set(col, row, world.get(col - 12, row).unwrap());
+        }
+    }
+    let (maps, truths) = four_corners(&world, &bent);
+    let (dropped, e) = estimate_square(&maps, &truths, Se2::identity());
+    assert_eq!(dropped, vec![], "{:?}", e.pairs);
     for k in 1..4 {
         let placed = e.placements[k].map0_from_map.unwrap();
         check_placed(&placed, &truths[k], maps[k].grid());
