@@ -712,7 +712,6 @@ fn a_pair_not_searched_now_is_checked_but_not_accepted_without_rivals() {
 /// do not.
 fn three_in_a_row() -> (Vec<PreparedMap>, [Se2; 3]) {
     let world = floor(1100, 360, 31);
-    let opts = AlignOptions::default();
     let truths = [
         se2(0.0, 0.0, 0.0),
         se2(-2.0, 4.0, 0.9),
@@ -723,13 +722,22 @@ fn three_in_a_row() -> (Vec<PreparedMap>, [Se2; 3]) {
         rect(300, 0, 460, 360),
         rect(600, 0, 460, 360),
     ];
-    let maps = truths
+    (prepared_pieces(&[&world; 3], &rects, &truths), truths)
+}
+
+/// Piece `k` of `sources[k]` in `rects[k]`, seen from `truths[k]`, prepared with the defaults.
+fn prepared_pieces(
+    sources: &[&OccupancyGrid],
+    rects: &[CellRect],
+    truths: &[Se2],
+) -> Vec<PreparedMap> {
+    let opts = AlignOptions::default();
+    sources
         .iter()
-        .zip(rects)
+        .zip(rects.iter().zip(truths))
         .enumerate()
-        .map(|(k, (t, r))| PreparedMap::new(piece(&world, r, t, k as u64), &opts).unwrap())
-        .collect();
-    (maps, truths)
+        .map(|(k, (w, (r, t)))| PreparedMap::new(piece(w, *r, t, k as u64), &opts).unwrap())
+        .collect()
 }
 
 #[test]
@@ -808,7 +816,6 @@ fn a_chain_that_a_direct_check_contradicts_loses_its_weakest_link() {
 /// Four maps on the corners of a square floor, each overlapping its two neighbours widely
 /// and the one across a little (a 7 m square in the middle), map 2 cut from `world_2`.
 fn four_corners(world: &OccupancyGrid, world_2: &OccupancyGrid) -> (Vec<PreparedMap>, [Se2; 4]) {
-    let opts = AlignOptions::default();
     let truths = [
         se2(0.0, 0.0, 0.0),
         se2(3.0, -1.0, 0.7),
@@ -821,16 +828,8 @@ fn four_corners(world: &OccupancyGrid, world_2: &OccupancyGrid) -> (Vec<Prepared
         rect(380, 380, 520, 520),
         rect(0, 380, 520, 520),
     ];
-    let maps = truths
-        .iter()
-        .zip(rects)
-        .enumerate()
-        .map(|(k, (t, r))| {
-            let source = if k == 2 { world_2 } else { world };
-            PreparedMap::new(piece(source, r, t, k as u64), &opts).unwrap()
-        })
-        .collect();
-    (maps, truths)
+    let sources = [world, world, world_2, world];
+    (prepared_pieces(&sources, &rects, &truths), truths)
 }
 
 /// An accepted link of maps i and j (posed at `truths`) at their true relation moved by
