@@ -844,7 +844,7 @@ fn drop_contradicted(
         if path.is_empty() {
             return Ok(());
         }
-        let contradiction = Contradicted {
+        let contradiction = ContradictedPair {
             pair: (i, j),
             conflicts,
         };
@@ -855,8 +855,8 @@ fn drop_contradicted(
                 j,
                 conflicts,
                 agree,
-                "a direct check contradicts a chain of links, each of which its own walls hold \
-                 against the rest"
+                "a direct check contradicts a chain of links, and dropping none of them resolves \
+                 it at a lesser cost"
             );
             outweighed.push(((i, j), relation));
             continue;
@@ -892,7 +892,7 @@ fn drop_contradicted(
 /// A pair of maps whose walls contradict the relation a chain of links implies, and with how
 /// many conflicting walls.
 #[derive(Clone, Copy, Debug)]
-struct Contradicted {
+struct ContradictedPair {
     pair: (usize, usize),
     conflicts: usize,
 }
@@ -913,7 +913,7 @@ fn link_to_drop(
     maps: &[&PreparedMap],
     reports: &[PairReport],
     path: &[usize],
-    contradiction: Contradicted,
+    contradiction: ContradictedPair,
     checked: &mut Checked,
     options: &AlignOptions,
 ) -> Result<Option<usize>, MergeError> {
