@@ -925,29 +925,32 @@ fn link_to_drop(
             .total_cmp(&reports[b].alignment.confidence)
             .then(a.cmp(&b))
     });
-    // What the walls of `pair` say where the links other than `k` put its maps: `None` if
-    // those links leave one of them out.
-    let without = |k: usize, pair: (usize, usize), checked: &mut Checked| {
-        let (pose, _) = link_tree_without(maps.len(), reports, Some(k));
-        match pose[pair.0].zip(pose[pair.1]) {
-            Some((pi, pj)) => {
-                contradiction_at(maps, pair, &(pi.inverse() * pj), checked, options).map(Some)
-            }
-            None => Ok(None),
-        }
-    };
     for k in by_confidence {
-        let pair = (reports[k].i, reports[k].j);
-        let still = without(k, contradiction.pair, checked)?.flatten();
-        let moved_onto_it = without(k, pair, checked)?.flatten();
+        let (pose, _) = link_tree_without(maps.len(), reports, Some(k));
+        // What the walls of `pair` say where the links other than `k` put its maps: nothing
+        // if those links leave one of them out.
+        let mut walls_of = |pair: (usize, usize)| match pose[pair.0].zip(pose[pair.1]) {
+            Some((pi, pj)) => contradiction_at(maps, pair, &(pi.inverse() * pj), checked, options),
+            None => Ok(None),
+        };
+        let still = walls_of(contradiction.pair)?;
+        if still.is_some() {
+            tracing::trace!(
+                link_i = reports[k].i,
+                link_j = reports[k].j,
+                ?still,
+                "the contradiction stands without a link"
+            );
+            continue;
+        }
+        let moved_onto_it = walls_of((reports[k].i, reports[k].j))?;
         tracing::trace!(
-            link_i = pair.0,
-            link_j = pair.1,
-            ?still,
+            link_i = reports[k].i,
+            link_j = reports[k].j,
             ?moved_onto_it,
-            "what the walls say without a link"
+            "the contradiction goes without a link; its own maps' walls there"
         );
-        if still.is_none() && moved_onto_it.is_none_or(|c| c.conflicts <= contradiction.conflicts) {
+        if moved_onto_it.is_none_or(|c| c.conflicts <= contradiction.conflicts) {
             return Ok(Some(k));
         }
     }
