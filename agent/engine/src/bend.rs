@@ -28,11 +28,15 @@
 //!    agree with its partners at least as well as the rigid one, else the map stays rigid. A
 //!    map whose links agree with the rigid placement comes out rigid to well under a cell.
 //!
-//! A map is bent only against maps already final: map 0 is the reference and stays rigid, and
-//! the others are bent in the order the verified links reach them from map 0, each against
-//! every map bent before it that it may overlap, linked to it or not (so two maps never both
-//! move to meet each other; two maps placed through others overlap where the merged map would
-//! show their walls doubled, and a piece link there is as local a fact as anywhere).
+//! Map 0 is the reference and stays rigid; the others are bent one at a time, in the order the
+//! verified links reach them from map 0, each against every placed map it may overlap, linked
+//! to it or not: the maps bent before it as they were bent, the others as placed. Bent against
+//! the maps before it alone, a map follows them where nothing holds it and leaves the map it
+//! shares its far end with to meet it there, or to show its walls doubled (on replays of fhw
+//! from corrected poses, whose maps need no bend, 0.918 of one merged map's walls were sharp,
+//! against 0.955 rigid and 0.963 bent against every map). Two maps placed through others
+//! overlap where the merged map would show their walls doubled, and a piece link there is as
+//! local a fact as anywhere.
 
 use crate::align::{self, AlignOptions, PreparedMap};
 use crate::geometry::{Se2, wrap_angle};
@@ -1003,9 +1007,8 @@ pub fn bend_estimate(
             .collect()
     };
     // Each placed map's known box in the merged frame, widened by what bending can move it:
-    // a map is bent against every map already final whose box meets its own, linked or not
-    // (two maps placed through others overlap where the merged map would show their walls
-    // doubled; a piece link is a local fact, measured and verified the same either way).
+    // a map is bent against every placed map whose box meets its own, linked or not (see the
+    // module docs).
     let reach = PASSES as f64 * options.window_m;
     let boxes: Vec<Option<(Point2<f64>, Point2<f64>)>> = (0..n)
         .map(|k| {
@@ -1024,6 +1027,7 @@ pub fn bend_estimate(
         _ => false,
     };
     let mut done = vec![false; n];
+    let rigid_warps: Vec<Option<Warp>> = placed.iter().map(|p| p.map(Warp::rigid)).collect();
     let mut warps: Vec<Option<Warp>> = vec![None; n];
     if let Some(t) = placed[0] {
         warps[0] = Some(Warp::rigid(t));
@@ -1046,13 +1050,17 @@ pub fn bend_estimate(
         next.sort_unstable();
         for &j in &next {
             let Some(rigid) = placed[j] else { continue };
+            // Every placed map it may overlap: bent if bent already, else as placed.
             let partners: Vec<Partner<'_>> = (0..n)
-                .filter(|&k| k != j && done[k] && meet(j, k))
+                .filter(|&k| k != j && meet(j, k))
                 .filter_map(|k| {
-                    warps[k].as_ref().map(|w| Partner {
-                        map: maps[k],
-                        warp: w,
-                    })
+                    warps[k]
+                        .as_ref()
+                        .or(rigid_warps[k].as_ref())
+                        .map(|w| Partner {
+                            map: maps[k],
+                            warp: w,
+                        })
                 })
                 .collect();
             let before = before.get(j).copied().flatten();

@@ -464,3 +464,81 @@ fn a_map_bends_against_a_placed_map_it_overlaps_without_a_link() {
     // The room, far from both, has nothing to bend against.
     assert_eq!(bends[1].as_ref().unwrap().left_rigid, Some(Rigid::NoLinks));
 }
+
+#[test]
+fn a_map_bends_against_the_placed_maps_bent_after_it_too() {
+    use crate::align::PairAlignment;
+    use crate::merge::{PairReport, Placement};
+    use crate::posegraph::Solution;
+    // The bent strip (map 1) runs from the floor's west end (map 0) to its east end (map 2),
+    // both rigid and placed exactly, and is bent first. Bent against the west end alone, its
+    // east end carries on as the west end bends, away from map 2; bent against both, it meets
+    // both, and map 2 stays where it is.
+    let c = case(2f64.to_radians() / 10.0);
+    let cut = |x0: f64, x1: f64| {
+        let world = c.world.grid();
+        let grid = bent_cut(world, (x0, 0.0, x1, 22.0), *world.geometry(), &|p| p);
+        PreparedMap::new(grid, &AlignOptions::default()).unwrap()
+    };
+    let (west, east) = (cut(0.0, 15.0), cut(30.0, 45.0));
+    let rigid = rigid_fit(&known_points(c.map.grid(), 37), &c.truth);
+    let link = |i, j, relation| PairReport {
+        i,
+        j,
+        alignment: PairAlignment::at_relation(
+            Ok(()),
+            relation,
+            crate::verify::Agreement::default(),
+            false,
+        ),
+        on_probation: false,
+        dropped: false,
+    };
+    let placed = |t: Se2| Placement {
+        map0_from_map: Some(t),
+        confidence: 1.0,
+        sigma: None,
+    };
+    let estimate = Estimate {
+        placements: vec![
+            placed(Se2::identity()),
+            placed(rigid),
+            placed(Se2::identity()),
+        ],
+        pairs: vec![link(0, 1, rigid), link(1, 2, rigid.inverse())],
+        solution: Solution {
+            anchor_from: vec![Some(Se2::identity()), Some(rigid), Some(Se2::identity())],
+            covariance: vec![None; 3],
+            accepted: vec![true; 2],
+            rejected: Vec::new(),
+            prior_accepted: Vec::new(),
+            rejected_priors: Vec::new(),
+            iterations: 0,
+        },
+        bends: Vec::new(),
+    };
+    let bends = bend_estimate(
+        &[&west, &c.map, &east],
+        &estimate,
+        &[],
+        &BendOptions::default(),
+        &AlignOptions::default(),
+        2,
+    );
+    let strip = bends[1].as_ref().unwrap();
+    assert_eq!(strip.left_rigid, None, "{strip:?}");
+    let rms = |walls: &[Point2<f64>], warp: &Warp, truth: &dyn Fn(Point2<f64>) -> Point2<f64>| {
+        rms_cells(walls, |p| warp.apply(p), &truth, 0.05)
+    };
+    let before = rms_cells(&c.walls, |p| rigid * p, &c.truth, 0.05);
+    let after = rms(&c.walls, &strip.warp, &c.truth);
+    assert!(
+        after < 1.0 && before > 3.0,
+        "strip bent {after:.2} cells RMS (rigid {before:.2}): {strip:?}"
+    );
+    // The east end, exact, stays where it is.
+    let end = bends[2].as_ref().unwrap();
+    let east_walls = wall_points(east.grid());
+    let moved = rms(&east_walls, &end.warp, &|p| p);
+    assert!(moved < 1.0, "east end moved {moved:.2} cells RMS: {end:?}");
+}
