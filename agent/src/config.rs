@@ -76,8 +76,9 @@ keyframe_interval = 50
 
 [merge]
 # Bend peers' maps that drifted (pieces of about 8 m corrected within what drift explains)
-# instead of placing each as one rigid body. Off by default: on replays of real logs it cost
-# up to three times the CPU and did not yet make merged walls sharper.
+# instead of placing each as one rigid body. Off by default: it makes merged walls sharper on
+# replays of real logs, but takes about nine times the CPU of rigid estimates while maps grow
+# (`swarm-sim bench --bend`).
 bend = false
 
 [output]

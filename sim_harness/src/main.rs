@@ -68,6 +68,9 @@ enum Command {
         /// How the robots start.
         #[arg(long, value_enum, default_value = "together")]
         start: StartArg,
+        /// The agents bend peers' maps that drifted (`swarm-agent run --bend`).
+        #[arg(long)]
+        bend: bool,
     },
     /// The real-data mode: robots replay consecutive pieces of a real CARMEN log, each mapping
     /// in its own frame; their agents merge as on robots.
@@ -220,11 +223,13 @@ fn run(cli: Cli) -> Result<()> {
             seconds,
             seed,
             start,
+            bend,
         } => {
             let world =
                 generate(&WorldSpec::new(side, side, seed)).context("generating the world")?;
             let scenario = Scenario {
                 start: start_mode(start),
+                bend,
                 ..Scenario::new(robots, seconds, seed)
             };
             let bar = bar(seconds.ceil() as u64, "simulated s");
@@ -236,7 +241,8 @@ fn run(cli: Cli) -> Result<()> {
             let mut stdout = std::io::stdout().lock();
             writeln!(
                 stdout,
-                "world:            {side} m x {side} m, {robots} robots, seed {seed}"
+                "world:            {side} m x {side} m, {robots} robots, seed {seed}{}",
+                if bend { ", peers' maps bent" } else { "" }
             )?;
             writeln!(stdout, "simulated:        {:.1} s", outcome.sim_s)?;
             writeln!(stdout, "wall clock:       {:.1} s", outcome.wall_s)?;
