@@ -142,6 +142,47 @@ fn bend_case_from(case: &Case, rigid: &Se2, before: Option<BentBefore<'_>>) -> B
     )
 }
 
+/// An estimate that placed the maps at `placed` (`map0_from_map`), joined by verified links
+/// `(i, j)` at the relations those placements imply.
+fn linked_estimate(placed: &[Se2], links: &[(usize, usize)]) -> Estimate {
+    use crate::align::PairAlignment;
+    use crate::merge::{PairReport, Placement};
+    use crate::posegraph::Solution;
+    let link = |&(i, j): &(usize, usize)| PairReport {
+        i,
+        j,
+        alignment: PairAlignment::at_relation(
+            Ok(()),
+            placed[i].inverse() * placed[j],
+            crate::verify::Agreement::default(),
+            false,
+        ),
+        on_probation: false,
+        dropped: false,
+    };
+    Estimate {
+        placements: placed
+            .iter()
+            .map(|t| Placement {
+                map0_from_map: Some(*t),
+                confidence: 1.0,
+                sigma: None,
+            })
+            .collect(),
+        pairs: links.iter().map(link).collect(),
+        solution: Solution {
+            anchor_from: placed.iter().copied().map(Some).collect(),
+            covariance: vec![None; placed.len()],
+            accepted: vec![true; links.len()],
+            rejected: Vec::new(),
+            prior_accepted: Vec::new(),
+            rejected_priors: Vec::new(),
+            iterations: 0,
+        },
+        bends: Vec::new(),
+    }
+}
+
 #[test]
 fn a_synthetic_bend_is_recovered_within_a_cell() {
     // 2 degrees per 10 m, the largest: the rigid fit is several cells off at the ends.
@@ -402,9 +443,6 @@ fn a_symmetric_floor_stays_ambiguous_however_its_pieces_bend() {
 
 #[test]
 fn a_map_bends_against_a_placed_map_it_overlaps_without_a_link() {
-    use crate::align::PairAlignment;
-    use crate::merge::{PairReport, Placement};
-    use crate::posegraph::Solution;
     // The bent strip (map 2) is placed through a small room 500 m off (map 1) and overlaps
     // the floor (map 0) without a link of its own to it: where the two overlap, the merged
     // map would show doubled walls, so the strip bends against the floor all the same.
@@ -414,37 +452,7 @@ fn a_map_bends_against_a_placed_map_it_overlaps_without_a_link() {
     let room =
         PreparedMap::new(crate::grid::walled_room(80, 60), &AlignOptions::default()).unwrap();
     let far = se2(500.0, 0.0, 0.0);
-    let link = |i, j, relation| PairReport {
-        i,
-        j,
-        alignment: PairAlignment::at_relation(
-            Ok(()),
-            relation,
-            crate::verify::Agreement::default(),
-            false,
-        ),
-        on_probation: false,
-        dropped: false,
-    };
-    let placed = |t: Se2| Placement {
-        map0_from_map: Some(t),
-        confidence: 1.0,
-        sigma: None,
-    };
-    let estimate = Estimate {
-        placements: vec![placed(Se2::identity()), placed(far), placed(rigid)],
-        pairs: vec![link(0, 1, far), link(1, 2, far.inverse() * rigid)],
-        solution: Solution {
-            anchor_from: vec![Some(Se2::identity()), Some(far), Some(rigid)],
-            covariance: vec![None; 3],
-            accepted: vec![true; 2],
-            rejected: Vec::new(),
-            prior_accepted: Vec::new(),
-            rejected_priors: Vec::new(),
-            iterations: 0,
-        },
-        bends: Vec::new(),
-    };
+    let estimate = linked_estimate(&[Se2::identity(), far, rigid], &[(0, 1), (1, 2)]);
     let maps = [&c.world, &room, &c.map];
     let bends = bend_estimate(
         &maps,
@@ -467,9 +475,6 @@ fn a_map_bends_against_a_placed_map_it_overlaps_without_a_link() {
 
 #[test]
 fn a_map_bends_against_the_placed_maps_bent_after_it_too() {
-    use crate::align::PairAlignment;
-    use crate::merge::{PairReport, Placement};
-    use crate::posegraph::Solution;
     // The bent strip (map 1) runs from the floor's west end (map 0) to its east end (map 2),
     // both rigid and placed exactly, and is bent first. Bent against the west end alone, its
     // east end carries on as the west end bends, away from map 2; bent against both, it meets
@@ -482,41 +487,10 @@ fn a_map_bends_against_the_placed_maps_bent_after_it_too() {
     };
     let (west, east) = (cut(0.0, 15.0), cut(30.0, 45.0));
     let rigid = rigid_fit(&known_points(c.map.grid(), 37), &c.truth);
-    let link = |i, j, relation| PairReport {
-        i,
-        j,
-        alignment: PairAlignment::at_relation(
-            Ok(()),
-            relation,
-            crate::verify::Agreement::default(),
-            false,
-        ),
-        on_probation: false,
-        dropped: false,
-    };
-    let placed = |t: Se2| Placement {
-        map0_from_map: Some(t),
-        confidence: 1.0,
-        sigma: None,
-    };
-    let estimate = Estimate {
-        placements: vec![
-            placed(Se2::identity()),
-            placed(rigid),
-            placed(Se2::identity()),
-        ],
-        pairs: vec![link(0, 1, rigid), link(1, 2, rigid.inverse())],
-        solution: Solution {
-            anchor_from: vec![Some(Se2::identity()), Some(rigid), Some(Se2::identity())],
-            covariance: vec![None; 3],
-            accepted: vec![true; 2],
-            rejected: Vec::new(),
-            prior_accepted: Vec::new(),
-            rejected_priors: Vec::new(),
-            iterations: 0,
-        },
-        bends: Vec::new(),
-    };
+    let estimate = linked_estimate(
+        &[Se2::identity(), rigid, Se2::identity()],
+        &[(0, 1), (1, 2)],
+    );
     let bends = bend_estimate(
         &[&west, &c.map, &east],
         &estimate,
