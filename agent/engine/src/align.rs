@@ -104,8 +104,8 @@ pub struct AlignOptions {
     /// A relation that fails with more conflicts than `apart_max_conflicts` and an acceptance
     /// below this is contradicted: the maps overlap there and their walls disagree.
     pub contradiction_acceptance: f64,
-    /// A contradicted relation that a chain of links implies drops the chain's weakest link
-    /// only if that link has fewer agreeing walls than this many per conflicting wall of the
+    /// A contradicted relation that a chain of links implies drops a link of the chain (the
+    /// least confident whose drop resolves it) only if that link has fewer agreeing walls than this many per conflicting wall of the
     /// contradiction. On real logs, true relations of maps that barely overlap show tens of
     /// conflicting walls (people, doors, furniture moved between two passes), against
     /// thousands of agreeing walls in the links that imply them; a link that passed on thin

@@ -108,8 +108,8 @@ pub struct PairReport {
     /// Accepted, but new (see [`Priors::proven`]): it places no map and is no link of the
     /// global correction until a later round on grown maps accepts it again.
     pub on_probation: bool,
-    /// Accepted, but dropped: the weakest link of a chain that a direct check contradicted
-    /// (see [`drop_contradicted`]).
+    /// Accepted, but dropped: the least confident link of a chain that a direct check
+    /// contradicted whose drop resolves the contradiction (see [`drop_contradicted`]).
     pub dropped: bool,
 }
 
@@ -524,8 +524,8 @@ pub fn estimate(
     reports.extend(rest_reports);
     reports.sort_by_key(|r| (r.i, r.j));
     // Contrary evidence counts: a pair of placed maps that is no link and whose walls
-    // contradict the relation the links imply between them drops the weakest link of the
-    // chain that implies it whose drop resolves it at a lesser cost.
+    // contradict the relation the links imply between them drops the least confident link of
+    // the chain that implies it whose drop resolves it at a lesser cost.
     drop_contradicted(
         maps,
         &mut reports,
@@ -768,7 +768,7 @@ fn tree_path(reports: &[PairReport], by: &[Option<usize>], i: usize, j: usize) -
     path
 }
 
-/// Drops, one at a time, the weakest link on the chain between two placed maps that are no
+/// Drops, one at a time, a link on the chain between two placed maps that are no
 /// link themselves and whose walls contradict the relation the chain implies, until no such
 /// pair is left. A chain of links is a tree, which the global correction's cycle checks
 /// cannot test; a direct check of the pair it implies can. The contradiction must outweigh
@@ -803,10 +803,10 @@ fn drop_contradicted(
                     continue;
                 }
                 let relation = pi.inverse() * pj;
-                let near = |(pair, t): (&(usize, usize), &Se2)| {
-                    *pair == (i, j) && same_placement(t, &relation)
-                };
-                if outweighed.iter().any(|(p, t)| near((p, t))) {
+                if outweighed
+                    .iter()
+                    .any(|(p, t)| *p == (i, j) && same_placement(t, &relation))
+                {
                     continue;
                 }
                 let report = reports.iter().find(|r| (r.i, r.j) == (i, j));
@@ -882,7 +882,8 @@ fn drop_contradicted(
             support,
             link_i = reports[k].i,
             link_j = reports[k].j,
-            "a direct check contradicts a chain of links; its weakest link is dropped"
+            "a direct check contradicts a chain of links; the least confident link whose drop \
+             resolves it is dropped"
         );
         reports[k].dropped = true;
     }
