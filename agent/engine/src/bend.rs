@@ -236,6 +236,44 @@ impl Lattice {
         clamp(d.y, self.rows) * self.cols + clamp(d.x, self.cols)
     }
 
+    /// Whether a point of the map's cells (`map_from_grid`, `res`) is in node `k`'s piece:
+    /// `nearest(map_from_grid * (p * res)) == k`, as one affine step and four comparisons
+    /// (the test runs for every wall and known sample a piece's box holds, and as `nearest`
+    /// it was a sixth of bending's work).
+    fn holds(
+        &self,
+        k: usize,
+        map_from_grid: &Se2,
+        res: f64,
+    ) -> impl Fn(&Point2<f64>) -> bool + use<> {
+        // Lattice coordinates of a cell: `d = a * p + b`.
+        let a = map_from_grid.rotation.to_rotation_matrix().into_inner() * (res / self.spacing);
+        let b = (Point2::from(map_from_grid.translation.vector) - self.origin) / self.spacing;
+        // `round` takes halves away from zero, so node c holds [c - 0.5, c + 0.5), and the
+        // nodes at the lattice's edges everything beyond.
+        let span = |c: usize, n: usize| {
+            let lo = if c == 0 {
+                f64::NEG_INFINITY
+            } else {
+                c as f64 - 0.5
+            };
+            let hi = if c + 1 >= n {
+                f64::INFINITY
+            } else {
+                c as f64 + 0.5
+            };
+            (lo, hi)
+        };
+        let (x, y) = (
+            span(k % self.cols, self.cols),
+            span(k / self.cols, self.rows),
+        );
+        move |p: &Point2<f64>| {
+            let d = a * p.coords + b;
+            x.0 <= d.x && d.x < x.1 && y.0 <= d.y && d.y < y.1
+        }
+    }
+
     /// Each node's 4-neighbours of higher index, once per edge.
     fn edges(&self) -> Vec<(usize, usize)> {
         let mut out = Vec::new();
@@ -701,7 +739,7 @@ fn piece_agreement(
         &(l.inverse() * merged_from_map),
         res,
     );
-    let in_piece = |p: &Point2<f64>| lattice.nearest(g.map_from_grid() * (p * res)) == piece.node;
+    let in_piece = lattice.holds(piece.node, &g.map_from_grid(), res);
     let region = verify::Region {
         corners: lattice.square_cells(piece.node, &g.map_from_grid(), res),
         contains: &in_piece,

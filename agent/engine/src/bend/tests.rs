@@ -516,3 +516,32 @@ fn a_map_bends_against_the_placed_maps_bent_after_it_too() {
     let moved = rms(&east_walls, &end.warp, &|p| p);
     assert!(moved < 1.0, "east end moved {moved:.2} cells RMS: {end:?}");
 }
+
+proptest::proptest! {
+    #[test]
+    fn a_piece_holds_the_cells_whose_nearest_node_it_is(
+        (ox, oy, yaw) in (-30.0..30.0f64, -30.0..30.0f64, -3.2..3.2f64),
+        (cols, rows) in (1usize..7, 1usize..7),
+        cells in proptest::collection::vec((-300.0..1500.0f64, -300.0..1500.0f64), 1..200),
+    ) {
+        let lattice = Lattice {
+            origin: Point2::new(ox, oy),
+            spacing: 8.0,
+            cols,
+            rows,
+        };
+        let map_from_grid = se2(-ox, oy, yaw);
+        let res = 0.05;
+        for (x, y) in cells {
+            let p = Point2::new(x, y);
+            let nearest = lattice.nearest(map_from_grid * (p * res));
+            for k in 0..lattice.len() {
+                proptest::prop_assert_eq!(
+                    lattice.holds(k, &map_from_grid, res)(&p),
+                    k == nearest,
+                    "cell {:?}, node {}", p, k
+                );
+            }
+        }
+    }
+}
