@@ -77,7 +77,7 @@ keyframe_interval = 50
 [merge]
 # Bend peers' maps that drifted (pieces of about 8 m corrected within what drift explains)
 # instead of placing each as one rigid body. Off by default: it makes merged walls sharper on
-# replays of real logs, but takes about nine times the CPU of rigid estimates while maps grow
+# replays of real logs, but takes about twice the CPU of rigid estimates while maps grow
 # (`swarm-sim bench --bend`).
 bend = false
 

@@ -28,6 +28,12 @@
 //!    agree with its partners at least as well as the rigid one, else the map stays rigid. A
 //!    map whose links agree with the rigid placement comes out rigid to well under a cell.
 //!
+//! A live caller estimates the same maps again and again as they grow. A map bends again
+//! from its last warp each round, unless its last bend still stands (its maps and their
+//! arrangement did not change, [`Basis`]) or its last fits left it rigid: then it waits
+//! longer after each such fit before it is fitted again ([`rounds_to_wait`]; a new partner
+//! ends the wait), and is placed rigidly meanwhile.
+//!
 //! Map 0 is the reference and stays rigid; the others are bent one at a time, in the order the
 //! verified links reach them from map 0, each against every placed map it may overlap, linked
 //! to it or not: the maps bent before it as they were bent, the others as placed. Bent against
@@ -145,11 +151,51 @@ pub struct Bend {
     pub turn_rad: f64,
     /// `None` when bent; else why not.
     pub left_rigid: Option<Rigid>,
-    /// Taken as it stood from an earlier round (see [`Basis`]), not bent again.
-    pub kept: bool,
+    /// Whether it was fitted this round, or taken from an earlier one.
+    pub origin: Origin,
+    /// Fits in a row, this one included, that left the map rigid (0 when it bent).
+    pub rigid_streak: u32,
     /// What it was bent from.
     pub basis: Basis,
 }
+
+/// Where a round's bend of a map came from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Origin {
+    /// Its pieces were fitted this round.
+    Fitted,
+    /// Taken as it stood from an earlier round: its maps and their arrangement stand (see
+    /// [`Basis`]).
+    Kept,
+    /// Left rigid without a fit, this many rounds after the last fit left it rigid (see
+    /// [`rounds_to_wait`]).
+    Waiting(u32),
+}
+
+impl Bend {
+    /// Whether the map waits for its next fit: a later round owes it one.
+    pub fn waits(&self) -> bool {
+        matches!(self.origin, Origin::Waiting(_))
+    }
+}
+
+/// Rounds a map whose last `streak` fits in a row left it rigid waits before it is fitted
+/// again, unless it gains a partner: 1, 2, 4, then 8.
+///
+/// Nine in ten fits end rigid (on `swarm-sim bench --bend`, 751 of 835 bends in 60 s ended
+/// "no better"), and a map that fits rigidly against its partners mostly still does once it
+/// has grown: a map drifts over tens of metres, which a robot maps in tens of seconds, not
+/// in one round. Bending refines a placement the rigid verdict has already made, so a map
+/// that waits is only drawn as the rigid merge would draw it.
+pub fn rounds_to_wait(streak: u32) -> u32 {
+    match streak {
+        0 => 0,
+        s => 1 << (s - 1).min(MAX_WAIT_LOG2),
+    }
+}
+
+/// `rounds_to_wait` grows no further than 2 to this.
+const MAX_WAIT_LOG2: u32 = 3;
 
 /// What a bend was computed from: the map, its rigid placement, and its partners as they
 /// stood. A live caller estimates the same maps again and again; a map whose grid and whose
@@ -405,6 +451,9 @@ pub struct BentBefore<'a> {
     pub rigid: Se2,
     /// The bend then (bent or left rigid).
     pub bend: &'a Bend,
+    /// Whether, left rigid then, it may wait for its next fit (see [`rounds_to_wait`]): not
+    /// once its grid stands still, when no later round may come to fit it.
+    pub may_wait: bool,
 }
 
 /// `before` carried to the map's rigid placement now, if it still stands: the same map and
@@ -433,9 +482,27 @@ fn kept(
             .warp
             .as_ref()
             .map_or_else(|| Warp::rigid(*merged_from_map), |w| w.carried(&moved)),
-        kept: true,
+        origin: Origin::Kept,
         ..before.clone()
     })
+}
+
+/// `before`, left rigid, still waiting for its next fit (see [`rounds_to_wait`]): the map
+/// placed rigidly at `merged_from_map`, with what the last fit measured. A map that now
+/// overlaps more maps than it was fitted against is fitted at once.
+fn waiting(before: &Bend, merged_from_map: &Se2, partners: usize) -> Option<Bend> {
+    before.left_rigid?;
+    let waited = match before.origin {
+        Origin::Waiting(n) => n,
+        Origin::Fitted | Origin::Kept => 0,
+    };
+    (waited < rounds_to_wait(before.rigid_streak) && partners <= before.basis.partners.len()).then(
+        || Bend {
+            warp: Warp::rigid(*merged_from_map),
+            origin: Origin::Waiting(waited + 1),
+            ..before.clone()
+        },
+    )
 }
 
 /// Whether `partner` now lies where warp `then` put it, carried by `moved`, within
@@ -494,8 +561,12 @@ pub fn bend_map(
             .map(|p| (p.map.digest(), p.warp.clone()))
             .collect(),
     };
+    // A fit that leaves the map rigid extends the streak of the fits before it; a start from
+    // a bend that was kept or waited carries the streak it had.
+    let streak = before.map_or(0, |b| b.bend.rigid_streak) + 1;
     let rigid_bend = |nodes, links, refused, tally: (usize, usize), why| Bend {
-        kept: false,
+        origin: Origin::Fitted,
+        rigid_streak: streak,
         basis: basis.clone(),
         warp: Warp::rigid(*merged_from_map),
         nodes,
@@ -702,7 +773,8 @@ pub fn bend_map(
             warp: Some(warp.clone()),
             ..basis
         },
-        kept: false,
+        origin: Origin::Fitted,
+        rigid_streak: 0,
         warp,
         nodes: lattice.len(),
         links: used,
@@ -1104,6 +1176,11 @@ pub fn bend_estimate(
             let before = before.get(j).copied().flatten();
             let bend = before
                 .and_then(|b| kept(b.bend, maps[j], &rigid, &partners))
+                .or_else(|| {
+                    before
+                        .filter(|b| b.may_wait)
+                        .and_then(|b| waiting(b.bend, &rigid, partners.len()))
+                })
                 .unwrap_or_else(|| {
                     bend_map(
                         maps[j],
@@ -1125,7 +1202,7 @@ pub fn bend_estimate(
                 shift_m = format_args!("{:.3}", bend.shift_m),
                 turn_deg = format_args!("{:.2}", bend.turn_rad.to_degrees()),
                 left_rigid = ?bend.left_rigid,
-                kept = bend.kept,
+                origin = ?bend.origin,
                 "map bent"
             );
             warps[j] = Some(bend.warp.clone());

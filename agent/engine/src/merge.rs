@@ -652,7 +652,13 @@ pub fn estimate(
             .map(|i| {
                 let rigid = previous.get(i).copied().flatten()?;
                 let bend = previous_bends.get(i).copied().flatten()?;
-                Some(bend::BentBefore { rigid, bend })
+                // A map that stands still gets no later round to be fitted in.
+                let may_wait = !still.contains(&i);
+                Some(bend::BentBefore {
+                    rigid,
+                    bend,
+                    may_wait,
+                })
             })
             .collect();
         estimate.bends = bend::bend_estimate(

@@ -173,6 +173,9 @@ pub struct Placed {
     /// the next estimate to bend it from, or keep; `None` with bending off, and for a
     /// placement restored from the state file.
     pub last_bend: Option<Arc<Bend>>,
+    /// Whether that bend waits for its next fit ([`Bend::waits`]): left rigid by its last
+    /// fits and placed rigidly since, it is owed a fit once its grid stands still.
+    pub bend_waits: bool,
     /// Confidence of its best link, 0..=1.
     pub confidence: f64,
     /// Standard deviations of (x, y, theta) from the global correction.
@@ -555,6 +558,7 @@ fn placements(
                     warp: bent.map(|b| Arc::new(b.warp.clone())),
                     bend: bent.map_or((0.0, 0.0), |b| (b.shift_m, b.turn_rad)),
                     last_bend: last_bend.map(|b| Arc::new(b.clone())),
+                    bend_waits: last_bend.is_some_and(Bend::waits),
                     confidence: p.confidence,
                     sigma: p.sigma,
                     acceptance: best.map_or(0.0, |r| r.alignment.agreement.acceptance()),

@@ -1470,6 +1470,65 @@ mod tests {
     }
 
     #[test]
+    fn a_bend_owed_a_fit_on_a_map_that_stands_still_starts_an_estimate() {
+        let clock = crate::clock::ManualClock::new(0);
+        let now = || Now::of(&*clock);
+        let mut node = node();
+        node.set_local_grid(grid(4100));
+        let job = node.start_estimate(now()).unwrap();
+        node.finish_estimate(job.run());
+        clock.advance(STILL_FOR);
+        // Nothing changed: no estimate.
+        assert!(node.start_estimate(now()).is_none());
+        // The map's last fit left it rigid and it waits for the next: owed one now.
+        let me = node.me().clone();
+        node.merge.placed.get_mut(&me).unwrap().bend_waits = true;
+        let job = node.start_estimate(now()).unwrap();
+        node.finish_estimate(job.run());
+        // Fitted (here: not bent at all), it is owed nothing.
+        assert!(!node.merge.placed[&me].bend_waits);
+        clock.advance(STILL_FOR);
+        assert!(node.start_estimate(now()).is_none());
+    }
+
+    #[test]
+    fn a_new_bend_is_taken_though_no_placement_moved() {
+        let mut node = node();
+        node.set_local_grid(grid(4100));
+        let me = node.me().clone();
+        let clock = crate::clock::ManualClock::new(0);
+        let job = node.start_estimate(Now::of(&*clock)).unwrap();
+        node.finish_estimate(job.run());
+        let mut placed = node.merge.placed.clone();
+        let own = placed.get_mut(&me).unwrap();
+        // A millimetre off (the wobble of a re-solve), and bent now.
+        own.my_from_map = Se2::translation(0.001, 0.0) * own.my_from_map;
+        own.warp = Some(Arc::new(Warp::rigid(own.my_from_map)));
+        own.bend_waits = true;
+        node.merge.compose_dirty = false;
+        node.merge.in_flight = true;
+        node.finish_estimate(EstimateOutcome {
+            inputs: vec![(me.clone(), 1)],
+            prepared: Vec::new(),
+            placed: Ok(placed),
+            pairs: 0,
+            reverified_pairs: 0,
+            searched_pairs: 0,
+            failed_pairs: Vec::new(),
+            aligned_pairs: Vec::new(),
+            verified: Vec::new(),
+            usable_pairs: Vec::new(),
+            settled_pairs: 0,
+            elapsed: Duration::ZERO,
+        });
+        let own = &node.merge.placed[&me];
+        assert!(own.warp.is_some() && own.bend_waits);
+        assert!(node.merge.compose_dirty);
+        // The placement itself is the one held.
+        assert_eq!(own.my_from_map, Se2::identity());
+    }
+
+    #[test]
     fn links_go_out_only_for_direct_proven_pairs_and_an_empty_list_withdraws() {
         let clock = crate::clock::ManualClock::new(0);
         let now = || Now::of(&*clock);
@@ -1495,6 +1554,7 @@ mod tests {
             warp: None,
             bend: (0.0, 0.0),
             last_bend: None,
+            bend_waits: false,
             confidence: 0.9,
             sigma: None,
             acceptance: 0.9,

@@ -345,6 +345,7 @@ impl Node {
                     placed.warp = None;
                     placed.bend = (0.0, 0.0);
                     placed.last_bend = None;
+                    placed.bend_waits = false;
                     self.merge.placed.insert(key, placed);
                 }
             }

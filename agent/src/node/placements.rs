@@ -650,6 +650,21 @@ impl Node {
                     self.merge.compose_dirty = true;
                     self.publisher.links_changed = true;
                     self.merge.placed = placed;
+                } else {
+                    // Bends move on though no placement moved: the next estimate bends from
+                    // them (or owes a map a fit), and a warp that changed is drawn.
+                    for (k, new) in placed {
+                        let Some(old) = self.merge.placed.get_mut(&k) else {
+                            continue;
+                        };
+                        if old.warp != new.warp {
+                            old.warp = new.warp;
+                            old.bend = new.bend;
+                            self.merge.compose_dirty = true;
+                        }
+                        old.last_bend = new.last_bend;
+                        old.bend_waits = new.bend_waits;
+                    }
                 }
             }
             Err(e) => tracing::warn!(error = %e, "estimate failed; keeping the last placements"),

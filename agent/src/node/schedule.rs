@@ -355,7 +355,8 @@ impl Node {
                 });
         // A link on probation on maps that stopped growing is proven by a later estimate.
         let probation = self.merge.placements.probation_due(now.mono);
-        if revisions == self.merge.estimated && !new_hints && !probation {
+        let owed = self.bend_owed(&inputs, now.mono);
+        if revisions == self.merge.estimated && !new_hints && !probation && !owed {
             return None;
         }
         let still = self.merge.stood_still;
@@ -367,7 +368,7 @@ impl Node {
             .started_at
             .is_none_or(|t| now.mono.saturating_sub(t) >= ESTIMATE_REFRESH);
         let grew = self.grew_since_estimate(&inputs);
-        if !(new_map || new_hints || refresh || grew || probation || still) {
+        if !(new_map || new_hints || refresh || grew || probation || still || owed) {
             return None;
         }
         tracing::debug!(
@@ -377,6 +378,7 @@ impl Node {
             grew,
             probation,
             still,
+            owed,
             "estimate due"
         );
         self.merge.stood_still = false;
@@ -413,6 +415,19 @@ impl Node {
             )
             .sharing(self.merge.pool.clone()),
         )
+    }
+
+    /// Whether a map whose bend waits for its next fit
+    /// ([`super::merger::Placed::bend_waits`]) stands still:
+    /// the engine fits such a map at once ([`engine::merge::Priors::still`]), and no change
+    /// of its grid will come to start the estimate that does.
+    fn bend_owed(&self, inputs: &[MergeInput], now: Duration) -> bool {
+        self.still_inputs(inputs, now).into_iter().any(|k| {
+            inputs
+                .get(k)
+                .and_then(|i| self.merge.placed.get(&i.key))
+                .is_some_and(|p| p.bend_waits)
+        })
     }
 
     /// Shares map preparations with the other nodes of this process that get the same pool

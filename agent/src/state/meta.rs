@@ -221,6 +221,7 @@ impl MetaJson {
                         warp: None,
                         bend: (0.0, 0.0),
                         last_bend: None,
+                        bend_waits: false,
                         confidence: unit(p.confidence)?,
                         sigma,
                         acceptance: unit(p.acceptance)?,

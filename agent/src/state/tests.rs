@@ -107,6 +107,7 @@ fn sample_state() -> (NodeState, MapKey) {
             warp: None,
             bend: (0.0, 0.0),
             last_bend: None,
+            bend_waits: false,
             confidence: 0.8,
             sigma: Some(nalgebra::Vector3::new(0.01, 0.02, 0.003)),
             acceptance: 0.9,

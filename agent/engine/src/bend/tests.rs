@@ -212,7 +212,11 @@ fn a_bend_started_from_the_last_one_lands_where_it_did() {
     let rigid = rigid_fit(&known_points(c.map.grid(), 37), &c.truth);
     let cold = bend_case(&c, &rigid);
     let moved = Se2::translation(0.03, -0.02) * Se2::rotation(0.002) * rigid;
-    let before = BentBefore { rigid, bend: &cold };
+    let before = BentBefore {
+        rigid,
+        bend: &cold,
+        may_wait: true,
+    };
     let warm = bend_case_from(&c, &moved, Some(before));
     assert_eq!(warm.left_rigid, None, "{warm:?}");
     let rms = |b: &Bend| rms_cells(&c.walls, |p| b.warp.apply(p), &c.truth, 0.05);
@@ -238,6 +242,7 @@ fn a_start_beyond_what_a_bend_reaches_is_not_taken() {
     let before = BentBefore {
         rigid: wrong,
         bend: &good,
+        may_wait: true,
     };
     let bend = bend_case_from(&c, &wrong, Some(before));
     assert!(bend.left_rigid.is_some(), "{bend:?}");
@@ -262,7 +267,7 @@ fn a_bend_is_kept_only_while_its_maps_and_their_arrangement_stand() {
             .all(|p| (a.warp.apply(p) - by * bend.warp.apply(p)).norm() < 1e-9)
     };
     let same = kept(&bend, &c.map, &rigid, &[partner(&reference)]).expect("kept");
-    assert!(same.kept && same.left_rigid.is_none());
+    assert!(same.origin == Origin::Kept && same.left_rigid.is_none());
     assert!(carries(&same, &Se2::identity()));
     // Everything moved together (the merged frame's own map was placed anew): kept, carried.
     let all = Se2::translation(1.5, -0.4) * Se2::rotation(0.3);
@@ -286,6 +291,77 @@ fn a_bend_is_kept_only_while_its_maps_and_their_arrangement_stand() {
     // A wrong placement takes nothing from a bend made at the right one.
     let wrong = Se2::translation(2.0, 0.0) * rigid;
     assert!(kept(&bend, &c.map, &wrong, &[partner(&reference)]).is_none());
+}
+
+#[test]
+fn a_map_left_rigid_waits_longer_for_each_fit_that_leaves_it_rigid() {
+    let c = case(0.0);
+    let rigid = rigid_fit(&known_points(c.map.grid(), 37), &c.truth);
+    let maps = [&c.world, &c.map];
+    // `before`: the last round's bend and where the map was placed then.
+    let round = |before: Option<&(Bend, Se2)>, estimate: &Estimate, may_wait: bool| {
+        let before = [
+            None,
+            before.map(|(bend, rigid)| BentBefore {
+                rigid: *rigid,
+                bend,
+                may_wait,
+            }),
+        ];
+        let options = (BendOptions::default(), AlignOptions::default());
+        bend_estimate(&maps, estimate, &before, &options.0, &options.1, 2)[1]
+            .clone()
+            .unwrap()
+    };
+    // Each round the map lies elsewhere on a circle of 0.4 cells about its fit, more than a
+    // kept bend allows from any other round's, so no bend is kept as it stood.
+    let mut seen = Vec::new();
+    let mut last: Option<(Bend, Se2)> = None;
+    for r in 0..8 {
+        let at = f64::from(r) * std::f64::consts::FRAC_PI_4;
+        let nudge = Se2::translation(0.02 * at.cos(), 0.02 * at.sin());
+        let estimate = linked_estimate(&[Se2::identity(), nudge * rigid], &[(0, 1)]);
+        let bend = round(last.as_ref(), &estimate, true);
+        assert_eq!(bend.left_rigid, Some(Rigid::NoBetter), "{bend:?}");
+        // Rigid where it is placed now, fitted or not.
+        assert_eq!(bend.warp, Warp::rigid(nudge * rigid));
+        seen.push((bend.origin, bend.rigid_streak));
+        last = Some((bend, nudge * rigid));
+    }
+    use Origin::{Fitted, Waiting};
+    assert_eq!(
+        seen,
+        [
+            (Fitted, 1),
+            (Waiting(1), 1),
+            (Fitted, 2),
+            (Waiting(1), 2),
+            (Waiting(2), 2),
+            (Fitted, 3),
+            (Waiting(1), 3),
+            (Waiting(2), 3),
+        ]
+    );
+    // Standing still, it gets no later round: fitted at once.
+    assert!(last.as_ref().unwrap().0.waits());
+    let estimate = linked_estimate(&[Se2::identity(), rigid], &[(0, 1)]);
+    let still = round(last.as_ref(), &estimate, false);
+    assert_eq!((still.origin, still.rigid_streak), (Fitted, 4));
+    assert!(!still.waits());
+    // A partner it did not have when it was fitted: fitted at once.
+    let (waiting, at) = last.unwrap();
+    assert!(super::waiting(&waiting, &at, 1).is_some());
+    assert!(super::waiting(&waiting, &at, 2).is_none());
+    // A map that bent does not wait.
+    let d = case(2f64.to_radians() / 10.0);
+    let fit = rigid_fit(&known_points(d.map.grid(), 37), &d.truth);
+    let bent = bend_case(&d, &fit);
+    assert_eq!((bent.left_rigid, bent.rigid_streak), (None, 0), "{bent:?}");
+    assert!(super::waiting(&bent, &fit, 1).is_none());
+    assert_eq!(
+        (0..6).map(rounds_to_wait).collect::<Vec<_>>(),
+        [0, 1, 2, 4, 8, 8]
+    );
 }
 
 #[test]
