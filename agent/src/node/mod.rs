@@ -1107,6 +1107,38 @@ mod tests {
         })
     }
 
+    /// A node with its own map, estimated once at `clock`'s time.
+    fn estimated_node(clock: &crate::clock::ManualClock) -> Node {
+        let mut node = node();
+        node.set_local_grid(grid(4100));
+        let job = node.start_estimate(Now::of(clock)).unwrap();
+        node.finish_estimate(job.run());
+        node
+    }
+
+    /// An estimate of `inputs` that placed `placed` with these pairs, and did nothing else.
+    fn outcome(
+        inputs: Vec<(MapKey, u64)>,
+        placed: BTreeMap<MapKey, Placed>,
+        usable_pairs: Vec<(MapKey, MapKey)>,
+        failed_pairs: Vec<(MapKey, MapKey)>,
+    ) -> EstimateOutcome {
+        EstimateOutcome {
+            pairs: inputs.len().saturating_sub(1),
+            inputs,
+            prepared: Vec::new(),
+            placed: Ok(placed),
+            reverified_pairs: 0,
+            searched_pairs: 0,
+            failed_pairs,
+            aligned_pairs: Vec::new(),
+            verified: Vec::new(),
+            usable_pairs,
+            settled_pairs: 0,
+            elapsed: Duration::ZERO,
+        }
+    }
+
     #[test]
     fn estimates_take_a_map_at_its_rung_and_composition_every_revision() {
         let mut node = node();
@@ -1441,10 +1473,7 @@ mod tests {
     fn a_withdrawn_link_starts_an_estimate_and_links_expire_unheard() {
         let clock = crate::clock::ManualClock::new(0);
         let now = || Now::of(&*clock);
-        let mut node = node();
-        node.set_local_grid(grid(4100));
-        let job = node.start_estimate(now()).unwrap();
-        node.finish_estimate(job.run());
+        let mut node = estimated_node(&clock);
         clock.advance(Duration::from_secs(3));
         // Nothing changed: no estimate.
         assert!(node.start_estimate(now()).is_none());
@@ -1473,10 +1502,7 @@ mod tests {
     fn a_bend_owed_a_fit_on_a_map_that_stands_still_starts_an_estimate() {
         let clock = crate::clock::ManualClock::new(0);
         let now = || Now::of(&*clock);
-        let mut node = node();
-        node.set_local_grid(grid(4100));
-        let job = node.start_estimate(now()).unwrap();
-        node.finish_estimate(job.run());
+        let mut node = estimated_node(&clock);
         clock.advance(STILL_FOR);
         // Nothing changed: no estimate.
         assert!(node.start_estimate(now()).is_none());
@@ -1493,12 +1519,8 @@ mod tests {
 
     #[test]
     fn a_new_bend_is_taken_though_no_placement_moved() {
-        let mut node = node();
-        node.set_local_grid(grid(4100));
+        let mut node = estimated_node(&crate::clock::ManualClock::new(0));
         let me = node.me().clone();
-        let clock = crate::clock::ManualClock::new(0);
-        let job = node.start_estimate(Now::of(&*clock)).unwrap();
-        node.finish_estimate(job.run());
         let mut placed = node.merge.placed.clone();
         let own = placed.get_mut(&me).unwrap();
         // A millimetre off (the wobble of a re-solve), and bent now.
@@ -1507,20 +1529,12 @@ mod tests {
         own.bend_waits = true;
         node.merge.compose_dirty = false;
         node.merge.in_flight = true;
-        node.finish_estimate(EstimateOutcome {
-            inputs: vec![(me.clone(), 1)],
-            prepared: Vec::new(),
-            placed: Ok(placed),
-            pairs: 0,
-            reverified_pairs: 0,
-            searched_pairs: 0,
-            failed_pairs: Vec::new(),
-            aligned_pairs: Vec::new(),
-            verified: Vec::new(),
-            usable_pairs: Vec::new(),
-            settled_pairs: 0,
-            elapsed: Duration::ZERO,
-        });
+        node.finish_estimate(outcome(
+            vec![(me.clone(), 1)],
+            placed,
+            Vec::new(),
+            Vec::new(),
+        ));
         let own = &node.merge.placed[&me];
         assert!(own.warp.is_some() && own.bend_waits);
         assert!(node.merge.compose_dirty);
@@ -1570,20 +1584,12 @@ mod tests {
         // An estimate of my map and the peer's that placed `placed` with these pairs.
         let finish = |node: &mut Node, placed, usable_pairs, failed_pairs| {
             node.merge.in_flight = true;
-            node.finish_estimate(EstimateOutcome {
-                inputs: vec![(me.clone(), 1), (peer.clone(), 1)],
-                prepared: Vec::new(),
-                placed: Ok(placed),
-                pairs: 1,
-                reverified_pairs: 0,
-                searched_pairs: 0,
-                failed_pairs,
-                aligned_pairs: Vec::new(),
-                verified: Vec::new(),
+            node.finish_estimate(outcome(
+                vec![(me.clone(), 1), (peer.clone(), 1)],
+                placed,
                 usable_pairs,
-                settled_pairs: 0,
-                elapsed: Duration::ZERO,
-            });
+                failed_pairs,
+            ));
         };
         let placed_now = node.merge.placed.clone();
         // Placed (through a chain, say) but not verified directly: an empty list goes out
