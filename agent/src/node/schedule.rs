@@ -355,7 +355,8 @@ impl Node {
                 });
         // A link on probation on maps that stopped growing is proven by a later estimate.
         let probation = self.merge.placements.probation_due(now.mono);
-        let owed = self.bend_owed(&inputs, now.mono);
+        let standing = self.still_inputs(&inputs, now.mono);
+        let owed = self.bend_owed(&inputs, &standing);
         if revisions == self.merge.estimated && !new_hints && !probation && !owed {
             return None;
         }
@@ -401,7 +402,7 @@ impl Node {
                 .placements
                 .rivals(&inputs, &heard, |i, j| self.rivals_refresh(&inputs, i, j)),
             proven: self.merge.placements.proven(&inputs, now.mono),
-            still: self.still_inputs(&inputs, now.mono),
+            still: standing,
         };
         let placed = &self.merge.placed;
         Some(
@@ -418,11 +419,11 @@ impl Node {
     }
 
     /// Whether a map whose bend waits for its next fit
-    /// ([`super::merger::Placed::bend_waits`]) stands still:
-    /// the engine fits such a map at once ([`engine::merge::Priors::still`]), and no change
+    /// ([`super::merger::Placed::bend_waits`]) is among the inputs that stand still,
+    /// `standing` ([`Node::still_inputs`]): the engine fits such a map at once ([`engine::merge::Priors::still`]), and no change
     /// of its grid will come to start the estimate that does.
-    fn bend_owed(&self, inputs: &[MergeInput], now: Duration) -> bool {
-        self.still_inputs(inputs, now).into_iter().any(|k| {
+    fn bend_owed(&self, inputs: &[MergeInput], standing: &[usize]) -> bool {
+        standing.iter().any(|&k| {
             inputs
                 .get(k)
                 .and_then(|i| self.merge.placed.get(&i.key))
