@@ -412,10 +412,11 @@ struct PieceLink {
     info_theta: f64,
 }
 
-/// A piece against a partner, measured where the fit started and (when it agrees) fitted.
+/// A piece against a partner, measured where the fit started (if asked) and (when it agrees)
+/// fitted.
 #[derive(Clone, Debug)]
 struct PieceFit {
-    start: Agreement,
+    start: Option<Agreement>,
     link: Option<PieceLink>,
 }
 
@@ -661,12 +662,15 @@ pub fn bend_map(
     let mut used = 0;
     let mut refused = 0;
     for pass in 0..PASSES {
+        // The first pass of a cold start is where the rigid placement is measured.
+        let tally = pass == 0 && !warm;
+        let starts = Pass { warp: &warp, tally };
         let fits: Vec<Option<PieceFit>> =
             parallel::map_chunked(&jobs, threads, "bend", |job, _| {
                 fit_piece(
                     map,
                     merged_from_map,
-                    &warp,
+                    &starts,
                     &lattice,
                     job,
                     options,
@@ -674,10 +678,11 @@ pub fn bend_map(
                 )
             });
         let measured: Vec<&PieceFit> = fits.iter().flatten().collect();
-        if pass == 0 && !warm {
-            tally_rigid = measured.iter().fold((0, 0), |(a, c), f| {
-                (a + f.start.agree, c + f.start.conflict)
-            });
+        if tally {
+            tally_rigid = measured
+                .iter()
+                .filter_map(|f| f.start.as_ref())
+                .fold((0, 0), |(a, c), s| (a + s.agree, c + s.conflict));
         }
         let mut links: Vec<&PieceLink> = measured.iter().filter_map(|f| f.link.as_ref()).collect();
         refused = measured.len() - links.len();
@@ -792,16 +797,32 @@ fn partner_local(partner: &Partner<'_>, q: Point2<f64>) -> Se2 {
     partner.warp.local(partner.warp.invert(q))
 }
 
-/// The agreement of `piece` of `map` with `partner` when the piece is carried by
-/// `merged_from_map`.
-fn piece_agreement(
+/// Whether `piece` of `map`, carried by `merged_from_map`, lands on anything `partner`
+/// knows: [`piece_agreement`]'s `overlap_source` above zero, without the counts.
+fn piece_overlaps(
     map: &PreparedMap,
     partner: &Partner<'_>,
     merged_from_map: &Se2,
     lattice: &Lattice,
     piece: &Piece,
-    options: &AlignOptions,
-) -> Agreement {
+) -> bool {
+    let (t, in_piece, corners) = piece_frame(map, partner, merged_from_map, lattice, piece);
+    let region = verify::Region {
+        corners,
+        contains: &in_piece,
+    };
+    verify::overlaps_in(partner.map.fine(), map.fine(), &t, &region)
+}
+
+/// The cells of `partner` from the cells of `map` where `piece` is carried by
+/// `merged_from_map`, the piece's cells and their box (`map`'s cells).
+fn piece_frame(
+    map: &PreparedMap,
+    partner: &Partner<'_>,
+    merged_from_map: &Se2,
+    lattice: &Lattice,
+    piece: &Piece,
+) -> (Se2, impl Fn(&Point2<f64>) -> bool, [Point2<f64>; 4]) {
     let g = map.grid().geometry();
     let res = g.res_m_per_cell();
     let l = partner_local(partner, merged_from_map * piece.centroid);
@@ -812,19 +833,41 @@ fn piece_agreement(
         res,
     );
     let in_piece = lattice.holds(piece.node, &g.map_from_grid(), res);
+    let corners = lattice.square_cells(piece.node, &g.map_from_grid(), res);
+    (t, in_piece, corners)
+}
+
+/// The agreement of `piece` of `map` with `partner` when the piece is carried by
+/// `merged_from_map`.
+fn piece_agreement(
+    map: &PreparedMap,
+    partner: &Partner<'_>,
+    merged_from_map: &Se2,
+    lattice: &Lattice,
+    piece: &Piece,
+    options: &AlignOptions,
+) -> Agreement {
+    let (t, in_piece, corners) = piece_frame(map, partner, merged_from_map, lattice, piece);
     let region = verify::Region {
-        corners: lattice.square_cells(piece.node, &g.map_from_grid(), res),
+        corners,
         contains: &in_piece,
     };
     verify::agreement_in(partner.map.fine(), map.fine(), &t, &region, &options.verify)
 }
 
-/// Refines one piece against one partner and measures it; `None` when the piece does not
-/// overlap the partner.
+/// Where a pass fits the pieces from: the last pass's warp, and whether it measures the
+/// pieces there too (a tally of the rigid placement).
+struct Pass<'a> {
+    warp: &'a Warp,
+    tally: bool,
+}
+
+/// Refines one piece against one partner from where `pass` puts it and measures it (where it
+/// starts too, if the pass tallies); `None` when the piece does not overlap the partner.
 fn fit_piece(
     map: &PreparedMap,
     merged_from_map: &Se2,
-    warp: &Warp,
+    pass: &Pass<'_>,
     lattice: &Lattice,
     job: &Job<'_>,
     options: &BendOptions,
@@ -838,16 +881,25 @@ fn fit_piece(
     }
     let piece = job.piece;
     let centroid = piece.centroid;
-    let from = warp.local(centroid);
+    let from = pass.warp.local(centroid);
     let local = partner_local(partner, from * centroid);
     let partner_from_map = local.inverse() * from;
     let start = align::cells_from_map(partner.map.grid(), map.grid(), &partner_from_map, res);
     let a = partner.map.fine();
-    let at_start = piece_agreement(map, partner, &from, lattice, piece, align_options);
-    // Nothing of the partner here: no fit, and nothing to count.
-    if at_start.overlap_source == 0 {
-        return None;
-    }
+    // Nothing of the partner here: no fit, and nothing to count. Only a tally needs the
+    // counts; the question alone stops at the first wall that lands on a known cell.
+    let at_start = if pass.tally {
+        let agr = piece_agreement(map, partner, &from, lattice, piece, align_options);
+        if agr.overlap_source == 0 {
+            return None;
+        }
+        Some(agr)
+    } else {
+        if !piece_overlaps(map, partner, &from, lattice, piece) {
+            return None;
+        }
+        None
+    };
     // Angle steps of about a cell at the piece's reach.
     let step = (1.0 / piece.reach_cells).clamp(1e-4, 0.05);
     let window = (options.window_m / res).round().max(1.0) as i32;

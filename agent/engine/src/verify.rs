@@ -62,9 +62,10 @@ pub struct Agreement {
     pub overlap_target: usize,
     /// Walls checked from the target.
     pub checked_target: usize,
-    /// Share of the source's known cells landing on the target's known cells.
+    /// Share of the source's known cells landing on the target's known cells (zero from
+    /// [`agreement_in`], which counts walls only).
     pub known_overlap_source: f64,
-    /// Share of the target's known cells landing on the source's known cells.
+    /// Share of the target's known cells landing on the source's known cells (likewise).
     pub known_overlap_target: f64,
     /// Agreeing walls, in checked cells, across the least constrained direction: the smaller
     /// eigenvalue of the sum of their normals' outer products, each weighted by how straight
@@ -73,7 +74,7 @@ pub struct Agreement {
     /// The least constrained direction, radians in the target's cell frame.
     pub weak_axis: f64,
     /// Cells where both maps are known: the area the two maps can be checked against each
-    /// other on (the mean of the two directions' estimates).
+    /// other on (the mean of the two directions' estimates; zero from [`agreement_in`]).
     pub overlap_cells: f64,
     /// Information of the agreeing walls on a small motion of B, `(δx, δy)` in A's cells and
     /// `δθ` about A's cell origin: each agreeing wall cell adds `w·JᵀJ` with `J = [n, n·q⊥]`,
@@ -255,27 +256,17 @@ fn count(
     out
 }
 
-fn known_overlap(
-    from: &Fields,
-    onto: &Fields,
-    onto_from: &Isometry2<f64>,
-    within: &Within<'_>,
-) -> f64 {
-    let (mut hits, mut seen) = (0usize, 0usize);
-    let screen = within.screen(&from.known_samples, onto_from);
-    for p in from.known_samples[screen.rows.clone()]
+/// Share of `from`'s known samples that land on cells `onto` knows.
+fn known_overlap(from: &Fields, onto: &Fields, onto_from: &Isometry2<f64>) -> f64 {
+    let seen = from.known_samples.len();
+    let hits = from
+        .known_samples
         .iter()
-        .filter(|p| screen.inside(p))
-    {
-        let q = onto_from * *p;
-        if !within.keeps(p, &q) {
-            continue;
-        }
-        seen += 1;
-        if onto.kind(floor_i64(q.x), floor_i64(q.y)) != CellKind::Unknown {
-            hits += 1;
-        }
-    }
+        .filter(|p| {
+            let q = onto_from * **p;
+            onto.kind(floor_i64(q.x), floor_i64(q.y)) != CellKind::Unknown
+        })
+        .count();
     if seen == 0 {
         0.0
     } else {
@@ -355,7 +346,13 @@ pub fn agreement(
     a_from_b: &Isometry2<f64>,
     options: &VerifyOptions,
 ) -> Agreement {
-    measure(a, b, a_from_b, (&Within::All, &Within::All), options)
+    let mut agr = measure(a, b, a_from_b, (&Within::All, &Within::All), options);
+    agr.known_overlap_source = known_overlap(b, a, a_from_b);
+    agr.known_overlap_target = known_overlap(a, b, &a_from_b.inverse());
+    agr.overlap_cells = 0.5
+        * (agr.known_overlap_source * b.known_cells as f64
+            + agr.known_overlap_target * a.known_cells as f64);
+    agr
 }
 
 /// A part of map B for [`agreement_in`]: the points of B's cells that `contains` keeps,
@@ -370,14 +367,15 @@ pub struct Region<'a> {
 
 /// [`agreement`] of `region` of B, and of the part of A that lands there: how one piece of a
 /// map that bends fits under its own transform. Every wall of the region is checked (no
-/// subsampling). The overlap shares are of the region's known cells. Points of A that land
-/// beyond the region's box are left out: they would land on B's unknown cells, so only the
-/// counts of A's points checked (`checked_target`, and what `known_overlap_target` is a
-/// share of) can tell.
+/// subsampling). Points of A that land beyond the region's box are left out: they would land
+/// on B's unknown cells, so only the count of A's points checked (`checked_target`) can tell.
+/// Known cells are not measured (`known_overlap_source`, `known_overlap_target` and
+/// `overlap_cells` are zero): a piece is judged on its walls, and the known samples were three
+/// fifths of a piece's measure on `swarm-sim bench --bend`.
 ///
-/// Walls and known samples are in row-major order, so the points a box can hold are one run
-/// of rows of them, screened by column: a piece is a small part of a map, and testing every
-/// point of both maps against it was a third of bending's work.
+/// Walls are in row-major order, so the walls a box can hold are one run of rows of them,
+/// screened by column: a piece is a small part of a map, and testing every point of both maps
+/// against it was a third of bending's work.
 pub fn agreement_in(
     a: &Fields,
     b: &Fields,
@@ -394,6 +392,22 @@ pub fn agreement_in(
     )
 }
 
+/// Whether any wall of `region` of B lands on a cell A knows under `a_from_b`: what
+/// [`agreement_in`]'s `overlap_source` being above zero says, without counting. A piece that
+/// overlaps nothing of a partner is not fitted to it; where the count at the start is not
+/// needed, this answer is.
+pub fn overlaps_in(a: &Fields, b: &Fields, a_from_b: &Isometry2<f64>, region: &Region<'_>) -> bool {
+    let within = Within::SourceIn(region);
+    let screen = within.screen(&b.walls, a_from_b);
+    b.walls[screen.rows.clone()]
+        .iter()
+        .filter(|p| screen.inside(p))
+        .any(|p| {
+            let q = a_from_b * p;
+            within.keeps(p, &q) && a.kind(floor_i64(q.x), floor_i64(q.y)) != CellKind::Unknown
+        })
+}
+
 fn measure(
     a: &Fields,
     b: &Fields,
@@ -405,8 +419,6 @@ fn measure(
     let ab = count(b, a, a_from_b, a_from_b, b_part, options);
     let ba = count(a, b, &b_from_a, &Isometry2::identity(), a_part, options);
     let tensor = ab.tensor.plus(&ba.tensor);
-    let known_overlap_source = known_overlap(b, a, a_from_b, b_part);
-    let known_overlap_target = known_overlap(a, b, &b_from_a, a_part);
     Agreement {
         agree: ab.agree + ba.agree,
         conflict: ab.conflict + ba.conflict,
@@ -414,14 +426,12 @@ fn measure(
         checked_source: ab.checked,
         overlap_target: ba.overlap,
         checked_target: ba.checked,
-        known_overlap_source,
-        known_overlap_target,
+        known_overlap_source: 0.0,
+        known_overlap_target: 0.0,
         information: ab.information + ba.information,
         cross_agree: tensor.min_eigenvalue().max(0.0),
         weak_axis: tensor.major_axis() + std::f64::consts::FRAC_PI_2,
-        overlap_cells: 0.5
-            * (known_overlap_source * b.known_cells as f64
-                + known_overlap_target * a.known_cells as f64),
+        overlap_cells: 0.0,
     }
 }
 
@@ -597,10 +607,29 @@ mod tests {
             let screened = agreement_in(&a, &b, &t, &region(square), &o);
             let every = agreement_in(&a, &b, &t, &region(far), &o);
             assert!(screened.agree > 50, "{screened:?}");
+            assert!(overlaps_in(&a, &b, &t, &region(square)));
             // The box holds the whole region, so nothing it keeps is lost (A's points land
             // inside it or not at all: the room's known cells are all in the grid).
             assert_eq!(screened, every);
         }
+        // Carried off the room, the region lands on nothing A knows.
+        let away = se2(500.0, 0.0, 0.0);
+        let whole = Region {
+            corners: far,
+            contains: &inside,
+        };
+        let off = agreement_in(&a, &b, &away, &whole, &o);
+        assert_eq!(off.overlap_source, 0);
+        assert!(!overlaps_in(&a, &b, &away, &whole));
+        // One wall of the region left on A's known cells is enough.
+        let corner = |p: &Point2<f64>| p.x < 1.0 && p.y < 1.0;
+        let one = Region {
+            corners: far,
+            contains: &corner,
+        };
+        let t = se2(0.0, 0.0, 0.0);
+        assert_eq!(agreement_in(&a, &b, &t, &one, &o).overlap_source, 1);
+        assert!(overlaps_in(&a, &b, &t, &one));
     }
 
     #[test]
