@@ -165,6 +165,13 @@ impl Warp {
         if self.nodes.len() == 1 {
             return self.nodes[0];
         }
+        let (rot, q) = self.turn_and_image(p);
+        Se2::from_parts((q.coords - rot * p.coords).into(), rot)
+    }
+
+    /// [`Warp::local`]'s parts: the blended rotation at `p` and where [`Warp::apply`] puts
+    /// `p`, from one lookup of its nodes (a lattice of more than one node).
+    fn turn_and_image(&self, p: Point2<f64>) -> (nalgebra::UnitComplex<f64>, Point2<f64>) {
         let corners = self.corners(p);
         let base = self.angles[corners[0].0];
         let angle = base
@@ -178,9 +185,7 @@ impl Warp {
                     w * d
                 })
                 .sum::<f64>();
-        let q = self.blend(&corners, p);
-        let rot = nalgebra::UnitComplex::new(angle);
-        Se2::from_parts((q.coords - rot * p.coords).into(), rot)
+        (nalgebra::UnitComplex::new(angle), self.blend(&corners, p))
     }
 
     /// The map-frame point that the warp carries to merged-frame point `q` (see the module
@@ -195,9 +200,10 @@ impl Warp {
         let mut p = middle.inverse_transform_point(&q);
         p = self.local(p).inverse_transform_point(&q);
         for _ in 0..INVERT_STEPS {
-            let local = self.local(p);
-            let miss = q - self.apply(p);
-            p += local.rotation.inverse() * miss;
+            // The local rotation and `apply(p)` from one lookup: composing a bent map inverts
+            // the warp at every output cell.
+            let (rot, image) = self.turn_and_image(p);
+            p += rot.inverse() * (q - image);
         }
         p
     }
