@@ -420,8 +420,9 @@ impl Node {
 
     /// Whether a map whose bend waits for its next fit
     /// ([`super::merger::Placed::bend_waits`]) is among the inputs that stand still,
-    /// `standing` ([`Node::still_inputs`]): the engine fits such a map at once ([`engine::merge::Priors::still`]), and no change
-    /// of its grid will come to start the estimate that does.
+    /// `standing` ([`Node::still_inputs`]): the engine fits such a map at once
+    /// ([`engine::merge::Priors::still`]), and no change of its grid will come to start the
+    /// estimate that does.
     fn bend_owed(&self, inputs: &[MergeInput], standing: &[usize]) -> bool {
         standing.iter().any(|&k| {
             inputs
