@@ -894,11 +894,10 @@ fn fit_piece(
             return None;
         }
         Some(agr)
-    } else {
-        if !piece_overlaps(map, partner, &from, lattice, piece) {
-            return None;
-        }
+    } else if piece_overlaps(map, partner, &from, lattice, piece) {
         None
+    } else {
+        return None;
     };
     // Angle steps of about a cell at the piece's reach.
     let step = (1.0 / piece.reach_cells).clamp(1e-4, 0.05);
