@@ -135,6 +135,24 @@ impl Warp {
         self.nodes.windows(2).all(|w| w[0] == w[1])
     }
 
+    /// Whether `other` is this warp moved by less than `m` metres and `rad` radians at every
+    /// node: the same lattice, each node carrying its own point to within `m` of where this
+    /// warp's does, turned by less than `rad`. Between nodes the two blends part by no more
+    /// than at the corners, plus the turn over the distance to them.
+    pub fn near(&self, other: &Warp, m: f64, rad: f64) -> bool {
+        let same_lattice = self.origin == other.origin
+            && self.spacing_m == other.spacing_m
+            && (self.cols, self.rows) == (other.cols, other.rows);
+        same_lattice
+            && (0..self.rows).all(|r| {
+                (0..self.cols).all(|c| {
+                    let (k, p) = (r * self.cols + c, self.node_point(c, r));
+                    (self.nodes[k] * p - other.nodes[k] * p).norm() < m
+                        && wrap_angle(self.angles[k] - other.angles[k]).abs() < rad
+                })
+            })
+    }
+
     /// The four nodes around `p` (map frame) and their bilinear weights.
     fn corners(&self, p: Point2<f64>) -> [(usize, f64); 4] {
         bilinear(self.origin, self.spacing_m, (self.cols, self.rows), p)
@@ -318,6 +336,31 @@ mod tests {
             Warp::new(Point2::origin(), 1.0, (1, 1), vec![se2(f64::NAN, 0.0, 0.0)]),
             Err(WarpError::NotFinite)
         );
+    }
+
+    #[test]
+    fn a_warp_is_near_another_only_on_its_lattice_and_within_both_bounds() {
+        let w = bent();
+        let moved = |t: Se2| {
+            let nodes = w.nodes().iter().map(|n| t * n).collect();
+            Warp::new(w.node_point(0, 0), w.spacing_m(), w.shape(), nodes).unwrap()
+        };
+        assert!(w.near(&w, 1e-12, 1e-12));
+        // 5 mm moves every node 5 mm: near at 1 cm, not at 4 mm.
+        let shifted = moved(se2(0.003, 0.004, 0.0));
+        assert!(w.near(&shifted, 0.01, 0.002));
+        assert!(!w.near(&shifted, 0.004, 0.002));
+        // A turn of 0.003 rad about the merged origin: too much turn at 0.002 rad, though
+        // nearby nodes barely move.
+        assert!(!w.near(&moved(se2(0.0, 0.0, 0.003)), 1.0, 0.002));
+        // One node alone moved 2 cm.
+        let mut nodes = w.nodes().to_vec();
+        nodes[5] = se2(0.02, 0.0, 0.0) * nodes[5];
+        let one = Warp::new(w.node_point(0, 0), w.spacing_m(), w.shape(), nodes).unwrap();
+        assert!(!w.near(&one, 0.01, 0.002));
+        // Same nodes, another lattice.
+        let other = Warp::new(w.node_point(0, 0), 9.0, w.shape(), w.nodes().to_vec()).unwrap();
+        assert!(!w.near(&other, 1.0, 1.0));
     }
 
     proptest! {

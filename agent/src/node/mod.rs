@@ -244,6 +244,8 @@ struct MergeState {
     composed_at: Option<Duration>,
     compositor: Option<Compositor>,
     compose_ids: BTreeMap<MapKey, u64>,
+    /// Where each peer's map was last drawn (see [`Drawn`]).
+    drawn: BTreeMap<MapKey, Drawn>,
     /// Known cells per map revision (counted once per revision).
     known: BTreeMap<MapKey, (u64, usize)>,
     /// Known cells of each input of the estimate in flight.
@@ -890,6 +892,7 @@ impl Node {
             Se2::identity(),
             None,
         )];
+        let mut drawn = BTreeMap::new();
         for (k, p) in &self.merge.placed {
             if *k == self.me {
                 continue;
@@ -898,13 +901,23 @@ impl Node {
                 continue;
             };
             if let (Some(grid), Some(revision)) = (map.grid(), map.revision()) {
+                // A placement that wobbled by a hair is drawn where it was, so its layer
+                // stands (a warp moved at all is a new layer for the compositor).
+                let d = match self.merge.drawn.get(k) {
+                    Some(d) if d.holds(p) => d.clone(),
+                    _ => Drawn {
+                        my_from_map: p.my_from_map,
+                        warp: p.warp.clone(),
+                    },
+                };
                 inputs.push((
                     k.clone(),
                     revision,
                     Arc::clone(grid),
-                    p.my_from_map,
-                    p.warp.clone(),
+                    d.my_from_map,
+                    d.warp.clone(),
                 ));
+                drawn.insert(k.clone(), d);
             }
         }
         // Each map keeps one id for the compositor for as long as this node runs.
@@ -940,6 +953,7 @@ impl Node {
         };
         match compositor.update(&items) {
             Ok(merged) => {
+                self.merge.drawn = drawn;
                 self.merge.merged = Some(Arc::new(merged));
                 self.stats.compositions += 1;
                 self.stats.last_compose = clock.elapsed();
@@ -1040,6 +1054,30 @@ fn pose_sigma(placed: &Placed, pose: &PeerPose) -> (f64, f64) {
 const SAME_POSE_M: f64 = 0.01;
 /// The same for headings (about 0.1 degree).
 const SAME_POSE_RAD: f64 = 0.002;
+
+/// Where a peer's map was last drawn in the merged map: the rigid placement and the warp
+/// handed to the compositor.
+#[derive(Clone)]
+struct Drawn {
+    my_from_map: Se2,
+    warp: Option<Arc<Warp>>,
+}
+
+impl Drawn {
+    /// Whether `placed` draws the same: its placement [`same_pose`] as this one and its warp,
+    /// if it bends, near this one by the same bounds at every node. Re-verified placements and
+    /// bends refitted from the last one wobble by a hair between rounds; each drawn anew would
+    /// cost a resample of the whole map, for nothing a user could see.
+    fn holds(&self, placed: &Placed) -> bool {
+        let bent = |w: &Option<Arc<Warp>>| w.clone().filter(|w| !w.is_rigid());
+        same_pose(&self.my_from_map, &placed.my_from_map)
+            && match (bent(&self.warp), bent(&placed.warp)) {
+                (None, None) => true,
+                (Some(a), Some(b)) => a.near(&b, SAME_POSE_M, SAME_POSE_RAD),
+                _ => false,
+            }
+    }
+}
 
 fn same_pose(a: &Se2, b: &Se2) -> bool {
     let (ax, ay, at) = xytheta(a);
@@ -1540,6 +1578,86 @@ mod tests {
         assert!(node.merge.compose_dirty);
         // The placement itself is the one held.
         assert_eq!(own.my_from_map, Se2::identity());
+    }
+
+    /// `name`'s map (epoch 7) at revision 1, heard by its grid stream.
+    fn hear_grid(node: &mut Node, name: &str, now: Now) -> MapKey {
+        let robot = RobotId::new(name).unwrap();
+        let mut encoder = GridEncoder::new(GridEncoderConfig {
+            keyframe_interval: 50,
+        });
+        let body = encoder
+            .next(&convert::snapshot_of(&grid(4000), 1))
+            .unwrap()
+            .unwrap();
+        let meta = Meta {
+            sender: robot.clone(),
+            map_epoch: 7,
+            seq: 1,
+            stamp_nanos: 0,
+        };
+        let key = key(&node.config.swarm, &robot, KeyKind::Grid);
+        let payload = protocol::encode(&meta, &Body::Grid(body)).unwrap();
+        node.handle(MeshEvent::Sample { key, payload }, now);
+        MapKey { robot, epoch: 7 }
+    }
+
+    #[test]
+    fn a_placement_that_moved_by_a_hair_is_drawn_where_it_was() {
+        let clock = crate::clock::ManualClock::new(0);
+        let now = Now::of(&*clock);
+        let mut node = estimated_node(&clock);
+        let me = node.me().clone();
+        let (r1, r2) = (
+            hear_grid(&mut node, "r1", now),
+            hear_grid(&mut node, "r2", now),
+        );
+        // r1 bends: its far node sits `far` beyond its near one.
+        let bent = |dy: f64, far: f64| {
+            let near = Se2::translation(1.0, dy);
+            let nodes = vec![near, Se2::translation(1.0, dy + far)];
+            Arc::new(Warp::new(Point2::origin(), 2.0, (2, 1), nodes).unwrap())
+        };
+        let at = |my_from_map: Se2, warp: Option<Arc<Warp>>| Placed {
+            my_from_map,
+            warp,
+            bend: (0.0, 0.0),
+            last_bend: None,
+            bend_waits: false,
+            confidence: 0.9,
+            sigma: None,
+            acceptance: 0.9,
+            agreeing_cells: 100,
+            revision: 1,
+        };
+        let inputs = vec![(me.clone(), 1), (r1.clone(), 1), (r2.clone(), 1)];
+        let finish = |node: &mut Node, r2_at: Se2, r1_warp: Arc<Warp>| {
+            let mut placed = node.merge.placed.clone();
+            placed.insert(r1.clone(), at(Se2::translation(1.0, 0.0), Some(r1_warp)));
+            placed.insert(r2.clone(), at(r2_at, None));
+            node.merge.in_flight = true;
+            node.finish_estimate(outcome(inputs.clone(), placed, Vec::new(), Vec::new()));
+        };
+        let r1_drawn = |node: &Node| node.merge.drawn[&r1].warp.clone().unwrap();
+        finish(&mut node, Se2::translation(0.0, 2.0), bent(0.0, 0.02));
+        assert!(node.recompose(now));
+        let first = r1_drawn(&node);
+        // Only r1's warp moved, 4 mm: nothing to draw.
+        finish(&mut node, Se2::translation(0.0, 2.0), bent(0.004, 0.02));
+        assert!(!node.merge.compose_dirty);
+        assert_eq!(node.merge.placed[&r1].warp, Some(bent(0.004, 0.02)));
+        // r2 moved 5 cm, r1's warp 4 mm: r2 is drawn anew, r1 where it was.
+        finish(&mut node, Se2::translation(0.05, 2.0), bent(0.004, 0.02));
+        assert!(node.recompose(now));
+        assert!(Arc::ptr_eq(&r1_drawn(&node), &first));
+        assert_eq!(
+            node.merge.drawn[&r2].my_from_map,
+            Se2::translation(0.05, 2.0)
+        );
+        // r1's far node moved 3 cm: drawn anew.
+        finish(&mut node, Se2::translation(0.05, 2.0), bent(0.004, 0.05));
+        assert!(node.merge.compose_dirty && node.recompose(now));
+        assert_eq!(r1_drawn(&node), bent(0.004, 0.05));
     }
 
     #[test]

@@ -652,7 +652,7 @@ impl Node {
                     self.merge.placed = placed;
                 } else {
                     // Bends move on though no placement moved: the next estimate bends from
-                    // them (or owes a map a fit), and a warp that changed is drawn.
+                    // them (or owes a map a fit), and a warp that moved is drawn.
                     for (k, new) in placed {
                         let Some(old) = self.merge.placed.get_mut(&k) else {
                             continue;
@@ -660,7 +660,9 @@ impl Node {
                         if old.warp != new.warp {
                             old.warp = new.warp;
                             old.bend = new.bend;
-                            self.merge.compose_dirty = true;
+                            if self.merge.drawn.get(&k).is_none_or(|d| !d.holds(old)) {
+                                self.merge.compose_dirty = true;
+                            }
                         }
                         old.last_bend = new.last_bend;
                         old.bend_waits = new.bend_waits;
