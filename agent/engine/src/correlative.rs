@@ -83,65 +83,49 @@ impl ScoreField {
     /// into `out` row-major by shift (dy, then dx, each from `-window`): for each shift, the
     /// sum of [`ScoreField::get`] over the shifted cells (saturating), exactly.
     ///
-    /// A local refinement scores a few thousand points at every shift of a window; read one
-    /// shift at a time, that is a bounds-checked gather per point and shift. Here the field
-    /// under the points' box (zero outside) is copied once, and each point adds a row of
-    /// shifts at a time from contiguous memory.
+    /// A local refinement scores a few hundred to a few thousand points at every shift of a
+    /// window; read one shift at a time, that is a bounds-checked gather per point and shift.
+    /// Here each point adds, for each row of shifts, the field's cells under that row, which
+    /// lie side by side in memory (clipped to the field: zero outside), in place: a copy of
+    /// the field under the points' box costs as much as the sums for a bending map's pieces
+    /// (180 x 180 cells under 200 points).
     pub fn shifted_sums(&self, cells: &[(i32, i32)], window: i32, out: &mut Vec<i64>) {
         let w = window.max(0);
         let side = 2 * w as usize + 1;
         out.clear();
         out.resize(side * side, 0);
-        let Some(bounds) = cells_bounds(cells) else {
-            return;
-        };
-        let (c0, c1, r0, r1) = bounds;
-        let (w64, side64) = (i64::from(w), side as i64);
-        let block_w = i64::from(c1) - i64::from(c0) + 2 * w64 + 1;
-        let block_h = i64::from(r1) - i64::from(r0) + 2 * w64 + 1;
-        let n = cells.len() as i64;
-        // The copy must cost less than the sums, and i32 sums of i16 scores must not overflow
-        // (fewer than 2^16 points); else one shift at a time, as `get` reads it.
-        let block_cells = block_w.saturating_mul(block_h);
-        if n >= 1 << 16 || block_cells > n.saturating_mul(side64 * side64).min(1 << 24) {
+        // i32 sums of i16 scores must not overflow (fewer than 2^16 points); else one shift at
+        // a time, as `get` reads it.
+        if cells.len() >= 1 << 16 {
             for (k, sum) in out.iter_mut().enumerate() {
                 let (dx, dy) = ((k % side) as i32 - w, (k / side) as i32 - w);
                 *sum = self.shifted_sum(cells, dx, dy);
             }
             return;
         }
-        let (bw, bh) = (block_w as usize, block_h as usize);
-        let (col0, row0) = (i64::from(c0) - w64, i64::from(r0) - w64);
-        let mut block = vec![0i32; bw * bh];
-        for (y, row) in block.chunks_exact_mut(bw).enumerate() {
-            let fr = row0 + y as i64;
-            if fr < 0 || fr >= i64::from(self.height) {
-                continue;
-            }
-            // Field columns in the block: [max(col0, 0), min(col0 + bw, width)).
-            let lo = col0.max(0);
-            let hi = (col0 + block_w).min(i64::from(self.width));
+        let (width, height) = (i64::from(self.width), i64::from(self.height));
+        let (w64, side64) = (i64::from(w), side as i64);
+        let mut acc = vec![0i32; side * side];
+        for &(c, r) in cells {
+            // The field columns under a row of shifts, [x0, x0 + side), clipped to the field
+            // (in i64: a wild prior's cells are near the ends of i32, and read as off it).
+            let (x0, y0) = (i64::from(c) - w64, i64::from(r) - w64);
+            let (lo, hi) = (x0.max(0), (x0 + side64).min(width));
             if lo >= hi {
                 continue;
             }
-            let start = (fr * i64::from(self.width) + lo) as usize;
-            let src = &self.scores[start..start + (hi - lo) as usize];
-            let dst = &mut row[(lo - col0) as usize..(hi - col0) as usize];
-            for (d, s) in dst.iter_mut().zip(src) {
-                *d = i32::from(*s);
-            }
-        }
-        let mut acc = vec![0i32; side * side];
-        for &(c, r) in cells {
-            // Block column of the cell shifted by -w, and its row likewise.
-            let (bc, br) = (
-                (i64::from(c) - i64::from(c0)) as usize,
-                (i64::from(r) - i64::from(r0)) as usize,
-            );
+            let (skip, len) = ((lo - x0) as usize, (hi - lo) as usize);
             for (j, sums) in acc.chunks_exact_mut(side).enumerate() {
-                let at = (br + j) * bw + bc;
-                for (s, v) in sums.iter_mut().zip(&block[at..at + side]) {
-                    *s += *v;
+                let y = y0 + j as i64;
+                if y < 0 || y >= height {
+                    continue;
+                }
+                let at = (y * width + lo) as usize;
+                for (s, v) in sums[skip..skip + len]
+                    .iter_mut()
+                    .zip(&self.scores[at..at + len])
+                {
+                    *s += i32::from(*v);
                 }
             }
         }
@@ -149,15 +133,6 @@ impl ScoreField {
             *o = i64::from(*a);
         }
     }
-}
-
-/// The smallest and largest column and row of `cells`: `(c0, c1, r0, r1)`.
-fn cells_bounds(cells: &[(i32, i32)]) -> Option<(i32, i32, i32, i32)> {
-    let first = cells.first()?;
-    Some(cells.iter().fold(
-        (first.0, first.0, first.1, first.1),
-        |(c0, c1, r0, r1), &(c, r)| (c0.min(c), c1.max(c), r0.min(r), r1.max(r)),
-    ))
 }
 
 /// Maxima of a field over `2^k` windows: `level(k)[c] = max field[c .. c + 2^k]` in x and y,
