@@ -214,8 +214,7 @@ impl Warp {
         }
         // Start from the middle node, then take the local transform there: within drift,
         // any node's inverse lands within a lattice square or so of the answer.
-        let middle = &self.nodes[(self.rows / 2) * self.cols + self.cols / 2];
-        let mut p = middle.inverse_transform_point(&q);
+        let mut p = self.middle().inverse_transform_point(&q);
         p = self.local(p).inverse_transform_point(&q);
         for _ in 0..INVERT_STEPS {
             // The local rotation and `apply(p)` from one lookup: composing a bent map inverts
@@ -224,6 +223,23 @@ impl Warp {
             p += rot.inverse() * (q - image);
         }
         p
+    }
+
+    /// [`Warp::invert`] of `q` from `guess`, a point near the answer: one fixed-point step,
+    /// turned by the middle node's rotation rather than the blend at `guess` (no sine or
+    /// cosine). What is left of the guess's error is that error times the turn between the
+    /// middle node and the warp at the answer, plus its square: from a hundredth of a cell,
+    /// nothing.
+    pub fn invert_near(&self, q: Point2<f64>, guess: Point2<f64>) -> Point2<f64> {
+        if self.nodes.len() == 1 {
+            return self.nodes[0].inverse_transform_point(&q);
+        }
+        guess + self.middle().rotation.inverse() * (q - self.apply(guess))
+    }
+
+    /// The node in the middle of the lattice.
+    fn middle(&self) -> &Se2 {
+        &self.nodes[(self.rows / 2) * self.cols + self.cols / 2]
     }
 }
 
@@ -370,6 +386,19 @@ mod tests {
             let p = Point2::new(x, y);
             let back = w.invert(w.apply(p));
             prop_assert!((back - p).norm() < 1e-6, "{p} -> {back}");
+        }
+
+        #[test]
+        fn one_step_from_a_near_guess_lands_near_the_inverse(
+            x in -15.0f64..40.0, y in -10.0f64..25.0, dx in -0.01f64..0.01, dy in -0.01f64..0.01,
+        ) {
+            // A guess 1 cm off (a fifth of a 5 cm cell) ends within 0.4 mm: the error times
+            // the fixture's turn from its middle node (up to 0.036 rad), plus its square.
+            let w = bent();
+            let p = Point2::new(x, y);
+            let q = w.apply(p);
+            let near = w.invert_near(q, p + Vector2::new(dx, dy));
+            prop_assert!((near - p).norm() < 4e-4, "{p} -> {near}");
         }
     }
 }

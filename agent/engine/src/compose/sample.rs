@@ -94,8 +94,17 @@ pub(super) fn sample(
 }
 
 /// [`sample`] through a warp: each output cell centre taken back through the warp's inverse
-/// (from its row and column alone, as the rigid walk), over the box the known rectangle's
-/// image can reach.
+/// over the box the known rectangle's image can reach. A cell's position depends on its row
+/// and column alone, as in the rigid walk: the inverse is solved in full on a lattice of
+/// output cells [`INVERSE_STEP`] apart, anchored at output cell (0, 0); between, the lattice's
+/// bilinear interpolation is corrected by one step of [`Warp::invert_near`]. That costs one
+/// lookup of the warp's nodes and no sine or cosine, where the full solve takes five lookups,
+/// each with both.
+///
+/// The interpolation alone is off by up to 0.15 cells where a seam of a strongly bent warp
+/// crosses (a turn of 0.015 rad between nodes 2 m apart; the error grows with the kink and
+/// the lattice step); the step leaves under 0.01 cells of it (the turn between the middle
+/// node and the seam times that).
 fn sample_warped(
     input: &ComposeInput<'_>,
     warp: &Warp,
@@ -110,6 +119,9 @@ fn sample_warped(
     let (w_out, h_out) = (f64::from(out.width()), f64::from(out.height()));
     let rows = clamp_range(lo.y.floor(), hi.y.ceil(), h_out);
     let cols = clamp_range(lo.x.floor(), hi.x.ceil(), w_out);
+    if rows.is_empty() || cols.is_empty() {
+        return;
+    }
     let (k_c0, k_r0) = (f64::from(known.col), f64::from(known.row));
     let (k_c1, k_r1) = (
         k_c0 + f64::from(known.width),
@@ -117,19 +129,43 @@ fn sample_warped(
     );
     let grid_from_map = g.map_from_grid().inverse();
     let merged_from_out = out.map_from_grid();
+    let centre = |c: usize, r: usize| {
+        merged_from_out * Point2::new((c as f64 + 0.5) * res_out, (r as f64 + 0.5) * res_out)
+    };
+    const STEP: usize = INVERSE_STEP;
+    // Lattice columns `b0..=b1` (times STEP) span the columns walked; their points are the
+    // map-frame inverses of those output cells' centres.
+    let (b0, b1) = (cols.start / STEP, (cols.end - 1) / STEP + 1);
+    let lattice_row = |r: usize| -> Vec<Vector2<f64>> {
+        (b0..=b1)
+            .map(|b| warp.invert(centre(b * STEP, r)).coords)
+            .collect()
+    };
     let (src, src_w) = (input.grid.cells(), g.width() as usize);
-    for r in rows {
-        let y = (r as f64 + 0.5) * res_out;
-        for c in cols.clone() {
-            let q = merged_from_out * Point2::new((c as f64 + 0.5) * res_out, y);
-            let p = (grid_from_map * warp.invert(q)) / res_in;
-            // Inside, both are non-negative, so the casts are floors.
-            if p.x >= k_c0 && p.y >= k_r0 && p.x < k_c1 && p.y < k_r1 {
-                visit(r, c, src[p.y as usize * src_w + p.x as usize]);
+    let first = rows.start / STEP;
+    let mut top = lattice_row(first * STEP);
+    for band in first..=(rows.end - 1) / STEP {
+        let bottom = lattice_row((band + 1) * STEP);
+        let band_rows = (band * STEP).max(rows.start)..((band + 1) * STEP).min(rows.end);
+        for r in band_rows {
+            let fy = (r - band * STEP) as f64 / STEP as f64;
+            for c in cols.clone() {
+                let (k, fx) = (c / STEP - b0, (c % STEP) as f64 / STEP as f64);
+                let guess = (top[k] * (1.0 - fx) + top[k + 1] * fx) * (1.0 - fy)
+                    + (bottom[k] * (1.0 - fx) + bottom[k + 1] * fx) * fy;
+                let p = (grid_from_map * warp.invert_near(centre(c, r), guess.into())) / res_in;
+                // Inside, both are non-negative, so the casts are floors.
+                if p.x >= k_c0 && p.y >= k_r0 && p.x < k_c1 && p.y < k_r1 {
+                    visit(r, c, src[p.y as usize * src_w + p.x as usize]);
+                }
             }
         }
+        top = bottom;
     }
 }
+
+/// Output cells between the points where [`sample_warped`] solves the warp's inverse in full.
+const INVERSE_STEP: usize = 8;
 
 /// Output rows and columns per block of the sampling walk (see [`sample`]).
 const BLOCK: usize = 64;

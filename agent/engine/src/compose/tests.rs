@@ -639,3 +639,56 @@ fn composition_through_a_warp_follows_it_and_updates_like_fresh() {
         update_like_fresh(&mut compositor, items, &format!("step {k}"));
     }
 }
+
+#[test]
+fn a_warped_map_is_read_where_the_warps_inverse_puts_each_cell() {
+    // Each input cell's value tells it from its neighbours (steps of 1 and 23 modulo 97).
+    let (w, h) = (120u32, 90u32);
+    let cells = (0..w * h).map(|k| (k % 97) as i8).collect();
+    let map = grid(w, h, 0.05, se2(0.0, 0.0, 0.0), cells);
+    let base = se2(1.0, 0.5, 0.2);
+    let warp = gentle_warp(base, 1.5);
+    let input = ComposeInput {
+        grid: &map,
+        merged_from_map: base,
+        warp: Some(&warp),
+    };
+    let out = GridGeometry::new(200, 160, 0.05, se2(-1.0, -1.0, 0.0)).unwrap();
+    let all = crate::grid::CellRect {
+        col: 0,
+        row: 0,
+        width: w,
+        height: h,
+    };
+    let mut read = std::collections::HashMap::new();
+    super::sample::sample(&input, all, &out, |r, c, v| {
+        read.insert((c, r), v);
+    });
+    let grid_from_map = map.geometry().map_from_grid().inverse();
+    let (mut checked, mut on_edges) = (0, 0);
+    for r in 0..out.height() as usize {
+        for c in 0..out.width() as usize {
+            let q =
+                out.map_from_grid() * Point2::new((c as f64 + 0.5) * 0.05, (r as f64 + 0.5) * 0.05);
+            let p = (grid_from_map * warp.invert(q)) / 0.05;
+            // Within a hundredth of a cell of an input cell's edge, either side is right.
+            let (fx, fy) = (p.x - p.x.floor(), p.y - p.y.floor());
+            if fx.min(1.0 - fx).min(fy).min(1.0 - fy) < 0.01 {
+                on_edges += 1;
+                continue;
+            }
+            checked += 1;
+            let inside = p.x >= 0.0 && p.y >= 0.0 && p.x < f64::from(w) && p.y < f64::from(h);
+            let expected = inside.then(|| map.cells()[p.y as usize * w as usize + p.x as usize]);
+            assert_eq!(
+                read.get(&(c, r)).copied(),
+                expected,
+                "output cell ({c}, {r})"
+            );
+        }
+    }
+    assert!(
+        checked > 20 * on_edges,
+        "{checked} checked, {on_edges} on edges"
+    );
+}
