@@ -537,18 +537,38 @@ pub(crate) fn refine(
     angle_steps: i32,
     angle_step: f64,
 ) -> Se2 {
-    let pivot = Point2::from(
-        points.iter().map(|p| p.coords).sum::<Vector2<f64>>() / points.len().max(1) as f64,
-    );
-    // Perturb about where the pivot lands, so rotation and translation steps are independent.
-    let around = |t: &Se2, dth: f64, dx: f64, dy: f64| -> Se2 {
-        let landed = t * pivot;
-        let rot = Isometry2::rotation(dth);
-        Isometry2::translation(landed.x + dx, landed.y + dy)
-            * rot
-            * Isometry2::translation(-landed.x, -landed.y)
-            * t
-    };
+    let best = best_in_window(field, points, start, window_cells, angle_steps, angle_step);
+    climb(field, points, &best, angle_step)
+}
+
+/// `t` perturbed about where `pivot` lands: turned by `dth` there and shifted by `(dx, dy)`
+/// cells, so that rotation and translation steps are independent.
+fn around(t: &Se2, pivot: Point2<f64>, dth: f64, dx: f64, dy: f64) -> Se2 {
+    let landed = t * pivot;
+    let rot = Isometry2::rotation(dth);
+    Isometry2::translation(landed.x + dx, landed.y + dy)
+        * rot
+        * Isometry2::translation(-landed.x, -landed.y)
+        * t
+}
+
+/// The points' centroid, which [`around`] turns about.
+fn pivot_of(points: &[Point2<f64>]) -> Point2<f64> {
+    Point2::from(points.iter().map(|p| p.coords).sum::<Vector2<f64>>() / points.len().max(1) as f64)
+}
+
+/// The best whole-cell shift up to `window_cells` each way of `start`, turned by each of
+/// `-angle_steps..=angle_steps` steps of `angle_step`: the first best in angle order, then
+/// row-major by shift.
+pub(crate) fn best_in_window(
+    field: &ScoreField,
+    points: &[Point2<f64>],
+    start: &Se2,
+    window_cells: i32,
+    angle_steps: i32,
+    angle_step: f64,
+) -> Se2 {
+    let pivot = pivot_of(points);
     let mut best = *start;
     let mut best_score = i64::MIN;
     // A shift by whole cells moves every point's cell by the same whole cells: one transform
@@ -558,7 +578,7 @@ pub(crate) fn refine(
     let w = window_cells.max(0);
     let side = 2 * w + 1;
     for a in -angle_steps..=angle_steps {
-        let turned = around(start, f64::from(a) * angle_step, 0.0, 0.0);
+        let turned = around(start, pivot, f64::from(a) * angle_step, 0.0, 0.0);
         cells_under(points, &turned, &mut cells);
         // Every shift's score, row-major by (dy, dx): the first best in that order wins.
         field.shifted_sums(&cells, w, &mut sums);
@@ -571,6 +591,14 @@ pub(crate) fn refine(
             }
         }
     }
+    best
+}
+
+/// Sub-cell hill climbing from `start` on the interpolated field: shifts from half a cell and
+/// turns from half of `angle_step`, halved four times.
+fn climb(field: &ScoreField, points: &[Point2<f64>], start: &Se2, angle_step: f64) -> Se2 {
+    let pivot = pivot_of(points);
+    let mut best = *start;
     let mut current = smooth_score(field, points, &best);
     let (mut step, mut astep) = (0.5, angle_step * 0.5);
     for _ in 0..4 {
@@ -588,7 +616,7 @@ pub(crate) fn refine(
         let (mut k, mut failed) = (0, 0);
         while failed < moves.len() {
             let (dth, dx, dy) = moves[k];
-            let t = around(&best, dth, dx, dy);
+            let t = around(&best, pivot, dth, dx, dy);
             let s = smooth_score(field, points, &t);
             if s > current + 1e-9 {
                 current = s;

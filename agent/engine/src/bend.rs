@@ -903,8 +903,11 @@ fn fit_piece(
     let step = (1.0 / piece.reach_cells).clamp(1e-4, 0.05);
     let window = (options.window_m / res).round().max(1.0) as i32;
     let steps = (options.window_rad / step).round().clamp(1.0, 24.0) as i32;
+    // The window's best whole-cell shift and angle step, then a sub-cell climb from there on
+    // the walls that face the partner at it (a climb before it would only move the start of
+    // the second window, which reaches a cell and half a step each way anyway).
     let points = align::facing(a, &piece.points, &piece.sides, &start);
-    let near = align::refine(&a.score, &points, &start, window, steps, step);
+    let near = align::best_in_window(&a.score, &points, &start, window, steps, step);
     let points = align::facing(a, &piece.points, &piece.sides, &near);
     let t = align::refine(&a.score, &points, &near, 1, 1, step * 0.5);
     let fitted = align::map_from_cells(partner.map.grid(), map.grid(), &t, res);
