@@ -233,9 +233,14 @@ fn run(cli: Cli) -> Result<()> {
                 ..Scenario::new(robots, seconds, seed)
             };
             let bar = bar(seconds.ceil() as u64, "simulated s");
+            let cpu = cpu_time::ProcessTime::try_now().context("reading the process's CPU time")?;
             let outcome = sim_harness::swarm::run(&world, &scenario, &mut |t| {
                 bar.set_position(t as u64);
             })?;
+            let cpu_s = cpu
+                .try_elapsed()
+                .context("reading the process's CPU time")?
+                .as_secs_f64();
             bar.finish_and_clear();
             let loops = outcome.steps as f64 / outcome.sim_s;
             let mut stdout = std::io::stdout().lock();
@@ -255,26 +260,30 @@ fn run(cli: Cli) -> Result<()> {
                 stdout,
                 "merge loop:       {loops:.1} Hz per agent (simulated time)"
             )?;
+            writeln!(
+                stdout,
+                "CPU:              {cpu_s:.1} s, all threads (user and system), over {} cores",
+                std::thread::available_parallelism().map_or(1, std::num::NonZero::get)
+            )?;
             let p = outcome.profile;
             writeln!(
                 stdout,
                 "wall time in:     steps {:.1} s, metrics {:.1} s; waiting for estimates {:.1} s (summed over threads)",
                 p.steps_s, p.metrics_s, p.estimate_wait_s
             )?;
+            // Time inside each part as its thread saw it, summed: more than its CPU when the
+            // estimates' threads and the steps' share the cores.
             writeln!(
                 stdout,
-                "steps' CPU:       robots and mapping {:.1} s, agents (mesh, compose) {:.1} s, exploration {:.1} s, over {} cores",
-                p.robots_s,
-                p.agents_s,
-                p.explore_s,
-                std::thread::available_parallelism().map_or(1, std::num::NonZero::get)
+                "steps' threads:   robots and mapping {:.1} s, agents (mesh, compose) {:.1} s, exploration {:.1} s (wall time, summed)",
+                p.robots_s, p.agents_s, p.explore_s,
             )?;
             let (searches, alignments) = outcome.agents.iter().fold((0, 0), |(s, n), a| {
                 (s + a.stats.searches, n + a.stats.alignments)
             });
             writeln!(
                 stdout,
-                "estimates:        {:.1} s of CPU on worker threads, alongside the rest; {searches} searches in {alignments} pair alignments",
+                "estimates:        {:.1} s on worker threads (wall time, summed), alongside the rest; {searches} searches in {alignments} pair alignments",
                 p.estimates_s
             )?;
             for a in &outcome.agents {
