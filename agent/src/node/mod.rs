@@ -1462,28 +1462,8 @@ mod tests {
     fn links_showing_a_newer_map_than_ours_ask_for_its_snapshot() {
         let clock = crate::clock::ManualClock::new(0);
         let mut node = node();
-        let r1 = RobotId::new("r1").unwrap();
         // r1's map (epoch 7) at revision 1, by its grid stream.
-        let mut encoder = GridEncoder::new(GridEncoderConfig {
-            keyframe_interval: 50,
-        });
-        let body = encoder
-            .next(&convert::snapshot_of(&grid(4000), 1))
-            .unwrap()
-            .unwrap();
-        let meta = Meta {
-            sender: r1.clone(),
-            map_epoch: 7,
-            seq: 1,
-            stamp_nanos: 0,
-        };
-        node.handle(
-            MeshEvent::Sample {
-                key: key(&node.config.swarm, &r1, KeyKind::Grid),
-                payload: protocol::encode(&meta, &Body::Grid(body)).unwrap(),
-            },
-            Now::of(&*clock),
-        );
+        hear_grid(&mut node, "r1", Now::of(&*clock));
         let snapshot_requests = |out: Vec<Outgoing>| {
             out.into_iter()
                 .filter(
