@@ -1560,6 +1560,23 @@ mod tests {
         assert_eq!(own.my_from_map, Se2::identity());
     }
 
+    /// A peer's map placed at `my_from_map` (through `warp` if given), revision 1, by a link
+    /// of confidence and acceptance 0.9 on 100 agreeing cells.
+    fn placed_at(my_from_map: Se2, warp: Option<Arc<Warp>>) -> Placed {
+        Placed {
+            my_from_map,
+            warp,
+            bend: (0.0, 0.0),
+            last_bend: None,
+            bend_waits: false,
+            confidence: 0.9,
+            sigma: None,
+            acceptance: 0.9,
+            agreeing_cells: 100,
+            revision: 1,
+        }
+    }
+
     /// `name`'s map (epoch 7) at revision 1, heard by its grid stream.
     fn hear_grid(node: &mut Node, name: &str, now: Now) -> MapKey {
         let robot = RobotId::new(name).unwrap();
@@ -1598,23 +1615,14 @@ mod tests {
             let nodes = vec![near, Se2::translation(1.0, dy + far)];
             Arc::new(Warp::new(Point2::origin(), 2.0, (2, 1), nodes).unwrap())
         };
-        let at = |my_from_map: Se2, warp: Option<Arc<Warp>>| Placed {
-            my_from_map,
-            warp,
-            bend: (0.0, 0.0),
-            last_bend: None,
-            bend_waits: false,
-            confidence: 0.9,
-            sigma: None,
-            acceptance: 0.9,
-            agreeing_cells: 100,
-            revision: 1,
-        };
         let inputs = vec![(me.clone(), 1), (r1.clone(), 1), (r2.clone(), 1)];
         let finish = |node: &mut Node, r2_at: Se2, r1_warp: Arc<Warp>| {
             let mut placed = node.merge.placed.clone();
-            placed.insert(r1.clone(), at(Se2::translation(1.0, 0.0), Some(r1_warp)));
-            placed.insert(r2.clone(), at(r2_at, None));
+            placed.insert(
+                r1.clone(),
+                placed_at(Se2::translation(1.0, 0.0), Some(r1_warp)),
+            );
+            placed.insert(r2.clone(), placed_at(r2_at, None));
             node.merge.in_flight = true;
             node.finish_estimate(outcome(inputs.clone(), placed, Vec::new(), Vec::new()));
         };
@@ -1661,18 +1669,7 @@ mod tests {
             robot: RobotId::new("r1").unwrap(),
             epoch: 7,
         };
-        let placed = Placed {
-            my_from_map: Se2::identity(),
-            warp: None,
-            bend: (0.0, 0.0),
-            last_bend: None,
-            bend_waits: false,
-            confidence: 0.9,
-            sigma: None,
-            acceptance: 0.9,
-            agreeing_cells: 100,
-            revision: 1,
-        };
+        let placed = placed_at(Se2::identity(), None);
         // Before any estimate, nothing goes out.
         node.merge.placed.insert(peer.clone(), placed);
         node.publisher.links_changed = true;
