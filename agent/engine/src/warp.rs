@@ -392,13 +392,18 @@ mod tests {
         fn one_step_from_a_near_guess_lands_near_the_inverse(
             x in -15.0f64..40.0, y in -10.0f64..25.0, dx in -0.01f64..0.01, dy in -0.01f64..0.01,
         ) {
-            // A guess 1 cm off (a fifth of a 5 cm cell) ends within 0.4 mm: the error times
-            // the fixture's turn from its middle node (up to 0.036 rad), plus its square.
+            // One step shrinks a guess's error by how far the warp's slope strays from the
+            // middle node's rotation: the fixture's turn from it (up to 0.036 rad) and its
+            // blend (nodes turn 0.01 rad more per 8 m, so a far point slides across them).
+            // Sampled densely over this domain, that is at most 0.047 of the error.
             let w = bent();
             let p = Point2::new(x, y);
-            let q = w.apply(p);
-            let near = w.invert_near(q, p + Vector2::new(dx, dy));
-            prop_assert!((near - p).norm() < 4e-4, "{p} -> {near}");
+            let guess = p + Vector2::new(dx, dy);
+            let near = w.invert_near(w.apply(p), guess);
+            prop_assert!(
+                (near - p).norm() <= 0.06 * (guess - p).norm() + 1e-12,
+                "{p} -> {near} from {guess}"
+            );
         }
     }
 }
