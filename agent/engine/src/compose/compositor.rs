@@ -249,47 +249,62 @@ impl Layer {
             i64::from(self.geometry.height()),
         );
         let new = grid.cells();
+        // Row by row: one comparison of a row's whole span finds most rows unchanged, where
+        // one per tile and row was mostly call overhead (4.2% of `swarm-sim bench`'s CPU in
+        // perf). Only a row that differs is compared tile by tile.
+        let tiles = region.width.div_ceil(PATCH_TILE) as usize;
+        let mut band_dirty = vec![false; tiles];
         let mut dirty: Vec<CellRect> = Vec::new();
+        let (c0, c1) = (region.col as usize, (region.col + region.width) as usize);
+        let (oc0, oc1) = (c0 as i64 + dc, c1 as i64 + dc);
         for ty in (region.row..region.row + region.height).step_by(PATCH_TILE as usize) {
-            for tx in (region.col..region.col + region.width).step_by(PATCH_TILE as usize) {
+            let height = PATCH_TILE.min(region.row + region.height - ty);
+            band_dirty.fill(false);
+            for r in ty..ty + height {
+                let now = &new[r as usize * w1 as usize..][c0..c1];
+                let or = i64::from(r) + dr;
+                let was_at = |oc: i64| {
+                    if or >= 0 && or < h0 && oc >= 0 && oc < w0 {
+                        old[(or * w0 + oc) as usize]
+                    } else {
+                        UNKNOWN
+                    }
+                };
+                if or >= 0 && or < h0 && oc0 >= 0 && oc1 <= w0 {
+                    let base = (or * w0) as usize;
+                    let was = &old[base + oc0 as usize..base + oc1 as usize];
+                    if now == was {
+                        continue;
+                    }
+                    for (flag, (a, b)) in band_dirty.iter_mut().zip(
+                        now.chunks(PATCH_TILE as usize)
+                            .zip(was.chunks(PATCH_TILE as usize)),
+                    ) {
+                        *flag |= a != b;
+                    }
+                } else {
+                    for (k, (&v, oc)) in now.iter().zip(oc0..).enumerate() {
+                        if v != was_at(oc) {
+                            band_dirty[k / PATCH_TILE as usize] = true;
+                        }
+                    }
+                }
+            }
+            for (k, _) in band_dirty.iter().enumerate().filter(|&(_, &d)| d) {
+                let tx = region.col + k as u32 * PATCH_TILE;
                 let tile = CellRect {
                     col: tx,
                     row: ty,
                     width: PATCH_TILE.min(region.col + region.width - tx),
-                    height: PATCH_TILE.min(region.row + region.height - ty),
+                    height,
                 };
-                let differs = (tile.row..tile.row + tile.height).any(|r| {
-                    let (c0, c1) = (tile.col as usize, (tile.col + tile.width) as usize);
-                    let now = &new[r as usize * w1 as usize..][c0..c1];
-                    let (or, oc0) = (i64::from(r) + dr, c0 as i64 + dc);
-                    let oc1 = oc0 + (c1 - c0) as i64;
-                    if or >= 0 && or < h0 && oc0 >= 0 && oc1 <= w0 {
-                        let base = (or * w0) as usize;
-                        now != &old[base + oc0 as usize..base + oc1 as usize]
-                    } else {
-                        now.iter().zip(oc0..).any(|(&v, oc)| {
-                            let was = if or >= 0 && or < h0 && oc >= 0 && oc < w0 {
-                                old[(or * w0 + oc) as usize]
-                            } else {
-                                UNKNOWN
-                            };
-                            v != was
-                        })
+                // A run of dirty tiles along a row is sampled as one rectangle: the same
+                // cells (see `sample`), at one call's set-up instead of one per tile.
+                match dirty.last_mut() {
+                    Some(run) if run.row == tile.row && run.col + run.width == tile.col => {
+                        run.width += tile.width;
                     }
-                });
-                if differs {
-                    // A run of dirty tiles along a row is sampled as one rectangle: the same
-                    // cells (see `sample`), at one call's set-up instead of one per tile.
-                    match dirty.last_mut() {
-                        Some(run)
-                            if run.row == tile.row
-                                && run.height == tile.height
-                                && run.col + run.width == tile.col =>
-                        {
-                            run.width += tile.width;
-                        }
-                        _ => dirty.push(tile),
-                    }
+                    _ => dirty.push(tile),
                 }
             }
         }
