@@ -776,6 +776,9 @@ impl<'w, M: Mesh> Sim<'w, M> {
         let (world, scenario) = (self.world, self.scenario);
         let inline = latency_steps == 0;
         let work = |((robot, node), inbox): ((&mut SimRobot, &mut Node), Option<Inbox>)| {
+            // Every agent of the swarm logs from this one process: say whose line it is. At
+            // warn level, so that the default filter's warnings carry it too.
+            let _agent = tracing::warn_span!("agent", me = %node.me().robot).entered();
             let t0 = Instant::now();
             let mut stepped = Stepped::default();
             let (estimate, grid) = step_robot(robot, world, scenario, t_s, dt);
