@@ -263,14 +263,8 @@ impl Layer {
             for r in ty..ty + height {
                 let now = &new[r as usize * w1 as usize..][c0..c1];
                 let or = i64::from(r) + dr;
-                let was_at = |oc: i64| {
-                    if or >= 0 && or < h0 && oc >= 0 && oc < w0 {
-                        old[(or * w0 + oc) as usize]
-                    } else {
-                        UNKNOWN
-                    }
-                };
-                if or >= 0 && or < h0 && oc0 >= 0 && oc1 <= w0 {
+                let row_inside = or >= 0 && or < h0;
+                if row_inside && oc0 >= 0 && oc1 <= w0 {
                     let base = (or * w0) as usize;
                     let was = &old[base + oc0 as usize..base + oc1 as usize];
                     if now == was {
@@ -283,8 +277,15 @@ impl Layer {
                         *flag |= a != b;
                     }
                 } else {
+                    // At the old grid's edge (the map grew there): cell by cell, unknown
+                    // beyond it.
                     for (k, (&v, oc)) in now.iter().zip(oc0..).enumerate() {
-                        if v != was_at(oc) {
+                        let was = if row_inside && oc >= 0 && oc < w0 {
+                            old[(or * w0 + oc) as usize]
+                        } else {
+                            UNKNOWN
+                        };
+                        if v != was {
                             band_dirty[k / PATCH_TILE as usize] = true;
                         }
                     }
