@@ -70,6 +70,9 @@ pub enum SimError {
 struct SimRobot {
     world_from_start: Se2,
     truth: Se2,
+    /// The true pose at the mapper's last scan: the mapper's pose dates from that scan, and a
+    /// robot turning at 1.5 rad/s turns up to 12 degrees between scans at 7 Hz.
+    truth_at_scan: Se2,
     odometry: Odometry,
     mapper: Mapper,
     explorer: Explorer,
@@ -78,8 +81,8 @@ struct SimRobot {
     next_map_s: f64,
     rng: ChaCha8Rng,
     trajectory: Vec<Point2<f64>>,
-    /// `(map_from_robot, world_from_robot)`, the mapper's pose and the true one, kept at
-    /// samples a quarter metre or 5 degrees apart: where its own map really lies
+    /// `(map_from_robot, world_from_robot)`, the mapper's pose and the true one at the same
+    /// scan, kept at samples a quarter metre or 5 degrees apart: where its own map really lies
     /// (`metrics::Drift`).
     path: Vec<(Se2, Se2)>,
     /// Where each pose of `path` lies on the mapper's keyframes, with loop closure: a loop
@@ -508,6 +511,7 @@ impl<'w, M: Mesh> Sim<'w, M> {
             robots.push(SimRobot {
                 world_from_start: *start,
                 truth: *start,
+                truth_at_scan: *start,
                 odometry: Odometry::new(*start, scenario.odometry.clone()),
                 mapper,
                 explorer: Explorer::new(explorer_options(scenario)),
@@ -637,6 +641,7 @@ fn step_robot(
             &robot.world_from_start,
             t_s,
         );
+        robot.truth_at_scan = robot.truth;
         robot.mapper.map_from_robot()
     } else {
         drive_step(robot, world, scenario, t_s, dt, scan_period)
@@ -733,6 +738,7 @@ fn drive_step(
         robot.next_scan_s += scan_period;
         let scan = lidar::scan(world, &robot.truth, &scenario.lidar, &mut robot.rng);
         robot.mapper.update(&odom, &scan, &Se2::identity());
+        robot.truth_at_scan = robot.truth;
     }
     robot
         .mapper
@@ -876,7 +882,7 @@ impl<'w, M: Mesh> Sim<'w, M> {
             .collect();
         let starts: Vec<Se2> = self.robots.iter().map(|r| r.world_from_start).collect();
         for robot in &mut self.robots {
-            let now = (robot.mapper.map_from_robot(), robot.truth);
+            let now = (robot.mapper.map_from_robot(), robot.truth_at_scan);
             let moved = robot.path.last().is_none_or(|(m, _)| {
                 let d = m.inverse() * now.0;
                 d.translation.vector.norm() >= 0.25 || d.rotation.angle().abs() >= 5f64.to_radians()

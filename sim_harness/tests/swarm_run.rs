@@ -5,6 +5,7 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use sim_harness::report::{Report, write_outputs};
+use sim_harness::robot::OdometryNoise;
 use sim_harness::scenario::{MeshKind, Partition, Scenario};
 use sim_harness::swarm::{self, Outcome};
 use sim_harness::world::{World, WorldSpec, generate};
@@ -126,6 +127,37 @@ fn the_same_seed_gives_the_same_run() {
     // Another seed drives elsewhere.
     let c = run(&world, &Scenario::new(2, 15.0, 6));
     assert_ne!(a.agents[0].trajectory, c.agents[0].trajectory);
+}
+
+#[test]
+fn the_path_pairs_each_mapper_pose_with_the_truth_of_its_scan() {
+    // With perfect odometry and no scan matching a map lies exactly at its start: every pose
+    // of the path must say so, turns included (the overlap error reads a map's drift from it).
+    let world = small_world(4);
+    let scenario = Scenario {
+        odometry: OdometryNoise::none(),
+        scan_matching: false,
+        ..Scenario::new(2, 20.0, 4)
+    };
+    let outcome = run(&world, &scenario);
+    for agent in &outcome.agents {
+        assert!(agent.path.len() > 10, "{} barely moved", agent.robot);
+        let turned = agent
+            .path
+            .windows(2)
+            .map(|w| (w[0].1.inverse() * w[1].1).rotation.angle().abs())
+            .fold(0.0, f64::max);
+        assert!(turned > 0.2, "{} never turned", agent.robot);
+        for (map_from_robot, world_from_robot) in &agent.path {
+            let drift =
+                agent.world_from_map.inverse() * world_from_robot * map_from_robot.inverse();
+            assert!(
+                drift.translation.vector.norm() < 1e-6 && drift.rotation.angle().abs() < 1e-6,
+                "{} reads drift {drift:?} on a rigid map",
+                agent.robot
+            );
+        }
+    }
 }
 
 #[test]
