@@ -940,6 +940,29 @@ pub fn check_relation(
     Ok((check, agr))
 }
 
+/// What the walls say of `a_map_from_b_map` exactly where it lies, with no re-fit: as
+/// [`check_relation`], for a relation that must hold as it is (a global solve's, which the
+/// composition draws), where a re-fit would find the link it strains.
+pub fn measure_relation(
+    a: &PreparedMap,
+    b: &PreparedMap,
+    a_map_from_b_map: &Se2,
+    options: &AlignOptions,
+) -> Result<(RelationCheck, Agreement), AlignError> {
+    let res = one_resolution(a, b)?;
+    if a.fine.walls.is_empty() || b.fine.walls.is_empty() {
+        return Ok((RelationCheck::Apart, Agreement::default()));
+    }
+    let (a, b, t) = if b.fine.walls.len() > a.fine.walls.len() {
+        (b, a, a_map_from_b_map.inverse())
+    } else {
+        (a, b, *a_map_from_b_map)
+    };
+    let cells = cells_from_map(&a.grid, &b.grid, &t, res);
+    let agr = verify::agreement(&a.fine, &b.fine, &cells, &options.verify);
+    Ok((RelationCheck::of(&agr, res, options), agr))
+}
+
 /// The resolution both maps are at, or why they cannot be aligned as they are.
 fn one_resolution(a: &PreparedMap, b: &PreparedMap) -> Result<f64, AlignError> {
     let res = a.grid.geometry().res_m_per_cell();

@@ -16,7 +16,8 @@
 //!   came from a search or from a prior (stages 3 to 6).
 //! - [`posegraph`]: cycle checks and the robust SE(2) solve over all links (stage 7).
 //! - [`merge`]: every pair of a set of maps, probation, chains checked against direct
-//!   evidence, and the global solve (stages 7 and 8).
+//!   evidence, and the global solve, whose placements each link's walls must not contradict
+//!   (stages 7 and 8).
 //! - [`warp`], [`bend`]: maps that bend: a smooth warp over a lattice of pieces, and the
 //!   correction of each placed map's pieces against the placed maps it overlaps (stage 7
 //!   done where the error is).

@@ -20,6 +20,8 @@ use crate::warp::Warp;
 use nalgebra::{Matrix3, Vector3};
 use std::collections::{BTreeMap, BTreeSet};
 
+mod strained;
+
 /// Every merge parameter.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct MergeOptions {
@@ -561,25 +563,29 @@ pub fn estimate(
         pairs.push(report);
     }
     let res = maps[0].grid().geometry().res_m_per_cell();
-    let usable: Vec<&PairReport> = pairs.iter().filter(|p| p.usable()).collect();
-    let links: Vec<Link> = usable
+    let links: Vec<(usize, Link)> = pairs
         .iter()
-        .filter_map(|p| {
+        .enumerate()
+        .filter(|(_, p)| p.usable())
+        .filter_map(|(k, p)| {
             let t = p.alignment.a_map_from_b_map?;
-            Some(Link {
-                i: p.i,
-                j: p.j,
-                i_from_j: t,
-                weight: p.alignment.confidence.max(1e-3),
-                sigma_xy_m: options.link_sigma_cells * res,
-                sigma_theta_rad: options.link_sigma_theta_rad,
-                information: link_information(
-                    maps[p.i].grid(),
-                    &t,
-                    &p.alignment.agreement.information,
-                    options,
-                ),
-            })
+            Some((
+                k,
+                Link {
+                    i: p.i,
+                    j: p.j,
+                    i_from_j: t,
+                    weight: p.alignment.confidence.max(1e-3),
+                    sigma_xy_m: options.link_sigma_cells * res,
+                    sigma_theta_rad: options.link_sigma_theta_rad,
+                    information: link_information(
+                        maps[p.i].grid(),
+                        &t,
+                        &p.alignment.agreement.information,
+                        options,
+                    ),
+                },
+            ))
         })
         .collect();
     let priors: Vec<Prior> = known
@@ -595,7 +601,16 @@ pub fn estimate(
             })
         })
         .collect();
-    let solution = posegraph::solve(n, 0, &links, &priors, &options.posegraph)?;
+    // A link whose walls the solved placements contradict: see `strained`.
+    let (links, solution) = strained::solve_unstrained(
+        n,
+        res,
+        &mut pairs,
+        links,
+        &priors,
+        &options.posegraph,
+        &mut strained::walls_judge(maps, &options.align),
+    )?;
     for (k, reason) in &solution.rejected {
         if let Some(l) = links.get(*k) {
             tracing::warn!(

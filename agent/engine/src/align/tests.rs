@@ -1017,3 +1017,19 @@ fn a_known_pose_alone_places_nothing() {
     assert_eq!(e.placements[1].map0_from_map, None, "{:?}", e.pairs);
     assert_eq!(e.placements[1].confidence, 0.0);
 }
+
+#[test]
+fn a_relation_measured_where_it_lies_is_not_refitted() {
+    let wb = se2(2.0, -1.5, 0.6);
+    let (a, b, _) = overlapping_pieces(5, &wb);
+    let options = AlignOptions::default();
+    let (at_truth, _) = measure_relation(&a, &b, &wb, &options).unwrap();
+    assert_eq!(at_truth, RelationCheck::Agrees);
+    // Turned a degree and a half about B's origin: a re-verification re-fits and agrees; the
+    // walls where the relation puts them conflict.
+    let turned = wb * se2(0.0, 0.0, 1.5f64.to_radians());
+    let (refitted, _) = check_relation(&a, &b, &turned, &options).unwrap();
+    assert_eq!(refitted, RelationCheck::Agrees);
+    let (measured, agr) = measure_relation(&a, &b, &turned, &options).unwrap();
+    assert_eq!(measured, RelationCheck::Contradicted, "{agr:?}");
+}
