@@ -924,20 +924,10 @@ pub fn check_relation(
     a_map_from_b_map: &Se2,
     options: &AlignOptions,
 ) -> Result<(RelationCheck, Agreement), AlignError> {
-    let res = one_resolution(a, b)?;
-    if a.fine.walls.is_empty() || b.fine.walls.is_empty() {
-        return Ok((RelationCheck::Apart, Agreement::default()));
-    }
-    // The map with fewer walls moves, as in a search.
-    let (a, b, t) = if b.fine.walls.len() > a.fine.walls.len() {
-        (b, a, a_map_from_b_map.inverse())
-    } else {
-        (a, b, *a_map_from_b_map)
-    };
-    let refiner = Refiner::new(a, b, options);
-    let ((_, agr, _), check) =
-        refiner.check(&cells_from_map(&a.grid, &b.grid, &t, res), "relation");
-    Ok((check, agr))
+    relation_walls(a, b, a_map_from_b_map, |a, b, cells| {
+        let ((_, agr, _), check) = Refiner::new(a, b, options).check(cells, "relation");
+        (check, agr)
+    })
 }
 
 /// What the walls say of `a_map_from_b_map` exactly where it lies, with no re-fit: as
@@ -949,6 +939,21 @@ pub fn measure_relation(
     a_map_from_b_map: &Se2,
     options: &AlignOptions,
 ) -> Result<(RelationCheck, Agreement), AlignError> {
+    relation_walls(a, b, a_map_from_b_map, |a, b, cells| {
+        let agr = verify::agreement(&a.fine, &b.fine, cells, &options.verify);
+        let res = a.grid.geometry().res_m_per_cell();
+        (RelationCheck::of(&agr, res, options), agr)
+    })
+}
+
+/// `judge` of a relation, in cells, with the map with fewer walls moving as in a search;
+/// maps without walls are apart.
+fn relation_walls(
+    a: &PreparedMap,
+    b: &PreparedMap,
+    a_map_from_b_map: &Se2,
+    judge: impl FnOnce(&PreparedMap, &PreparedMap, &Se2) -> (RelationCheck, Agreement),
+) -> Result<(RelationCheck, Agreement), AlignError> {
     let res = one_resolution(a, b)?;
     if a.fine.walls.is_empty() || b.fine.walls.is_empty() {
         return Ok((RelationCheck::Apart, Agreement::default()));
@@ -958,9 +963,7 @@ pub fn measure_relation(
     } else {
         (a, b, *a_map_from_b_map)
     };
-    let cells = cells_from_map(&a.grid, &b.grid, &t, res);
-    let agr = verify::agreement(&a.fine, &b.fine, &cells, &options.verify);
-    Ok((RelationCheck::of(&agr, res, options), agr))
+    Ok(judge(a, b, &cells_from_map(&a.grid, &b.grid, &t, res)))
 }
 
 /// The resolution both maps are at, or why they cannot be aligned as they are.

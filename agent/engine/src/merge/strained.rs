@@ -56,9 +56,10 @@ pub(super) fn walls_judge<'a>(
 /// drops links while that leaves fewer pairs of the links the first solve kept contradicted
 /// (by `judge`) at the solved placements: each drop the one that leaves fewest, then fewest
 /// conflicting walls, then the least confident. Fewer conflicting walls alone drop nothing:
-/// on that floor they dropped three true links one after another. A dropped link's report is marked `dropped`;
-/// its pair still counts, so a drop must resolve more than it costs. No drop may leave a map
-/// unplaced. `res` is the maps' resolution. Returns the links kept and their solution.
+/// on that floor they dropped three true links one after another. A dropped link's report is
+/// marked `dropped`; its pair still counts, so a drop must resolve more than it costs. No
+/// drop may leave a map unplaced. `res` is the maps' resolution. Returns the links kept and
+/// their solution.
 pub(super) fn solve_unstrained(
     n: usize,
     res: f64,
