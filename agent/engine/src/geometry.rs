@@ -28,6 +28,13 @@ pub fn wrap_angle(a: f64) -> f64 {
     w
 }
 
+/// Whether `b` lies within `m` metres and `rad` radians of `a` (`a⁻¹ · b` moves and turns
+/// by no more).
+pub fn within(a: &Se2, b: &Se2, m: f64, rad: f64) -> bool {
+    let d = a.inverse() * b;
+    d.translation.vector.norm() <= m && wrap_angle(d.rotation.angle()).abs() <= rad
+}
+
 /// `x.floor() as i32`, without the call: on x86-64 without SSE4.1 `floor` is a software
 /// routine, and it dominated the score loops. Saturates like `as`; NaN gives 0.
 #[inline]

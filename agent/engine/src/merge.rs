@@ -242,9 +242,7 @@ pub const SAME_PLACEMENT_RAD: f64 = 0.05;
 
 /// Whether two relations of one pair are the same placement (see [`SAME_PLACEMENT_M`]).
 pub fn same_placement(a: &Se2, b: &Se2) -> bool {
-    let d = a.inverse() * b;
-    d.translation.vector.norm() <= SAME_PLACEMENT_M
-        && crate::geometry::wrap_angle(d.rotation.angle()).abs() <= SAME_PLACEMENT_RAD
+    crate::geometry::within(a, b, SAME_PLACEMENT_M, SAME_PLACEMENT_RAD)
 }
 
 /// What is already believed about the inputs' poses; all of it is checked, none of it trusted.

@@ -10,7 +10,7 @@
 
 use super::{MergeError, PairReport};
 use crate::align::{self, AlignOptions, PreparedMap, RelationCheck};
-use crate::geometry::{Se2, wrap_angle};
+use crate::geometry::{Se2, within};
 use crate::posegraph::{self, Link, PoseGraphOptions, Prior, Solution};
 
 /// A solved relation this close to its link's own (a fraction of a cell, a tenth of a degree)
@@ -90,12 +90,12 @@ pub(super) fn solve_unstrained(
                 return Ok(None);
             };
             let relation = pi.inverse() * pj;
-            if near(&link.i_from_j, &relation, UNMOVED_CELLS * res, UNMOVED_RAD) {
+            if within(&link.i_from_j, &relation, UNMOVED_CELLS * res, UNMOVED_RAD) {
                 continue;
             }
             let pair = (link.i, link.j);
             let cached = checks.iter().find(|(p, t, _)| {
-                *p == pair && near(t, &relation, SAME_CHECK_CELLS * res, SAME_CHECK_RAD)
+                *p == pair && within(t, &relation, SAME_CHECK_CELLS * res, SAME_CHECK_RAD)
             });
             let conflicts = match cached {
                 Some((_, _, c)) => *c,
@@ -162,12 +162,6 @@ pub(super) fn solve_unstrained(
         (chosen, solution, strain) = (trial_links, trial_solution, s);
     }
     Ok((chosen, solution))
-}
-
-/// Whether `b` lies within `m` metres and `rad` radians of `a`.
-fn near(a: &Se2, b: &Se2, m: f64, rad: f64) -> bool {
-    let d = a.inverse() * b;
-    d.translation.vector.norm() <= m && wrap_angle(d.rotation.angle()).abs() <= rad
 }
 
 #[cfg(test)]
