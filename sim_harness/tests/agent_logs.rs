@@ -30,7 +30,11 @@ fn each_agents_lines_name_the_agent() {
     let captured = Captured::default();
     let writer = captured.clone();
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::new("info"))
+        // Info from the node's step, warnings only from its estimates (as the default filter).
+        .with_env_filter(tracing_subscriber::EnvFilter::new(
+            "warn,agent::node=info,agent::node::merger=warn",
+        ))
+        .with_span_events(tracing_subscriber::fmt::format::FmtSpan::NEW)
         .with_ansi(false)
         .with_writer(move || writer.clone())
         .init();
@@ -45,6 +49,13 @@ fn each_agents_lines_name_the_agent() {
                     && l.contains("peer is alive")
                     && l.contains(&format!("robot={peer}"))),
             "no line of {me} hearing {peer}:\n{text}"
+        );
+        // Its estimates, which run off the stepping thread, name it too, at a level the
+        // default filter (`warn`) keeps: their warnings carry it.
+        assert!(
+            text.lines()
+                .any(|l| l.contains(&format!("estimate{{robot={me}}}")) && l.contains("new")),
+            "no estimate of {me} opened:\n{text}"
         );
     }
 }

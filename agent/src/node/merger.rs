@@ -294,11 +294,13 @@ impl EstimateJob {
 
     /// Prepares what is not cached, aligns and solves. Blocking; seconds at most.
     pub fn run(self) -> EstimateOutcome {
-        // Whose estimate, for the logs of a process that runs many (a simulated swarm).
+        // Whose estimate, for the logs of a process that runs many (a simulated swarm); at
+        // warn level, so the default filter's warnings (a link the global correction
+        // rejected) name it too.
         let _span = self
             .inputs
             .first()
-            .map(|i| tracing::debug_span!("estimate", robot = %i.key.robot).entered());
+            .map(|i| tracing::warn_span!("estimate", robot = %i.key.robot).entered());
         let clock = Instant::now();
         let keys: Vec<(MapKey, u64)> = self
             .inputs
