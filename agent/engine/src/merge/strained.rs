@@ -23,10 +23,20 @@ const UNMOVED_RAD: f64 = 0.1 * std::f64::consts::PI / 180.0;
 const SAME_CHECK_CELLS: f64 = 1.0;
 const SAME_CHECK_RAD: f64 = UNMOVED_RAD;
 
-/// How many pairs of judged links the solved placements contradict, and with how many walls.
+/// How many pairs of judged links the solved placements contradict, how many of them are map
+/// 0's, and with how many walls. Map 0 is the anchor every placement is given in, and in the
+/// agent its own map: a pair with it is where its robot learns where a peer is. On the
+/// 8-robot scattered floor (rigid, seed 3, 205 s), r3 dropped its own link to r0 for fewer
+/// conflicting walls (three pairs contradicted, two left), and r0, then placed through a
+/// chain, lay 1.18 m off where it meets r3's map; with map 0's pairs counted before the
+/// conflicts, r3 drops a link between peers there. Counting them before the whole does worse:
+/// on the same floor r4 then kept its own pairs whole at the cost of two peers' (3,095
+/// conflicting walls, and r0 placed 0.8 m off for 12 s) where dropping its own link to r5
+/// left one pair (364).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, PartialOrd, Ord)]
 struct Strain {
     contradicted: usize,
+    of_map0: usize,
     conflicts: usize,
 }
 
@@ -55,11 +65,11 @@ pub(super) fn walls_judge<'a>(
 /// Solves the pose graph over `links` (each with the index of its report in `reports`), then
 /// drops links while that leaves fewer pairs of the links the first solve kept contradicted
 /// (by `judge`) at the solved placements: each drop the one that leaves fewest, then fewest
-/// conflicting walls, then the least confident. Fewer conflicting walls alone drop nothing:
-/// on that floor they dropped three true links one after another. A dropped link's report is
-/// marked `dropped`; its pair still counts, so a drop must resolve more than it costs. No
-/// drop may leave a map unplaced. `res` is the maps' resolution. Returns the links kept and
-/// their solution.
+/// of map 0's ([`Strain`]), then fewest conflicting walls, then the least confident. Fewer
+/// conflicting walls alone drop nothing: on that floor they dropped three true links one
+/// after another. A dropped link's report is marked `dropped`; its pair still counts, so a
+/// drop must resolve more than it costs. No drop may leave a map unplaced. `res` is the maps'
+/// resolution. Returns the links kept and their solution.
 pub(super) fn solve_unstrained(
     n: usize,
     res: f64,
@@ -106,6 +116,7 @@ pub(super) fn solve_unstrained(
                 }
             };
             if let Some(c) = conflicts {
+                strain.of_map0 += usize::from(link.i == 0 || link.j == 0);
                 strain.contradicted += 1;
                 strain.conflicts += c;
             }
@@ -149,8 +160,10 @@ pub(super) fn solve_unstrained(
             i = link.i,
             j = link.j,
             contradicted = strain.contradicted,
+            of_map0 = strain.of_map0,
             conflicts = strain.conflicts,
             left_contradicted = s.contradicted,
+            left_of_map0 = s.of_map0,
             left_conflicts = s.conflicts,
             "the global correction strains links' walls; a link whose drop strains fewer is \
              dropped"
@@ -252,6 +265,42 @@ mod tests {
             assert!(
                 d.translation.vector.norm() < 1e-6 && d.rotation.angle().abs() < 1e-6,
                 "map {m} off the truth by {d:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_link_between_peers_goes_before_a_link_of_map_0() {
+        let frames = [Se2::identity(), se2(8.0, -2.0, 0.4), se2(4.0, 9.0, -0.7)];
+        // Each link true where its pair overlaps, as on maps that bend: the triangle misses
+        // by 2.8 degrees. Any one drop leaves one pair contradicted; map 0's link to map 1 is
+        // the least confident, so counting every pair alike would drop it.
+        let turned = truth(&frames, 1, 2) * se2(0.0, 0.0, 2.8f64.to_radians());
+        let relations = [
+            (0, 1, truth(&frames, 0, 1), 0.5),
+            (0, 2, truth(&frames, 0, 2), 1.0),
+            (1, 2, turned, 0.9),
+        ];
+        let (mut reports, links) = case(&relations);
+        let mut judge = |pair: (usize, usize), relation: &Se2| {
+            let own = relations
+                .iter()
+                .find(|r| (r.0, r.1) == pair)
+                .map(|r| r.2)
+                .unwrap();
+            Ok((!within(&own, relation, 0.05, 0.2f64.to_radians())).then_some(100))
+        };
+        let options = PoseGraphOptions::default();
+        let (kept, solution) =
+            solve_unstrained(3, 0.05, &mut reports, links, &[], &options, &mut judge).unwrap();
+        let dropped: Vec<bool> = reports.iter().map(|r| r.dropped).collect();
+        assert_eq!(dropped, [false, false, true]);
+        assert_eq!(kept.len(), 2);
+        for m in 1..3 {
+            let d = truth(&frames, 0, m).inverse() * solution.anchor_from[m].unwrap();
+            assert!(
+                d.translation.vector.norm() < 1e-6 && d.rotation.angle().abs() < 1e-6,
+                "map {m} not where its link to map 0 puts it: {d:?}"
             );
         }
     }
