@@ -918,7 +918,8 @@ struct ContradictedPair {
 }
 
 /// The link of `path` (indices into `reports`) that `contradiction` of the chain drops: the
-/// least confident one whose drop resolves it and costs less than it. Without the link, the
+/// first in [`drop_order`] (the least confident, map 0's last) whose drop resolves it and
+/// costs less than it. Without the link, the
 /// other links must put the contradicted pair apart or where its walls no longer contradict
 /// it: a link whose drop leaves the contradiction standing did not make it, and dropping it
 /// for it would drop every link of a well-joined swarm in turn (on the 8-robot floor with
@@ -937,15 +938,7 @@ fn link_to_drop(
     checked: &mut Checked,
     options: &AlignOptions,
 ) -> Result<Option<usize>, MergeError> {
-    let mut by_confidence = path.to_vec();
-    by_confidence.sort_by(|&a, &b| {
-        reports[a]
-            .alignment
-            .confidence
-            .total_cmp(&reports[b].alignment.confidence)
-            .then(a.cmp(&b))
-    });
-    for k in by_confidence {
+    for k in drop_order(reports, path) {
         let (pose, _) = link_tree_without(maps.len(), reports, Some(k));
         // What the walls of `pair` say where the links other than `k` put its maps: nothing
         // if those links leave one of them out.
@@ -975,6 +968,30 @@ fn link_to_drop(
         }
     }
     Ok(None)
+}
+
+/// The links of `path` in the order [`link_to_drop`] tries them: map 0's last, each kind the
+/// least confident first. Map 0 is the anchor, in the agent its own map, and a link of it is
+/// where its robot learns where a peer is. On the 8-robot scattered floor (rigid, seed 3,
+/// 232 s), r0's direct check of two peers, 3 and 6, contradicted the chain between them (207
+/// conflicting walls, 69 agreeing, over 5% of the maps), and the least confident link of that
+/// chain was r0's own link to map 3 (499 agreeing walls): dropped, map 3 hung from map 1,
+/// 1.01 m off where it meets r0's map.
+fn drop_order(reports: &[PairReport], path: &[usize]) -> Vec<usize> {
+    let of_map0 = |k: usize| reports[k].i == 0 || reports[k].j == 0;
+    let mut order = path.to_vec();
+    order.sort_by(|&a, &b| {
+        of_map0(a)
+            .cmp(&of_map0(b))
+            .then(
+                reports[a]
+                    .alignment
+                    .confidence
+                    .total_cmp(&reports[b].alignment.confidence),
+            )
+            .then(a.cmp(&b))
+    });
+    order
 }
 
 /// Relations checked directly: the pair, the relation, and its walls if they contradicted it.
@@ -1159,6 +1176,31 @@ mod tests {
             &report(2, 3, se2(57.29, -7.18, -0.002), 828, 470, false),
             &chain
         ));
+    }
+
+    #[test]
+    fn a_contradicted_chain_loses_a_link_of_map_0_last() {
+        // A chain from map 3 to map 6 through map 0, whose link to map 3 is the least
+        // confident: the links between peers are tried first, each kind weakest first.
+        let link = |i, j, confidence| {
+            let r = report(i, j, Se2::identity(), 100, 0, true);
+            PairReport {
+                alignment: PairAlignment {
+                    confidence,
+                    ..r.alignment
+                },
+                ..r
+            }
+        };
+        let reports = [
+            link(0, 3, 0.3),
+            link(0, 7, 0.9),
+            link(5, 7, 0.5),
+            link(1, 5, 0.8),
+            link(1, 6, 0.6),
+            link(2, 4, 0.1),
+        ];
+        assert_eq!(drop_order(&reports, &[0, 1, 2, 3, 4]), [2, 4, 3, 0, 1]);
     }
 
     #[test]
