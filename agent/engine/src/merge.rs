@@ -919,16 +919,16 @@ struct ContradictedPair {
 
 /// The link of `path` (indices into `reports`) that `contradiction` of the chain drops: the
 /// first in [`drop_order`] (the least confident, map 0's last) whose drop resolves it and
-/// costs less than it. Without the link, the
-/// other links must put the contradicted pair apart or where its walls no longer contradict
-/// it: a link whose drop leaves the contradiction standing did not make it, and dropping it
-/// for it would drop every link of a well-joined swarm in turn (on the 8-robot floor with
-/// `--bend`, one pair's 785 conflicting walls dropped eight true links, one a round, and
-/// four agents lost half their peers). And the link's own maps, joined by the others
-/// without it, must not contradict that with more conflicting walls: around a cycle of links
-/// between maps that drift, dropping a link moves the drift onto its own pair, at the far end
-/// of a longer chain; a wrong link's maps, joined by true links instead, agree there. `None`
-/// when no link of the path may go. `checked` caches the relations checked (see
+/// costs less than it. Without the link, the other links must put the contradicted pair
+/// apart or where its walls no longer contradict it: a link whose drop leaves the
+/// contradiction standing did not make it, and dropping it for it would drop every link of
+/// a well-joined swarm in turn (on the 8-robot floor with `--bend`, one pair's 785
+/// conflicting walls dropped eight true links, one a round, and four agents lost half their
+/// peers). And the link's own maps, joined by the others without it, must not contradict
+/// that with more conflicting walls: around a cycle of links between maps that drift,
+/// dropping a link moves the drift onto its own pair, at the far end of a longer chain; a
+/// wrong link's maps, joined by true links instead, agree there. `None` when no link of the
+/// path may go. `checked` caches the relations checked (see
 /// [`drop_contradicted`]).
 fn link_to_drop(
     maps: &[&PreparedMap],
