@@ -230,6 +230,17 @@ mod tests {
         frames[i].inverse() * frames[j]
     }
 
+    /// Every map but map 0 placed at its truth.
+    fn assert_at_truth(frames: &[Se2], solution: &Solution) {
+        for m in 1..frames.len() {
+            let d = truth(frames, 0, m).inverse() * solution.anchor_from[m].unwrap();
+            assert!(
+                d.translation.vector.norm() < 1e-6 && d.rotation.angle().abs() < 1e-6,
+                "map {m} off the truth by {d:?}"
+            );
+        }
+    }
+
     #[test]
     fn a_link_that_strains_its_cycle_is_dropped_and_the_others_hold() {
         let frames = [Se2::identity(), se2(8.0, -2.0, 0.4), se2(4.0, 9.0, -0.7)];
@@ -260,13 +271,7 @@ mod tests {
         let dropped: Vec<bool> = reports.iter().map(|r| r.dropped).collect();
         assert_eq!(dropped, [false, false, true]);
         assert_eq!(kept.len(), 2);
-        for m in 1..3 {
-            let d = truth(&frames, 0, m).inverse() * solution.anchor_from[m].unwrap();
-            assert!(
-                d.translation.vector.norm() < 1e-6 && d.rotation.angle().abs() < 1e-6,
-                "map {m} off the truth by {d:?}"
-            );
-        }
+        assert_at_truth(&frames, &solution);
     }
 
     #[test]
@@ -296,13 +301,8 @@ mod tests {
         let dropped: Vec<bool> = reports.iter().map(|r| r.dropped).collect();
         assert_eq!(dropped, [false, false, true]);
         assert_eq!(kept.len(), 2);
-        for m in 1..3 {
-            let d = truth(&frames, 0, m).inverse() * solution.anchor_from[m].unwrap();
-            assert!(
-                d.translation.vector.norm() < 1e-6 && d.rotation.angle().abs() < 1e-6,
-                "map {m} not where its link to map 0 puts it: {d:?}"
-            );
-        }
+        // Where map 0's links put them.
+        assert_at_truth(&frames, &solution);
     }
 
     #[test]
