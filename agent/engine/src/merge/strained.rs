@@ -230,8 +230,20 @@ mod tests {
         frames[i].inverse() * frames[j]
     }
 
-    /// Every map but map 0 placed at its truth.
-    fn assert_at_truth(frames: &[Se2], solution: &Solution) {
+    /// Solves the three links of `frames`' maps with `judge`: only the last link is dropped,
+    /// and the other two place every map at its truth.
+    fn assert_only_the_last_dropped(
+        frames: &[Se2],
+        mut reports: Vec<PairReport>,
+        links: Vec<(usize, Link)>,
+        judge: &mut Judge<'_>,
+    ) {
+        let options = PoseGraphOptions::default();
+        let (kept, solution) =
+            solve_unstrained(3, 0.05, &mut reports, links, &[], &options, judge).unwrap();
+        let dropped: Vec<bool> = reports.iter().map(|r| r.dropped).collect();
+        assert_eq!(dropped, [false, false, true]);
+        assert_eq!(kept.len(), 2);
         for m in 1..frames.len() {
             let d = truth(frames, 0, m).inverse() * solution.anchor_from[m].unwrap();
             assert!(
@@ -247,7 +259,7 @@ mod tests {
         // Link 0-2 turned 2.8 degrees, within the cycle check's tolerance for a triangle, and
         // the most confident: the solve turns the true links to meet it.
         let bad = truth(&frames, 0, 2) * se2(0.0, 0.0, 2.8f64.to_radians());
-        let (mut reports, links) = case(&[
+        let (reports, links) = case(&[
             (0, 1, truth(&frames, 0, 1), 0.9),
             (1, 2, truth(&frames, 1, 2), 0.9),
             (0, 2, bad, 1.0),
@@ -265,13 +277,7 @@ mod tests {
             judge((0, 1), &spread_01).unwrap().is_some(),
             "the solve left link 0-1 where its walls agree"
         );
-
-        let (kept, solution) =
-            solve_unstrained(3, 0.05, &mut reports, links, &[], &options, &mut judge).unwrap();
-        let dropped: Vec<bool> = reports.iter().map(|r| r.dropped).collect();
-        assert_eq!(dropped, [false, false, true]);
-        assert_eq!(kept.len(), 2);
-        assert_at_truth(&frames, &solution);
+        assert_only_the_last_dropped(&frames, reports, links, &mut judge);
     }
 
     #[test]
@@ -286,7 +292,7 @@ mod tests {
             (0, 2, truth(&frames, 0, 2), 1.0),
             (1, 2, turned, 0.9),
         ];
-        let (mut reports, links) = case(&relations);
+        let (reports, links) = case(&relations);
         let mut judge = |pair: (usize, usize), relation: &Se2| {
             let own = relations
                 .iter()
@@ -295,14 +301,8 @@ mod tests {
                 .unwrap();
             Ok((!within(&own, relation, 0.05, 0.2f64.to_radians())).then_some(100))
         };
-        let options = PoseGraphOptions::default();
-        let (kept, solution) =
-            solve_unstrained(3, 0.05, &mut reports, links, &[], &options, &mut judge).unwrap();
-        let dropped: Vec<bool> = reports.iter().map(|r| r.dropped).collect();
-        assert_eq!(dropped, [false, false, true]);
-        assert_eq!(kept.len(), 2);
-        // Where map 0's links put them.
-        assert_at_truth(&frames, &solution);
+        // The maps lie where map 0's links put them.
+        assert_only_the_last_dropped(&frames, reports, links, &mut judge);
     }
 
     #[test]
